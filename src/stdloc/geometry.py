@@ -1,0 +1,188 @@
+"""Projection, lifting pixels with depth, rotations and pose errors.
+
+All functions follow the conventions of :mod:`stdloc.cameras` (OpenCV axes, world-to-camera
+``w2c``, pixel centres at +0.5, ``(w, x, y, z)`` quaternions). Point functions accept NumPy
+arrays or torch tensors and return the same kind; ``K`` and ``w2c`` may be either.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import numpy as np
+import torch
+
+__all__ = [
+    "look_at",
+    "lift_depth_map",
+    "lift_pixels",
+    "pixel_centers",
+    "pose_errors",
+    "project_points",
+    "quat_to_rotmat",
+    "rotmat_to_quat",
+    "transform_points",
+]
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+
+def _like(x: np.ndarray | torch.Tensor, ref: Array) -> Array:
+    """Convert ``x`` to the array kind, dtype and device of ``ref``."""
+    if isinstance(ref, torch.Tensor):
+        return torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
+    return np.asarray(x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x,
+                      dtype=ref.dtype)
+
+
+def transform_points(points: Array, T: np.ndarray | torch.Tensor) -> Array:
+    """Apply a rigid 4x4 transform to points. points: # [N, 3] -> # [N, 3]"""
+    T = _like(T, points)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def project_points(
+    points: Array, K: np.ndarray | torch.Tensor, w2c: np.ndarray | torch.Tensor
+) -> tuple[Array, Array]:
+    """Project world points to pixels.
+
+    Args:
+        points: world points. # [N, 3]
+        K: intrinsics. # [3, 3]
+        w2c: world-to-camera transform. # [4, 4]
+
+    Returns:
+        ``(uv, z)``: continuous pixel coordinates # [N, 2] (pixel centres at +0.5) and camera
+        depth # [N]. Points with ``z <= 0`` get non-finite or meaningless ``uv``; mask by ``z``.
+    """
+    K = _like(K, points)
+    cam = transform_points(points, w2c)
+    z = cam[:, 2]
+    xy = cam[:, :2] / z[:, None]
+    uv = xy * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
+    return uv, z
+
+
+def lift_pixels(
+    uv: Array, depth: Array, K: np.ndarray | torch.Tensor, w2c: np.ndarray | torch.Tensor
+) -> Array:
+    """Lift pixels with camera depth (z, not ray length) to world points.
+
+    Args:
+        uv: continuous pixel coordinates (centres at +0.5). # [N, 2]
+        depth: camera-space z of each pixel. # [N]
+        K: intrinsics. # [3, 3]
+        w2c: world-to-camera transform. # [4, 4]
+
+    Returns:
+        World points. # [N, 3]
+    """
+    K = _like(K, uv)
+    w2c = _like(w2c, uv)
+    xy = (uv - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]]
+    ones = torch.ones_like(depth) if isinstance(uv, torch.Tensor) else np.ones_like(depth)
+    stack = torch.stack if isinstance(uv, torch.Tensor) else np.stack
+    cam = stack([xy[:, 0], xy[:, 1], ones], -1) * depth[:, None]
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    return (cam - t) @ R  # R^T (cam - t), row-vector form
+
+
+def pixel_centers(width: int, height: int, like: Array) -> Array:
+    """Pixel-centre coordinates ``(u + 0.5, v + 0.5)`` of an image. -> # [H, W, 2] (x, y)"""
+    if isinstance(like, torch.Tensor):
+        xs = torch.arange(width, dtype=like.dtype, device=like.device) + 0.5
+        ys = torch.arange(height, dtype=like.dtype, device=like.device) + 0.5
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy], -1)
+    gx, gy = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return np.stack([gx, gy], -1).astype(like.dtype)
+
+
+def lift_depth_map(depth: Array, K: np.ndarray | torch.Tensor,
+                   w2c: np.ndarray | torch.Tensor) -> Array:
+    """Lift every pixel centre of a depth map (camera z) to world points. # [H, W] -> # [H, W, 3]"""
+    H, W = depth.shape
+    uv = pixel_centers(W, H, depth).reshape(-1, 2)
+    return lift_pixels(uv, depth.reshape(-1), K, w2c).reshape(H, W, 3)
+
+
+def quat_to_rotmat(q: Array) -> Array:
+    """Rotation matrices from (w, x, y, z) quaternions (normalised here). # [N, 4] -> # [N, 3, 3]"""
+    if isinstance(q, torch.Tensor):
+        q = q / q.norm(dim=-1, keepdim=True)
+        stack = torch.stack
+    else:
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        stack = np.stack
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]
+    return stack(rows, -1).reshape(*q.shape[:-1], 3, 3)
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) unit quaternion with w >= 0 from a rotation matrix. # [3, 3] -> # [4]"""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = [0.0] * 4
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def pose_errors(w2c_est: np.ndarray, w2c_gt: np.ndarray) -> tuple[float, float]:
+    """Rotation error in degrees (angle of ``R_gt R_est^T``) and camera-centre distance.
+
+    Args:
+        w2c_est: estimated world-to-camera pose. # [4, 4] (or [3, 4])
+        w2c_gt: ground-truth world-to-camera pose. # [4, 4] (or [3, 4])
+
+    Returns:
+        ``(rotation_error_deg, translation_error)``, the latter in the poses' unit.
+    """
+    Re, te = np.asarray(w2c_est)[:3, :3], np.asarray(w2c_est)[:3, 3]
+    Rg, tg = np.asarray(w2c_gt)[:3, :3], np.asarray(w2c_gt)[:3, 3]
+    cos = (np.trace(Rg @ Re.T) - 1.0) / 2.0
+    rot = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    trans = float(np.linalg.norm(-Re.T @ te + Rg.T @ tg))
+    return rot, trans
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera pose (OpenCV axes) of a camera at ``eye`` looking at ``target``.
+
+    Args:
+        eye: camera centre. # [3]
+        target: point the optical axis passes through. # [3]
+        up: world up direction; image "up" (-y) points towards it. # [3]
+
+    Returns:
+        ``w2c``. # [4, 4]
+    """
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-8:
+        raise ValueError("look_at: viewing direction is parallel to the up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in world coordinates
+    w2c = np.eye(4)
+    w2c[:3, :3] = R
+    w2c[:3, 3] = -R @ eye
+    return w2c
