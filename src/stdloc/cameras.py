@@ -60,7 +60,8 @@ class Camera:
         if not (np.isfinite(K).all() and np.isfinite(w2c).all()):
             raise ValueError("Camera.K and Camera.w2c must be finite")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"Camera focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+            raise ValueError(
+                f"Camera focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"Camera size must be positive, got {self.width}x{self.height}")
         R = w2c[:3, :3]

@@ -35,7 +35,8 @@ class Frame:
 
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
-            raise ValueError(f"Frame {self.name!r}: split must be one of {SPLITS}, got {self.split!r}")
+            raise ValueError(
+                f"Frame {self.name!r}: split must be one of {SPLITS}, got {self.split!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,184 @@
+"""Differentiable rendering of Feature Gaussians: one entry, :func:`render`, several backends.
+
+Backends (``backend=``):
+
+* ``"torch"``: pure PyTorch tile rasterizer, CPU or CUDA, differentiable through autograd;
+  the reference implementation.
+* ``"cpu"``: native C++ kernel with a hand-written backward (built on first use); same math
+  as ``"torch"``, several times faster and leaner on a CPU.
+* ``"gsplat"``: ``gsplat.rasterization`` on CUDA (optional extra ``stdloc[cuda]``).
+* ``"auto"``: gsplat on CUDA tensors when installed, else the native kernel on CPU, else torch.
+
+RGB, the (L2-normalised) feature vectors and camera depth are composited in a single pass as
+``3 + D + 1`` channels.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from stdloc.cameras import Camera
+from stdloc.gaussians import FeatureGaussians
+from stdloc.render.projection import Projected, bin_tiles, project_gaussians
+from stdloc.render.sh import eval_sh
+
+__all__ = ["BACKENDS", "RenderOutput", "camera_tensors", "render", "resolve_backend"]
+
+log = logging.getLogger(__name__)
+BACKENDS = ("auto", "torch", "cpu", "gsplat")
+
+
+@dataclass
+class RenderOutput:
+    """What :func:`render` returns (H, W = the camera's resolution).
+
+    Attributes:
+        rgb: colour. # [H, W, 3]
+        features: rendered features (normalised per pixel if requested), or None. # [H, W, D]
+        depth: expected camera depth ``sum(w z) / alpha`` (0 where alpha < 1e-6). # [H, W]
+        alpha: accumulated opacity. # [H, W]
+        means2d: screen-space centres; holds ``.grad`` after backward (densification). # [N, 2]
+        radii: screen-space radius in pixels, 0 for culled Gaussians. # [N] int32
+        visible: Gaussians that touch the image. # [N] bool
+        backend: the backend that rendered.
+    """
+
+    rgb: torch.Tensor
+    features: torch.Tensor | None
+    depth: torch.Tensor
+    alpha: torch.Tensor
+    means2d: torch.Tensor
+    radii: torch.Tensor
+    visible: torch.Tensor
+    backend: str
+
+
+def camera_tensors(camera: Camera, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(K [3, 3], w2c [4, 4])`` of ``camera`` on the device and dtype of ``like``."""
+    K = torch.as_tensor(camera.K, dtype=like.dtype, device=like.device)
+    w2c = torch.as_tensor(camera.w2c, dtype=like.dtype, device=like.device)
+    return K, w2c
+
+
+def _gsplat_installed() -> bool:
+    try:
+        import gsplat  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    """The concrete backend ``"auto"`` stands for on ``device`` (or ``backend`` validated)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; expected one of {BACKENDS}")
+    if backend != "auto":
+        if backend == "cpu" and device.type != "cpu":
+            raise ValueError(f"backend='cpu' needs CPU tensors, got {device}")
+        if backend == "gsplat" and device.type != "cuda":
+            raise ValueError(f"backend='gsplat' needs CUDA tensors, got {device}")
+        return backend
+    if device.type == "cuda":
+        return "gsplat" if _gsplat_installed() else "torch"
+    if device.type == "cpu":
+        from stdloc.render.cpu_backend import native_available
+
+        return "cpu" if native_available() else "torch"
+    return "torch"
+
+
+def render(
+    gaussians: FeatureGaussians,
+    camera: Camera,
+    *,
+    backend: str = "auto",
+    render_features: bool = True,
+    normalize_features: bool = True,
+    background: torch.Tensor | np.ndarray | tuple[float, float, float] | None = None,
+    sh_degree: int | None = None,
+    near: float = 0.01,
+    far: float = 1e10,
+    eps2d: float = 0.3,
+    tile_size: int = 16,
+) -> RenderOutput:
+    """Render colour, features, depth and alpha of Feature Gaussians from one camera.
+
+    Args:
+        gaussians: the map (its tensors' device and dtype decide where rendering runs).
+        camera: intrinsics at the output resolution and the world-to-camera pose.
+        backend: ``"auto"``, ``"torch"``, ``"cpu"`` or ``"gsplat"`` (module docstring).
+        render_features: also composite the feature vectors.
+        normalize_features: the paper's two-step normalisation: L2-normalise each Gaussian's
+            feature before compositing and each rendered pixel after.
+        background: RGB behind the Gaussians (default black); features and depth get 0.
+        sh_degree: highest SH degree to evaluate (default: all the Gaussians hold).
+        near: near clipping plane (camera z).
+        far: far clipping plane (camera z).
+        eps2d: screen-space low-pass filter in pixels^2 (3DGS: 0.3).
+        tile_size: tile size in pixels (16 as in 3DGS).
+
+    Returns:
+        A :class:`RenderOutput`.
+    """
+    means = gaussians.means
+    backend = resolve_backend(backend, means.device)
+    K, w2c = camera_tensors(camera, means)
+    bg = torch.zeros(3, dtype=means.dtype, device=means.device)
+    if background is not None:
+        bg = torch.as_tensor(background, dtype=means.dtype, device=means.device).reshape(3)
+
+    center = -w2c[:3, :3].T @ w2c[:3, 3]
+    dirs = F.normalize(means - center, dim=-1)
+    rgb = eval_sh(gaussians.sh, dirs, sh_degree)  # [N, 3]
+    channels = [rgb]
+    if render_features:
+        f = gaussians.features
+        channels.append(F.normalize(f, dim=-1) if normalize_features else f)
+
+    if backend == "gsplat":
+        from stdloc.render.gsplat_backend import rasterize_gsplat
+
+        out, alpha, means2d, radii, depth = rasterize_gsplat(
+            gaussians, torch.cat(channels, -1), K, w2c, camera.width, camera.height,
+            near=near, far=far, eps2d=eps2d, tile_size=tile_size, background=bg)
+        visible = radii > 0
+    else:
+        proj = project_gaussians(means, gaussians.rotations, gaussians.scales, K, w2c,
+                                 camera.width, camera.height, near=near, far=far, eps2d=eps2d,
+                                 tile_size=tile_size)
+        out, alpha = _rasterize(proj, torch.cat([*channels, proj.depths[:, None]], -1),
+                                gaussians.opacities, bg, camera.width, camera.height,
+                                tile_size, backend)
+        depth_sum = out[..., -1]
+        depth = torch.where(alpha > 1e-6, depth_sum / alpha.clamp_min(1e-6),
+                            torch.zeros_like(depth_sum))
+        means2d, radii, visible = proj.means2d, proj.radii, proj.visible
+    if means2d.requires_grad:
+        means2d.retain_grad()
+
+    features = None
+    if render_features:
+        features = out[..., 3:3 + gaussians.feature_dim]
+        if normalize_features:
+            features = F.normalize(features, dim=-1)
+    return RenderOutput(out[..., :3], features, depth, alpha, means2d, radii, visible, backend)
+
+
+def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,
+               rgb_background: torch.Tensor, width: int, height: int, tile_size: int,
+               backend: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bin and composite with the torch or native backend. -> # [H, W, C], # [H, W]"""
+    ranges, tile_gaussians = bin_tiles(proj)
+    bg = torch.zeros(colors.shape[1], dtype=colors.dtype, device=colors.device)
+    bg[:3] = rgb_background
+    if backend == "cpu":
+        from stdloc.render.cpu_backend import rasterize_cpu as fn
+    else:
+        from stdloc.render.torch_backend import rasterize_torch as fn
+    return fn(proj.means2d, proj.conics, colors, opacities, ranges, tile_gaussians,
+              width, height, tile_size, bg)

@@ -1,0 +1,105 @@
+"""Native CPU rasterizer: a C++ kernel with a hand-written backward, built on first use.
+
+The kernel (``csrc/rasterize_cpu.cpp``) is compiled through torch's extension mechanism the
+first time it is needed and cached by torch (``$TORCH_EXTENSIONS_DIR``, default
+``~/.cache/torch_extensions``); later processes load the cached build in well under a second.
+It implements exactly the compositing rules of :mod:`stdloc.render.torch_backend`.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+__all__ = ["NativeBuildError", "load_extension", "native_available", "rasterize_cpu"]
+
+log = logging.getLogger(__name__)
+_SOURCE = Path(__file__).parent / "csrc" / "rasterize_cpu.cpp"
+
+
+class NativeBuildError(RuntimeError):
+    """The native CPU kernel could not be compiled or loaded."""
+
+
+@functools.lru_cache(maxsize=1)
+def load_extension() -> ModuleType:
+    """Compile (first use) or load the cached native kernel; raises :class:`NativeBuildError`."""
+    from torch.utils import cpp_extension
+
+    log.info("loading the native CPU rasterizer (compiled and cached on first use, ~1 min)")
+    t0 = time.perf_counter()
+    try:
+        module = cpp_extension.load(
+            name="stdloc_rasterize_cpu",
+            sources=[str(_SOURCE)],
+            extra_cflags=["-O3", "-fno-math-errno"],
+            verbose=False,
+        )
+    except Exception as exc:  # compiler missing, headers missing, ...
+        raise NativeBuildError(
+            f"could not build the native CPU rasterizer from {_SOURCE}: {exc}. It needs a C++ "
+            "compiler (g++) and ninja (`pip install ninja`); use backend='torch' meanwhile."
+        ) from exc
+    log.info("native CPU rasterizer ready in %.1f s", time.perf_counter() - t0)
+    return module
+
+
+def native_available() -> bool:
+    """Whether the native kernel can be built/loaded here (builds it if needed)."""
+    try:
+        load_extension()
+    except NativeBuildError as exc:
+        log.warning("%s", exc)
+        return False
+    return True
+
+
+class _RasterizeCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, ranges, tile_gaussians, background,
+                width, height, tile_size):
+        ext = load_extension()
+        args = [t.contiguous() for t in (means2d, conics, colors, opacities)]
+        out, t_final, last = ext.forward(*args, ranges, tile_gaussians, background.contiguous(),
+                                         width, height, tile_size)
+        ctx.save_for_backward(*args, ranges, tile_gaussians, background, out, t_final, last)
+        ctx.size = (width, height, tile_size)
+        return out, 1.0 - t_final
+
+    @staticmethod
+    def backward(ctx, g_out, g_alpha):
+        means2d, conics, colors, opac, ranges, tiles, bg, out, t_final, last = ctx.saved_tensors
+        g_out = torch.zeros_like(out) if g_out is None else g_out.contiguous()
+        g_alpha = torch.zeros_like(t_final) if g_alpha is None else g_alpha.contiguous()
+        grads = load_extension().backward(
+            means2d, conics, colors, opac, ranges, tiles, bg.contiguous(), *ctx.size,
+            out, t_final, last, g_out, g_alpha)
+        return (*grads, None, None, None, None, None, None)
+
+
+def rasterize_cpu(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    colors: torch.Tensor,
+    opacities: torch.Tensor,
+    tile_ranges: torch.Tensor,
+    tile_gaussians: torch.Tensor,
+    width: int,
+    height: int,
+    tile_size: int,
+    background: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native equivalent of :func:`stdloc.render.torch_backend.rasterize_torch` (same arguments).
+
+    Returns:
+        ``(image, alpha)``: # [H, W, C] and # [H, W].
+    """
+    if means2d.device.type != "cpu":
+        raise ValueError(f"the native CPU rasterizer needs CPU tensors, got {means2d.device}")
+    return _RasterizeCPU.apply(means2d, conics, colors, opacities, tile_ranges.long(),
+                               tile_gaussians.long(), background, width, height, tile_size)

@@ -1,0 +1,330 @@
+// Native CPU tile rasterizer for stdloc: forward and hand-written backward.
+//
+// Same compositing rules as stdloc/render/torch_backend.py (3DGS): per pixel centre p and
+// Gaussian i (front to back), d = mean2d_i - p,
+//   power = -0.5 (a dx^2 + c dy^2) - b dx dy        (skip if power > 0)
+//   alpha = min(0.99, o_i exp(power))              (skip if alpha < 1/255)
+//   stop before the Gaussian that would bring T below 1e-4
+//   out = sum_i alpha_i T_i c_i + T_final * background
+//
+// Speed-ups that do not change the result:
+//   * per tile row, only the Gaussians whose alpha >= 1/255 ellipse reaches that row are walked
+//     (the bound is conservative; every candidate is still tested exactly);
+//   * tiles are handed to threads dynamically (an atomic counter) over at::parallel_for;
+//   * the backward replays compositing front to back with running sums in double, so no
+//     division by (1 - alpha) is needed to recover T; gradients go to per-thread buffers.
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace {
+
+constexpr double kAlphaMin = 1.0 / 255.0;
+constexpr double kAlphaMax = 0.99;
+constexpr double kTMin = 1e-4;
+
+template <typename scalar_t>
+struct Prim {
+  scalar_t mx, my, a, b, c, o, ex, ey;  // centre, conic, opacity, reach in x / y (pixels)
+};
+
+template <typename scalar_t>
+std::vector<Prim<scalar_t>> make_prims(const scalar_t* means2d, const scalar_t* conics,
+                                       const scalar_t* opac, int64_t n) {
+  std::vector<Prim<scalar_t>> prims(n);
+  at::parallel_for(0, n, 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      Prim<scalar_t> p;
+      p.mx = means2d[2 * i];
+      p.my = means2d[2 * i + 1];
+      p.a = conics[3 * i];
+      p.b = conics[3 * i + 1];
+      p.c = conics[3 * i + 2];
+      p.o = opac[i];
+      const double det = double(p.a) * p.c - double(p.b) * p.b;
+      if (!(double(p.o) >= kAlphaMin)) {
+        p.ex = p.ey = scalar_t(-1);  // can never reach alpha >= 1/255
+      } else if (!(det > 0) || !std::isfinite(det)) {
+        p.ex = p.ey = std::numeric_limits<scalar_t>::infinity();  // no bound: test every pixel
+      } else {
+        const double q = 2.0 * std::log(double(p.o) / kAlphaMin);
+        p.ex = scalar_t(std::sqrt(q * p.c / det) * 1.001 + 1e-3);
+        p.ey = scalar_t(std::sqrt(q * p.a / det) * 1.001 + 1e-3);
+      }
+      prims[i] = p;
+    }
+  });
+  return prims;
+}
+
+struct Grid {
+  int64_t width, height, tile, tiles_x, tiles_y;
+};
+
+// Indices j (into the tile list) of the Gaussians that may reach row centre py.
+template <typename scalar_t>
+void row_candidates(const std::vector<Prim<scalar_t>>& prims, const int64_t* list, int64_t start,
+                    int64_t end, double py, double x_lo, double x_hi, std::vector<int64_t>& out) {
+  out.clear();
+  for (int64_t j = start; j < end; ++j) {
+    const Prim<scalar_t>& p = prims[list[j]];
+    if (std::abs(double(p.my) - py) <= double(p.ey) && double(p.mx) + p.ex >= x_lo &&
+        double(p.mx) - p.ex <= x_hi) {
+      out.push_back(j);
+    }
+  }
+}
+
+// Alpha of Gaussian p at pixel centre (px, py); returns false if it is skipped.
+template <typename scalar_t>
+inline bool eval_alpha(const Prim<scalar_t>& p, scalar_t px, scalar_t py, scalar_t& dx,
+                       scalar_t& dy, scalar_t& g, scalar_t& alpha) {
+  dx = p.mx - px;
+  if (std::abs(dx) > p.ex) return false;
+  dy = p.my - py;
+  const scalar_t power = scalar_t(-0.5) * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy;
+  if (power > 0) return false;
+  g = std::exp(power);
+  alpha = std::min(scalar_t(kAlphaMax), p.o * g);
+  return alpha >= scalar_t(kAlphaMin);
+}
+
+template <typename scalar_t>
+inline double dot(const scalar_t* __restrict__ x, const scalar_t* __restrict__ y, int64_t n) {
+  scalar_t s[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t c = 0;
+  for (; c + 8 <= n; c += 8)
+    for (int k = 0; k < 8; ++k) s[k] += x[c + k] * y[c + k];
+  double total = 0;
+  for (; c < n; ++c) total += double(x[c]) * y[c];
+  for (int k = 0; k < 8; ++k) total += s[k];
+  return total;
+}
+
+// Runs fn(tile, thread_slot) over all tiles, tiles handed out dynamically.
+template <typename Fn>
+void for_each_tile(int64_t n_tiles, int64_t n_slots, Fn fn) {
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, n_slots, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t slot = begin; slot < end; ++slot) {
+      for (int64_t t = next.fetch_add(1); t < n_tiles; t = next.fetch_add(1)) fn(t, slot);
+    }
+  });
+}
+
+template <typename scalar_t>
+void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colors,
+                  const int64_t* ranges, const int64_t* list, const scalar_t* bg, int64_t C,
+                  const Grid& grid, scalar_t* out, scalar_t* t_final, int32_t* last_contrib) {
+  const int64_t n_tiles = grid.tiles_x * grid.tiles_y;
+  const int64_t n_slots = std::max<int64_t>(1, at::get_num_threads());
+  for_each_tile(n_tiles, n_slots, [&](int64_t tile, int64_t) {
+    thread_local std::vector<int64_t> cand;
+    std::vector<scalar_t> acc(C);
+    const int64_t x_lo = (tile % grid.tiles_x) * grid.tile;
+    const int64_t y_lo = (tile / grid.tiles_x) * grid.tile;
+    const int64_t x_hi = std::min(x_lo + grid.tile, grid.width);
+    const int64_t y_hi = std::min(y_lo + grid.tile, grid.height);
+    for (int64_t y = y_lo; y < y_hi; ++y) {
+      const scalar_t py = scalar_t(y) + scalar_t(0.5);
+      row_candidates(prims, list, ranges[tile], ranges[tile + 1], double(py), double(x_lo),
+                     double(x_hi), cand);
+      for (int64_t x = x_lo; x < x_hi; ++x) {
+        const scalar_t px = scalar_t(x) + scalar_t(0.5);
+        std::fill(acc.begin(), acc.end(), scalar_t(0));
+        scalar_t T = 1;
+        int32_t last = 0;
+        for (const int64_t j : cand) {
+          const int64_t gi = list[j];
+          scalar_t dx, dy, g, alpha;
+          if (!eval_alpha(prims[gi], px, py, dx, dy, g, alpha)) continue;
+          const scalar_t test_T = T * (scalar_t(1) - alpha);
+          if (test_T < scalar_t(kTMin)) break;
+          const scalar_t w = alpha * T;
+          const scalar_t* __restrict__ col = colors + gi * C;
+          scalar_t* __restrict__ a = acc.data();
+          for (int64_t c = 0; c < C; ++c) a[c] += w * col[c];
+          T = test_T;
+          last = int32_t(j - ranges[tile] + 1);
+        }
+        const int64_t pix = y * grid.width + x;
+        scalar_t* o = out + pix * C;
+        for (int64_t c = 0; c < C; ++c) o[c] = acc[c] + T * bg[c];
+        t_final[pix] = T;
+        last_contrib[pix] = last;
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void backward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colors,
+                   const int64_t* ranges, const int64_t* list, const scalar_t* bg, int64_t C,
+                   const Grid& grid, const scalar_t* out, const scalar_t* t_final,
+                   const int32_t* last_contrib, const scalar_t* g_out, const scalar_t* g_alpha,
+                   int64_t n, scalar_t* g_means, scalar_t* g_conics, scalar_t* g_colors,
+                   scalar_t* g_opac) {
+  const int64_t n_tiles = grid.tiles_x * grid.tiles_y;
+  const int64_t n_slots = std::max<int64_t>(1, at::get_num_threads());
+  // Per-slot buffers: colour gradients in scalar_t, geometry (2 mean, 3 conic, 1 opacity) in
+  // double since they sum many signed terms.
+  std::vector<std::vector<scalar_t>> gcol(n_slots);
+  std::vector<std::vector<double>> ggeo(n_slots);
+  for_each_tile(n_tiles, n_slots, [&](int64_t tile, int64_t slot) {
+    if (gcol[slot].empty()) {
+      gcol[slot].assign(n * C, scalar_t(0));
+      ggeo[slot].assign(n * 6, 0.0);
+    }
+    scalar_t* __restrict__ bc = gcol[slot].data();
+    double* bgeo = ggeo[slot].data();
+    thread_local std::vector<int64_t> cand;
+    const int64_t x_lo = (tile % grid.tiles_x) * grid.tile;
+    const int64_t y_lo = (tile / grid.tiles_x) * grid.tile;
+    const int64_t x_hi = std::min(x_lo + grid.tile, grid.width);
+    const int64_t y_hi = std::min(y_lo + grid.tile, grid.height);
+    const int64_t start = ranges[tile];
+    for (int64_t y = y_lo; y < y_hi; ++y) {
+      const scalar_t py = scalar_t(y) + scalar_t(0.5);
+      row_candidates(prims, list, start, ranges[tile + 1], double(py), double(x_lo),
+                     double(x_hi), cand);
+      for (int64_t x = x_lo; x < x_hi; ++x) {
+        const int64_t pix = y * grid.width + x;
+        const int64_t last = start + last_contrib[pix];
+        if (last == start) continue;  // nothing composited here: no Gaussian gets gradient
+        const scalar_t px = scalar_t(x) + scalar_t(0.5);
+        const scalar_t* __restrict__ G = g_out + pix * C;
+        const double Tf = t_final[pix];
+        double total = 0, bgdot = 0;
+        for (int64_t c = 0; c < C; ++c) {
+          total += double(G[c]) * (double(out[pix * C + c]) - Tf * bg[c]);
+          bgdot += double(G[c]) * bg[c];
+        }
+        const double tail = Tf * (bgdot - double(g_alpha[pix]));  // dL/dT_final * T_final
+        double prefix = 0, T = 1;
+        for (const int64_t j : cand) {
+          if (j >= last) break;
+          const int64_t gi = list[j];
+          const Prim<scalar_t>& p = prims[gi];
+          scalar_t dx, dy, g, alpha;
+          if (!eval_alpha(p, px, py, dx, dy, g, alpha)) continue;
+          const double w = double(alpha) * T;
+          const scalar_t* __restrict__ col = colors + gi * C;
+          const double gdc = dot(G, col, C);
+          const scalar_t ws = scalar_t(w);
+          scalar_t* __restrict__ dst = bc + gi * C;
+          for (int64_t c = 0; c < C; ++c) dst[c] += ws * G[c];
+          prefix += w * gdc;
+          const double d_alpha = T * gdc - (total - prefix + tail) / (1.0 - double(alpha));
+          if (double(p.o) * g < kAlphaMax) {  // alpha not clamped
+            double* ge = bgeo + gi * 6;
+            const double d_power = d_alpha * alpha;
+            ge[0] += d_power * (-double(p.a) * dx - double(p.b) * dy);
+            ge[1] += d_power * (-double(p.c) * dy - double(p.b) * dx);
+            ge[2] += d_power * (-0.5 * double(dx) * dx);
+            ge[3] += d_power * (-double(dx) * dy);
+            ge[4] += d_power * (-0.5 * double(dy) * dy);
+            ge[5] += d_alpha * g;
+          }
+          T *= 1.0 - double(alpha);
+        }
+      }
+    }
+  });
+  // Reduce the per-slot buffers.
+  at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      double geo[6] = {0, 0, 0, 0, 0, 0};
+      for (int64_t s = 0; s < n_slots; ++s) {
+        if (gcol[s].empty()) continue;
+        const scalar_t* src = gcol[s].data() + i * C;
+        for (int64_t c = 0; c < C; ++c) g_colors[i * C + c] += src[c];
+        for (int k = 0; k < 6; ++k) geo[k] += ggeo[s][i * 6 + k];
+      }
+      g_means[2 * i] = scalar_t(geo[0]);
+      g_means[2 * i + 1] = scalar_t(geo[1]);
+      for (int k = 0; k < 3; ++k) g_conics[3 * i + k] = scalar_t(geo[2 + k]);
+      g_opac[i] = scalar_t(geo[5]);
+    }
+  });
+}
+
+void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
+                  const torch::Tensor& colors, const torch::Tensor& opac,
+                  const torch::Tensor& ranges, const torch::Tensor& list,
+                  const torch::Tensor& bg) {
+  const int64_t n = means2d.size(0);
+  TORCH_CHECK(means2d.dim() == 2 && means2d.size(1) == 2, "means2d must be [N, 2]");
+  TORCH_CHECK(conics.dim() == 2 && conics.size(0) == n && conics.size(1) == 3,
+              "conics must be [N, 3]");
+  TORCH_CHECK(colors.dim() == 2 && colors.size(0) == n, "colors must be [N, C]");
+  TORCH_CHECK(opac.dim() == 1 && opac.size(0) == n, "opacities must be [N]");
+  TORCH_CHECK(bg.dim() == 1 && bg.size(0) == colors.size(1), "background must be [C]");
+  TORCH_CHECK(ranges.scalar_type() == torch::kLong && list.scalar_type() == torch::kLong,
+              "tile ranges and lists must be int64");
+  for (const auto* t : {&means2d, &conics, &colors, &opac, &bg}) {
+    TORCH_CHECK(t->device().is_cpu() && t->is_contiguous(), "inputs must be contiguous CPU");
+    TORCH_CHECK(t->scalar_type() == means2d.scalar_type(), "inputs must share one dtype");
+  }
+}
+
+std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics,
+                                             torch::Tensor colors, torch::Tensor opac,
+                                             torch::Tensor ranges, torch::Tensor list,
+                                             torch::Tensor bg, int64_t width, int64_t height,
+                                             int64_t tile) {
+  check_inputs(means2d, conics, colors, opac, ranges, list, bg);
+  const Grid grid{width, height, tile, (width + tile - 1) / tile, (height + tile - 1) / tile};
+  TORCH_CHECK(ranges.numel() == grid.tiles_x * grid.tiles_y + 1, "tile ranges must be [T + 1]");
+  const int64_t C = colors.size(1);
+  auto out = torch::empty({height, width, C}, colors.options());
+  auto t_final = torch::empty({height, width}, colors.options());
+  auto last = torch::empty({height, width}, colors.options().dtype(torch::kInt));
+  AT_DISPATCH_FLOATING_TYPES(colors.scalar_type(), "rasterize_forward", [&] {
+    const auto prims = make_prims(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                                  opac.data_ptr<scalar_t>(), means2d.size(0));
+    forward_impl(prims, colors.data_ptr<scalar_t>(), ranges.data_ptr<int64_t>(),
+                 list.data_ptr<int64_t>(), bg.data_ptr<scalar_t>(), C, grid,
+                 out.data_ptr<scalar_t>(), t_final.data_ptr<scalar_t>(), last.data_ptr<int32_t>());
+  });
+  return {out, t_final, last};
+}
+
+std::vector<torch::Tensor> rasterize_backward(
+    torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors, torch::Tensor opac,
+    torch::Tensor ranges, torch::Tensor list, torch::Tensor bg, int64_t width, int64_t height,
+    int64_t tile, torch::Tensor out, torch::Tensor t_final, torch::Tensor last,
+    torch::Tensor g_out, torch::Tensor g_alpha) {
+  check_inputs(means2d, conics, colors, opac, ranges, list, bg);
+  TORCH_CHECK(g_out.is_contiguous() && g_alpha.is_contiguous(), "gradients must be contiguous");
+  const Grid grid{width, height, tile, (width + tile - 1) / tile, (height + tile - 1) / tile};
+  const int64_t n = means2d.size(0), C = colors.size(1);
+  auto g_means = torch::zeros_like(means2d);
+  auto g_conics = torch::zeros_like(conics);
+  auto g_colors = torch::zeros_like(colors);
+  auto g_opac = torch::zeros_like(opac);
+  AT_DISPATCH_FLOATING_TYPES(colors.scalar_type(), "rasterize_backward", [&] {
+    const auto prims = make_prims(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
+                                  opac.data_ptr<scalar_t>(), n);
+    backward_impl(prims, colors.data_ptr<scalar_t>(), ranges.data_ptr<int64_t>(),
+                  list.data_ptr<int64_t>(), bg.data_ptr<scalar_t>(), C, grid,
+                  out.data_ptr<scalar_t>(), t_final.data_ptr<scalar_t>(),
+                  last.data_ptr<int32_t>(), g_out.data_ptr<scalar_t>(),
+                  g_alpha.data_ptr<scalar_t>(), n, g_means.data_ptr<scalar_t>(),
+                  g_conics.data_ptr<scalar_t>(), g_colors.data_ptr<scalar_t>(),
+                  g_opac.data_ptr<scalar_t>());
+  });
+  return {g_means, g_conics, g_colors, g_opac};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &rasterize_forward, "tile rasterizer forward (CPU)");
+  m.def("backward", &rasterize_backward, "tile rasterizer backward (CPU)");
+}

@@ -1,0 +1,227 @@
+"""Rasterizer tests: known answers, backend parity (forward + gradients), gradcheck, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stdloc.cameras import Camera
+from stdloc.gaussians import FeatureGaussians
+from stdloc.geometry import look_at
+from stdloc.render import render, resolve_backend
+from stdloc.render.cpu_backend import rasterize_cpu
+from stdloc.render.sh import SH_C0
+from stdloc.render.torch_backend import T_MIN, rasterize_torch
+
+
+def random_gaussians(n: int, d: int, dtype=torch.float64, seed: int = 0, sh_k: int = 16,
+                     spread: float = 1.0, log_scale: float = -2.5) -> FeatureGaussians:
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape):
+        return torch.randn(*shape, generator=g, dtype=dtype)
+
+    return FeatureGaussians(r(n, 3) * spread, r(n, 4), r(n, 3) * 0.3 + log_scale, r(n),
+                            r(n, sh_k, 3) * 0.3, r(n, d))
+
+
+def camera(width: int = 64, height: int = 48, eye=(0.0, -4.0, 0.5)) -> Camera:
+    f = 0.9 * width
+    return Camera.from_params(f, f, width / 2, height / 2, width, height,
+                              look_at(np.array(eye), np.zeros(3)))
+
+
+def loss_of(out) -> torch.Tensor:
+    """A loss touching every output with non-uniform weights."""
+    g = torch.Generator().manual_seed(1)
+    terms = [out.rgb, out.features, out.depth, out.alpha]
+    return sum((t * torch.rand(t.shape, generator=g, dtype=t.dtype)).sum() for t in terms)
+
+
+# -- known answers ------------------------------------------------------------------------------
+
+
+def single_gaussian(z: float = 2.0, sigma: float = 0.05, opacity: float = 0.6,
+                    rgb=(0.2, 0.5, 0.9)) -> FeatureGaussians:
+    dtype = torch.float64
+    logit = math.log(opacity / (1 - opacity))
+    sh = ((torch.tensor(rgb, dtype=dtype) - 0.5) / SH_C0).reshape(1, 1, 3)
+    return FeatureGaussians(
+        torch.tensor([[0.0, 0.0, z]], dtype=dtype), torch.tensor([[1.0, 0, 0, 0]], dtype=dtype),
+        torch.full((1, 3), math.log(sigma), dtype=dtype), torch.tensor([logit], dtype=dtype),
+        sh, torch.tensor([[3.0, 4.0]], dtype=dtype))
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_single_gaussian_matches_closed_form(backend):
+    W, H, f, z, sigma, o = 33, 25, 40.0, 2.0, 0.05, 0.6
+    cam = Camera.from_params(f, f, W / 2, H / 2, W, H)  # identity pose, looking down +z
+    bg = (0.1, 0.1, 0.1)
+    out = render(single_gaussian(z, sigma, o), cam, backend=backend, background=bg)
+    var2d = (f * sigma / z) ** 2 + 0.3  # EWA projection + low-pass
+    ys, xs = np.mgrid[0:H, 0:W] + 0.5
+    d2 = (xs - W / 2) ** 2 + (ys - H / 2) ** 2
+    alpha = o * np.exp(-0.5 * d2 / var2d)
+    alpha[alpha < 1 / 255] = 0
+    np.testing.assert_allclose(out.alpha.numpy(), alpha, atol=1e-12)
+    rgb = np.array([0.2, 0.5, 0.9])
+    expected = alpha[..., None] * rgb + (1 - alpha[..., None]) * np.array(bg)
+    np.testing.assert_allclose(out.rgb.numpy(), expected, atol=1e-12)
+    mask = alpha > 0
+    np.testing.assert_allclose(out.depth.numpy()[mask], z, rtol=1e-12)
+    assert (out.depth.numpy()[~mask] == 0).all()
+    np.testing.assert_allclose(out.features.numpy()[mask], np.tile([0.6, 0.8], (mask.sum(), 1)))
+
+
+def test_transmittance_stops_at_threshold():
+    """A stack of opaque Gaussians: compositing stops before T drops below 1e-4."""
+    n = 10
+    dtype = torch.float64
+    gs = FeatureGaussians(
+        torch.tensor([[0.0, 0.0, 2.0 + 0.1 * i] for i in range(n)], dtype=dtype),
+        torch.tensor([[1.0, 0, 0, 0]] * n, dtype=dtype), torch.full((n, 3), -1.0, dtype=dtype),
+        torch.full((n,), 2.0, dtype=dtype), torch.zeros(n, 1, 3, dtype=dtype),
+        torch.ones(n, 1, dtype=dtype))
+    cam = Camera.from_params(20, 20, 8.5, 8.5, 16, 16)  # Gaussians project onto pixel (8, 8)
+    for backend in ("torch", "cpu"):
+        out = render(gs, cam, backend=backend)
+        a = 1 / (1 + math.exp(-2.0))  # alpha of each (centre pixel, well below the 0.99 cap)
+        k = math.floor(math.log(T_MIN) / math.log(1 - a))  # Gaussians composited before stop
+        assert out.alpha[8, 8].item() == pytest.approx(1 - (1 - a) ** k, rel=1e-12)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_nothing_visible_gives_background(backend):
+    gs = random_gaussians(20, 4)
+    gs.means.data[:, 2] -= 100.0  # all behind a camera at the origin looking down +z
+    cam = Camera.from_params(30, 30, 16, 12, 32, 24)
+    out = render(gs, cam, backend=backend, background=(0.3, 0.2, 0.1))
+    assert out.alpha.abs().max() == 0 and out.depth.abs().max() == 0
+    assert torch.allclose(out.rgb, torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64))
+    assert not out.visible.any() and (out.radii == 0).all()
+
+
+# -- parity between backends --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-9), (torch.float32, 2e-4)])
+def test_native_matches_torch_forward_and_gradients(dtype, rtol):
+    cam = camera(80, 60)
+    results = {}
+    for backend in ("torch", "cpu"):
+        gs = random_gaussians(800, 8, dtype=dtype).requires_grad_(True)
+        out = render(gs, cam, backend=backend, background=(0.2, 0.3, 0.4))
+        loss_of(out).backward()
+        results[backend] = (out, gs)
+    (o_t, g_t), (o_c, g_c) = results["torch"], results["cpu"]
+    assert o_c.backend == "cpu" and o_t.backend == "torch"
+    assert int(o_t.visible.sum()) > 500
+    for name in ("rgb", "features", "depth", "alpha"):
+        a, b = getattr(o_t, name).detach(), getattr(o_c, name).detach()
+        assert (a - b).abs().max() <= rtol * max(1.0, a.abs().max()), name
+    for name, t in g_t.tensors().items():
+        a, b = t.grad, g_c.tensors()[name].grad
+        scale = a.abs().max()
+        assert scale > 0, f"no gradient reached {name}"
+        assert (a - b).abs().max() <= rtol * 10 * scale, name
+    # screen-space mean gradients (densification statistics) agree too
+    assert torch.allclose(o_t.means2d.grad, o_c.means2d.grad, rtol=rtol * 10,
+                          atol=rtol * 10 * o_t.means2d.grad.abs().max().item())
+
+
+def test_parity_with_non_tile_multiple_sizes_and_many_channels():
+    cam = camera(37, 29)
+    outs = [render(random_gaussians(300, 61, seed=3), cam, backend=b) for b in ("torch", "cpu")]
+    assert outs[0].features.shape == (29, 37, 61)
+    for name in ("rgb", "features", "depth", "alpha"):
+        assert torch.allclose(getattr(outs[0], name), getattr(outs[1], name), atol=1e-10)
+
+
+# -- gradcheck ----------------------------------------------------------------------------------
+
+
+def _tiny_screen_space(dtype=torch.float64):
+    """Screen-space Gaussians whose alpha stays in [1/255, 0.99] over a 7x5 image (smooth)."""
+    g = torch.Generator().manual_seed(0)
+    n, C = 5, 4
+    means2d = torch.rand(n, 2, generator=g, dtype=dtype) * torch.tensor([7.0, 5.0], dtype=dtype)
+    sig = 4.0 + torch.rand(n, generator=g, dtype=dtype)
+    conics = torch.stack([1 / sig**2, 0.02 * torch.randn(n, generator=g, dtype=dtype),
+                          1 / (sig * 1.2) ** 2], -1)
+    colors = torch.rand(n, C, generator=g, dtype=dtype)
+    opac = 0.3 + 0.4 * torch.rand(n, generator=g, dtype=dtype)
+    order = torch.arange(n)
+    ranges = torch.tensor([0, n])
+    return means2d, conics, colors, opac, ranges, order, torch.rand(C, dtype=dtype)
+
+
+@pytest.mark.parametrize("fn", [rasterize_cpu, rasterize_torch], ids=["cpu", "torch"])
+def test_rasterizer_gradcheck(fn):
+    means2d, conics, colors, opac, ranges, order, bg = _tiny_screen_space()
+    inputs = tuple(t.requires_grad_(True) for t in (means2d, conics, colors, opac))
+
+    def f(m, c, col, o):
+        img, alpha = fn(m, c, col, o, ranges, order, 7, 5, 16, bg)
+        return img, alpha
+
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["cpu", "torch"])
+def test_full_render_gradcheck(backend):
+    """Through projection, SH, two-step normalisation and compositing, w.r.t. every parameter."""
+    cam = Camera.from_params(12, 12, 6, 5, 12, 10, look_at([0, -3, 0.2], [0, 0, 0]))
+    base = random_gaussians(4, 3, seed=5, sh_k=4, spread=0.15, log_scale=0.0)
+    base.opacity_logits.data[:] = torch.tensor([-0.5, 0.0, 0.3, -0.2], dtype=torch.float64)
+    names = base.field_names()
+
+    def f(*tensors):
+        gs = FeatureGaussians(**dict(zip(names, tensors, strict=True)))
+        out = render(gs, cam, backend=backend)
+        return out.rgb, out.features, out.depth, out.alpha
+
+    inputs = tuple(t.clone().requires_grad_(True) for t in base.tensors().values())
+    out = render(base, cam, backend=backend)
+    assert out.alpha.min() > 1 / 255, "test scene must cover the image smoothly"
+    # fast mode (random projections of the Jacobian) keeps the slow torch reference quick
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4,
+                                    fast_mode=backend == "torch")
+
+
+# -- selection and errors -----------------------------------------------------------------------
+
+
+def test_auto_backend_on_cpu_is_native():
+    assert resolve_backend("auto", torch.device("cpu")) == "cpu"
+
+
+def test_backend_errors():
+    gs, cam = random_gaussians(5, 2), camera()
+    with pytest.raises(ValueError, match="unknown render backend 'vulkan'"):
+        render(gs, cam, backend="vulkan")
+    with pytest.raises(ValueError, match="needs CUDA tensors"):
+        render(gs, cam, backend="gsplat")
+
+
+def test_render_without_features():
+    out = render(random_gaussians(50, 16), camera(), render_features=False)
+    assert out.features is None and out.rgb.shape == (48, 64, 3)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_gsplat_matches_torch_on_cuda():
+    pytest.importorskip("gsplat", reason="gsplat not installed (pip install 'stdloc[cuda]')")
+    cam = camera(96, 72)
+    gs = random_gaussians(2000, 16, dtype=torch.float32).to("cuda")
+    ref = render(gs, cam, backend="torch")
+    got = render(gs, cam, backend="gsplat")
+    for name in ("rgb", "features", "alpha"):
+        diff = (getattr(ref, name) - getattr(got, name)).abs()
+        # gsplat caps alpha at 0.999 (3DGS 0.99) and bins with its own radius: compare robustly
+        assert diff.mean() < 2e-3 and torch.quantile(diff.flatten()[:1_000_000], 0.99) < 2e-2, name
+    valid = (ref.alpha > 0.5) & (got.alpha > 0.5)
+    assert (ref.depth[valid] - got.depth[valid]).abs().median() < 1e-2
