@@ -225,3 +225,33 @@ def test_gsplat_matches_torch_on_cuda():
         assert diff.mean() < 2e-3 and torch.quantile(diff.flatten()[:1_000_000], 0.99) < 2e-2, name
     valid = (ref.alpha > 0.5) & (got.alpha > 0.5)
     assert (ref.depth[valid] - got.depth[valid]).abs().median() < 1e-2
+
+
+def test_native_projection_matches_torch_including_fov_clamp():
+    """Native EWA projection vs the autograd reference, with many means outside the 1.3x FOV
+    (where the Jacobian is clamped) and some behind the camera."""
+    from stdloc.render.cpu_backend import project_cpu
+    from stdloc.render.projection import project_gaussians
+
+    cam = camera(40, 30)
+    K = torch.as_tensor(cam.K)
+    w2c = torch.as_tensor(cam.w2c)
+    gs = random_gaussians(400, 1, spread=4.0, log_scale=-1.5)
+    results = []
+    for fn in (project_gaussians, project_cpu):
+        params = [t.clone().requires_grad_(True) for t in (gs.means, gs.quats, gs.log_scales)]
+        p = fn(params[0], params[1], params[2].exp(), K, w2c, 40, 30)
+        g = torch.Generator().manual_seed(2)
+        vis = p.visible
+        loss = sum((t[vis] * torch.randn(t[vis].shape, generator=g, dtype=t.dtype)).sum()
+                   for t in (p.means2d, p.conics, p.depths))
+        loss.backward()
+        results.append((p, [t.grad for t in params]))
+    (pt, gt), (pc, gc) = results
+    assert pt.visible.sum() > 50 and (~pt.visible).sum() > 50
+    assert torch.equal(pt.radii, pc.radii) and torch.equal(pt.rects, pc.rects)
+    vis = pt.visible
+    for a, b in ((pt.means2d, pc.means2d), (pt.conics, pc.conics), (pt.depths, pc.depths)):
+        assert torch.allclose(a[vis], b[vis], rtol=1e-10, atol=1e-12)
+    for a, b in zip(gt, gc, strict=True):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * a.abs().max())

@@ -132,32 +132,33 @@ def render(
     if background is not None:
         bg = torch.as_tensor(background, dtype=means.dtype, device=means.device).reshape(3)
 
-    center = -w2c[:3, :3].T @ w2c[:3, 3]
-    dirs = F.normalize(means - center, dim=-1)
-    rgb = eval_sh(gaussians.sh, dirs, sh_degree)  # [N, 3]
-    channels = [rgb]
-    if render_features:
-        f = gaussians.features
-        channels.append(F.normalize(f, dim=-1) if normalize_features else f)
-
     if backend == "gsplat":
         from stdloc.render.gsplat_backend import rasterize_gsplat
 
         out, alpha, means2d, radii, depth = rasterize_gsplat(
-            gaussians, torch.cat(channels, -1), K, w2c, camera.width, camera.height,
+            gaussians, _channels(gaussians, None, w2c, sh_degree, render_features,
+                                 normalize_features), K, w2c, camera.width, camera.height,
             near=near, far=far, eps2d=eps2d, tile_size=tile_size, background=bg)
         visible = radii > 0
     else:
-        proj = project_gaussians(means, gaussians.rotations, gaussians.scales, K, w2c,
-                                 camera.width, camera.height, near=near, far=far, eps2d=eps2d,
-                                 tile_size=tile_size)
-        out, alpha = _rasterize(proj, torch.cat([*channels, proj.depths[:, None]], -1),
-                                gaussians.opacities, bg, camera.width, camera.height,
-                                tile_size, backend)
+        if backend == "cpu":
+            from stdloc.render.cpu_backend import project_cpu as project
+        else:
+            project = project_gaussians
+        proj = project(means, gaussians.quats, gaussians.scales, K, w2c, camera.width,
+                       camera.height, near=near, far=far, eps2d=eps2d, tile_size=tile_size)
+        visible = proj.visible
+        vis = torch.nonzero(visible).squeeze(1)  # only these are shaded and composited
+        sub = Projected(proj.means2d[vis], proj.conics[vis], proj.depths[vis], proj.radii[vis],
+                        proj.rects[vis], proj.tiles_x, proj.tiles_y)
+        colors = _channels(gaussians, vis, w2c, sh_degree, render_features, normalize_features)
+        out, alpha = _rasterize(sub, torch.cat([colors, sub.depths[:, None]], -1),
+                                torch.sigmoid(gaussians.opacity_logits[vis]), bg, camera.width,
+                                camera.height, tile_size, backend)
         depth_sum = out[..., -1]
         depth = torch.where(alpha > 1e-6, depth_sum / alpha.clamp_min(1e-6),
                             torch.zeros_like(depth_sum))
-        means2d, radii, visible = proj.means2d, proj.radii, proj.visible
+        means2d, radii = proj.means2d, proj.radii
     if means2d.requires_grad:
         means2d.retain_grad()
 
@@ -167,6 +168,29 @@ def render(
         if normalize_features:
             features = F.normalize(features, dim=-1)
     return RenderOutput(out[..., :3], features, depth, alpha, means2d, radii, visible, backend)
+
+
+def _channels(gaussians: FeatureGaussians, index: torch.Tensor | None, w2c: torch.Tensor,
+              sh_degree: int | None, render_features: bool,
+              normalize_features: bool) -> torch.Tensor:
+    """Per-Gaussian channels to composite: SH colour, then (normalised) features.
+
+    Args:
+        index: Gaussians to shade (all if None). # [M]
+
+    Returns:
+        # [M, 3 (+ D)]
+    """
+    def pick(t: torch.Tensor) -> torch.Tensor:
+        return t if index is None else t[index]
+
+    means = pick(gaussians.means)
+    center = -w2c[:3, :3].T @ w2c[:3, 3]
+    channels = [eval_sh(pick(gaussians.sh), F.normalize(means - center, dim=-1), sh_degree)]
+    if render_features:
+        f = pick(gaussians.features)
+        channels.append(F.normalize(f, dim=-1) if normalize_features else f)
+    return torch.cat(channels, -1)
 
 
 def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,

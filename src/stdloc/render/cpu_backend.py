@@ -16,10 +16,14 @@ from types import ModuleType
 
 import torch
 
-__all__ = ["NativeBuildError", "load_extension", "native_available", "rasterize_cpu"]
+from stdloc.render.projection import Projected
+
+__all__ = ["NativeBuildError", "load_extension", "native_available", "project_cpu",
+           "rasterize_cpu"]
 
 log = logging.getLogger(__name__)
-_SOURCE = Path(__file__).parent / "csrc" / "rasterize_cpu.cpp"
+_SOURCES = [Path(__file__).parent / "csrc" / name
+            for name in ("rasterize_cpu.cpp", "project_cpu.cpp")]
 
 
 class NativeBuildError(RuntimeError):
@@ -36,14 +40,15 @@ def load_extension() -> ModuleType:
     try:
         module = cpp_extension.load(
             name="stdloc_rasterize_cpu",
-            sources=[str(_SOURCE)],
+            sources=[str(p) for p in _SOURCES],
             extra_cflags=["-O3", "-fno-math-errno"],
             verbose=False,
         )
     except Exception as exc:  # compiler missing, headers missing, ...
         raise NativeBuildError(
-            f"could not build the native CPU rasterizer from {_SOURCE}: {exc}. It needs a C++ "
-            "compiler (g++) and ninja (`pip install ninja`); use backend='torch' meanwhile."
+            f"could not build the native CPU rasterizer from {_SOURCES[0].parent}: {exc}. "
+            "It needs a C++ compiler (g++) and ninja (`pip install ninja`); use "
+            "backend='torch' meanwhile."
         ) from exc
     log.info("native CPU rasterizer ready in %.1f s", time.perf_counter() - t0)
     return module
@@ -103,3 +108,41 @@ def rasterize_cpu(
         raise ValueError(f"the native CPU rasterizer needs CPU tensors, got {means2d.device}")
     return _RasterizeCPU.apply(means2d, conics, colors, opacities, tile_ranges.long(),
                                tile_gaussians.long(), background, width, height, tile_size)
+
+
+class _ProjectCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, w2c, K, settings):
+        ext = load_extension()
+        means2d, conics, depths, radii, rects = ext.project_forward(
+            means, quats, scales, w2c, K, *settings)
+        ctx.save_for_backward(means, quats, scales, w2c, K)
+        ctx.settings = settings
+        ctx.mark_non_differentiable(radii, rects)
+        return means2d, conics, depths, radii, rects
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conics, g_depths, _g_radii, _g_rects):
+        means, quats, scales, w2c, K = ctx.saved_tensors
+        zeros = torch.zeros_like
+        g_means2d = zeros(means[:, :2]) if g_means2d is None else g_means2d
+        g_conics = zeros(means) if g_conics is None else g_conics
+        g_depths = zeros(means[:, 0]) if g_depths is None else g_depths
+        g_means, g_quats, g_scales = load_extension().project_backward(
+            means, quats, scales, w2c, K, *ctx.settings, g_means2d, g_conics, g_depths)
+        return g_means, g_quats, g_scales, None, None, None
+
+
+def project_cpu(
+    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, K: torch.Tensor,
+    w2c: torch.Tensor, width: int, height: int, *, near: float = 0.01, far: float = 1e10,
+    eps2d: float = 0.3, tile_size: int = 16,
+) -> Projected:
+    """Native equivalent of :func:`stdloc.render.projection.project_gaussians` (same arguments;
+    differentiable w.r.t. means, quats and scales, the camera is a constant)."""
+    settings = (int(width), int(height), float(near), float(far), float(eps2d), int(tile_size))
+    means2d, conics, depths, radii, rects = _ProjectCPU.apply(
+        means, quats, scales, w2c.detach(), K.detach(), settings)
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    return Projected(means2d, conics, depths, radii, rects, tiles_x, tiles_y)

@@ -324,7 +324,10 @@ std::vector<torch::Tensor> rasterize_backward(
 
 }  // namespace
 
+void register_projection(pybind11::module& m);  // project_cpu.cpp
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &rasterize_forward, "tile rasterizer forward (CPU)");
   m.def("backward", &rasterize_backward, "tile rasterizer backward (CPU)");
+  register_projection(m);
 }
