@@ -255,3 +255,17 @@ def test_native_projection_matches_torch_including_fov_clamp():
         assert torch.allclose(a[vis], b[vis], rtol=1e-10, atol=1e-12)
     for a, b in zip(gt, gc, strict=True):
         assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * a.abs().max())
+
+
+def test_fused_normalize_matches_functional_normalize():
+    from stdloc.render.ops import normalize_last_dim
+
+    x = torch.randn(5, 7, 6, dtype=torch.float64)
+    x[0, 0] = 0.0  # a pixel nothing was composited into
+    assert torch.allclose(normalize_last_dim(x), torch.nn.functional.normalize(x, dim=-1))
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(normalize_last_dim, (x[1:],), eps=1e-6, atol=1e-8)
+    g = torch.randn_like(x)
+    (a,) = torch.autograd.grad(normalize_last_dim(x), x, g)
+    (b,) = torch.autograd.grad(torch.nn.functional.normalize(x, dim=-1), x, g)
+    assert torch.allclose(a, b)

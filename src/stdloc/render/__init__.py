@@ -24,6 +24,7 @@ import torch.nn.functional as F
 
 from stdloc.cameras import Camera
 from stdloc.gaussians import FeatureGaussians
+from stdloc.render.ops import normalize_last_dim
 from stdloc.render.projection import Projected, bin_tiles, project_gaussians
 from stdloc.render.sh import eval_sh
 
@@ -166,7 +167,7 @@ def render(
     if render_features:
         features = out[..., 3:3 + gaussians.feature_dim]
         if normalize_features:
-            features = F.normalize(features, dim=-1)
+            features = normalize_last_dim(features)
     return RenderOutput(out[..., :3], features, depth, alpha, means2d, radii, visible, backend)
 
 

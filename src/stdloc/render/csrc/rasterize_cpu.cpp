@@ -32,6 +32,7 @@ constexpr double kTMin = 1e-4;
 template <typename scalar_t>
 struct Prim {
   scalar_t mx, my, a, b, c, o, ex, ey;  // centre, conic, opacity, reach in x / y (pixels)
+  scalar_t pmin;  // power below which alpha < 1/255 (skips exp); conservative by a margin
 };
 
 template <typename scalar_t>
@@ -48,8 +49,10 @@ std::vector<Prim<scalar_t>> make_prims(const scalar_t* means2d, const scalar_t* 
       p.c = conics[3 * i + 2];
       p.o = opac[i];
       const double det = double(p.a) * p.c - double(p.b) * p.b;
+      p.pmin = scalar_t(std::log(kAlphaMin / std::max(double(p.o), 1e-30)) - 1e-3);
       if (!(double(p.o) >= kAlphaMin)) {
         p.ex = p.ey = scalar_t(-1);  // can never reach alpha >= 1/255
+        p.pmin = 0;
       } else if (!(det > 0) || !std::isfinite(det)) {
         p.ex = p.ey = std::numeric_limits<scalar_t>::infinity();  // no bound: test every pixel
       } else {
@@ -89,7 +92,7 @@ inline bool eval_alpha(const Prim<scalar_t>& p, scalar_t px, scalar_t py, scalar
   if (std::abs(dx) > p.ex) return false;
   dy = p.my - py;
   const scalar_t power = scalar_t(-0.5) * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy;
-  if (power > 0) return false;
+  if (power > 0 || power < p.pmin) return false;
   g = std::exp(power);
   alpha = std::min(scalar_t(kAlphaMax), p.o * g);
   return alpha >= scalar_t(kAlphaMin);
