@@ -51,8 +51,9 @@ class Camera:
     height: int
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.K, dtype=np.float64)
-        w2c = np.asarray(self.w2c, dtype=np.float64)
+        # copies: the camera must not alias (and silently follow) arrays its caller may mutate
+        K = np.array(self.K, dtype=np.float64)
+        w2c = np.array(self.w2c, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"Camera.K must have shape (3, 3), got {K.shape}")
         if w2c.shape != (4, 4):

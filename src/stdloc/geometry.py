@@ -35,8 +35,18 @@ def _like(x: np.ndarray | torch.Tensor, ref: Array) -> Array:
                       dtype=ref.dtype)
 
 
+def _floating(x: Array) -> Array:
+    """``x`` if it is floating point, else ``x`` as float64 (so that integer points, pixels or
+    depths never truncate ``K`` / ``w2c`` when these are cast to their dtype by :func:`_like`)."""
+    if isinstance(x, torch.Tensor):
+        return x if x.is_floating_point() else x.to(torch.float64)
+    x = np.asarray(x)
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
+
+
 def transform_points(points: Array, T: np.ndarray | torch.Tensor) -> Array:
     """Apply a rigid 4x4 transform to points. points: # [N, 3] -> # [N, 3]"""
+    points = _floating(points)
     T = _like(T, points)
     return points @ T[:3, :3].T + T[:3, 3]
 
@@ -55,6 +65,7 @@ def project_points(
         ``(uv, z)``: continuous pixel coordinates # [N, 2] (pixel centres at +0.5) and camera
         depth # [N]. Points with ``z <= 0`` get non-finite or meaningless ``uv``; mask by ``z``.
     """
+    points = _floating(points)
     K = _like(K, points)
     cam = transform_points(points, w2c)
     z = cam[:, 2]
@@ -77,6 +88,7 @@ def lift_pixels(
     Returns:
         World points. # [N, 3]
     """
+    uv, depth = _floating(uv), _floating(depth)
     K = _like(K, uv)
     w2c = _like(w2c, uv)
     xy = (uv - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]]
@@ -89,6 +101,7 @@ def lift_pixels(
 
 def pixel_centers(width: int, height: int, like: Array) -> Array:
     """Pixel-centre coordinates ``(u + 0.5, v + 0.5)`` of an image. -> # [H, W, 2] (x, y)"""
+    like = _floating(like)
     if isinstance(like, torch.Tensor):
         xs = torch.arange(width, dtype=like.dtype, device=like.device) + 0.5
         ys = torch.arange(height, dtype=like.dtype, device=like.device) + 0.5
@@ -101,6 +114,7 @@ def pixel_centers(width: int, height: int, like: Array) -> Array:
 def lift_depth_map(depth: Array, K: np.ndarray | torch.Tensor,
                    w2c: np.ndarray | torch.Tensor) -> Array:
     """Lift every pixel centre of a depth map (camera z) to world points. # [H, W] -> # [H, W, 3]"""
+    depth = _floating(depth)
     H, W = depth.shape
     uv = pixel_centers(W, H, depth).reshape(-1, 2)
     return lift_pixels(uv, depth.reshape(-1), K, w2c).reshape(H, W, 3)
