@@ -269,3 +269,15 @@ def test_fused_normalize_matches_functional_normalize():
     (a,) = torch.autograd.grad(normalize_last_dim(x), x, g)
     (b,) = torch.autograd.grad(torch.nn.functional.normalize(x, dim=-1), x, g)
     assert torch.allclose(a, b)
+
+
+def test_native_backward_is_deterministic():
+    """Same inputs, same thread count -> bitwise identical gradients (maps must reproduce)."""
+    cam = camera(96, 64)
+    grads = []
+    for _ in range(3):
+        gs = random_gaussians(1500, 8, dtype=torch.float32).requires_grad_(True)
+        loss_of(render(gs, cam, backend="cpu")).backward()
+        grads.append([t.grad.clone() for t in gs.tensors().values()])
+    for other in grads[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(grads[0], other, strict=True))

@@ -10,7 +10,8 @@
 // Speed-ups that do not change the result:
 //   * per tile row, only the Gaussians whose alpha >= 1/255 ellipse reaches that row are walked
 //     (the bound is conservative; every candidate is still tested exactly);
-//   * tiles are handed to threads dynamically (an atomic counter) over at::parallel_for;
+//   * tiles are interleaved over threads (at::parallel_for), a fixed assignment so that the
+//     backward's per-thread gradient sums are deterministic;
 //   * the backward replays compositing front to back with running sums in double, so no
 //     division by (1 - alpha) is needed to recover T; gradients go to per-thread buffers.
 
@@ -18,7 +19,6 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -110,13 +110,14 @@ inline double dot(const scalar_t* __restrict__ x, const scalar_t* __restrict__ y
   return total;
 }
 
-// Runs fn(tile, thread_slot) over all tiles, tiles handed out dynamically.
+// Runs fn(tile, slot) over all tiles. Slot s takes tiles s, s + n_slots, ... in order: the
+// interleaving balances the load, and the fixed assignment keeps the per-slot gradient sums
+// (and so the whole backward) deterministic for a given thread count.
 template <typename Fn>
 void for_each_tile(int64_t n_tiles, int64_t n_slots, Fn fn) {
-  std::atomic<int64_t> next{0};
   at::parallel_for(0, n_slots, 1, [&](int64_t begin, int64_t end) {
     for (int64_t slot = begin; slot < end; ++slot) {
-      for (int64_t t = next.fetch_add(1); t < n_tiles; t = next.fetch_add(1)) fn(t, slot);
+      for (int64_t t = slot; t < n_tiles; t += n_slots) fn(t, slot);
     }
   });
 }
