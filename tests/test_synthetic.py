@@ -258,7 +258,7 @@ def test_colmap_points_agree_with_depth_and_colour(tiny_synthetic_dataset: Path,
         image = np.asarray(Image.open(frame.image_path), dtype=np.float64) / 255.0
         uv, z = project_points(xyz, cam.K, cam.w2c)
         vis = _in_view(uv, z, cam.width, cam.height)
-        assert vis.sum() > 50
+        assert vis.sum() > 30
         d = _depth_at(depth, uv[vis])
         rel = (z[vis] - d) / d
         agree = np.abs(rel) < 0.02

@@ -438,8 +438,9 @@ def _build_faces(room_lo: np.ndarray, room_hi: np.ndarray, boxes: np.ndarray,
 
 
 def _ellipse_radii(config: SyntheticConfig, which: str) -> np.ndarray:
-    """Semi-axes ``(rx, ry)`` of the mapping (``"train"``) or query (``"test"``) path (m)."""
-    frac = 0.3 if which == "train" else 0.17
+    """Semi-axes ``(rx, ry)`` of the mapping (``"train"``, ``"inner"``) or query (``"test"``)
+    paths (m)."""
+    frac = {"train": 0.3, "inner": 0.235, "test": 0.17}[which]
     return frac * np.asarray(config.room_size[:2])
 
 
@@ -710,10 +711,15 @@ def _apply_lighting(rgb: np.ndarray, strength: float) -> np.ndarray:
 
 
 def _path_poses(config: SyntheticConfig, which: str, n: int, outward: bool,
-                rng: np.random.Generator) -> list[np.ndarray]:
-    """Smooth closed path of ``n`` poses on an ellipse, looking outward or across the room."""
+                rng: np.random.Generator, radii: str | None = None,
+                z_offset: np.ndarray | float = 0.0) -> list[np.ndarray]:
+    """Smooth closed path of ``n`` poses on an ellipse, looking outward or across the room.
+
+    ``which`` picks the motion pattern (``"train"`` or ``"test"``), ``radii`` the ellipse
+    (default: ``which``'s) and ``z_offset`` shifts the heights (m).
+    """
     L, W, H = config.room_size
-    rx, ry = _ellipse_radii(config, which)
+    rx, ry = _ellipse_radii(config, radii or which)
     ph = rng.uniform(0.0, 2.0 * np.pi, size=4)
     theta = ph[0] + 2.0 * np.pi * (np.arange(n) + (0.0 if outward else 0.5)) / max(n, 1)
     if which == "train":
@@ -724,17 +730,27 @@ def _path_poses(config: SyntheticConfig, which: str, n: int, outward: bool,
         z = (0.56 + 0.06 * np.sin(3 * theta + ph[1])) * H
         yaw = theta + 0.7 * np.sin(2 * theta + ph[2])
         pitch = -0.27 + 0.1 * np.sin(2 * theta + ph[3])
-    eyes = np.stack([rx * np.cos(theta), ry * np.sin(theta), z], 1)
+    eyes = np.stack([rx * np.cos(theta), ry * np.sin(theta), z + z_offset], 1)
     dirs = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1)
     return [look_at(e, e + d) for e, d in zip(eyes, dirs, strict=True)]
 
 
 def _trajectories(config: SyntheticConfig, room: SyntheticRoom, rng: np.random.Generator
                   ) -> tuple[list[Camera], list[Camera]]:
-    """Mapping and query cameras; checks every centre keeps ``min_clearance`` to the surfaces."""
-    n_out = (config.num_train + 1) // 2
+    """Mapping and query cameras; checks every centre keeps ``min_clearance`` to the surfaces.
+
+    Mapping views: a third on an ellipse just outside the queries' (their motion pattern,
+    heights alternately 0.2 m above and below, so queries are seen from nearby at the same
+    range), the rest half
+    looking outward and half across the room from a wider ellipse. Queries: their own path.
+    """
+    n_inner = config.num_train // 3
+    n_out = (config.num_train - n_inner + 1) // 2
+    n_across = config.num_train - n_inner - n_out
+    updown = 0.2 * (1.0 - 2.0 * (np.arange(n_inner) % 2))
     train = (_path_poses(config, "train", n_out, True, rng)
-             + _path_poses(config, "train", config.num_train - n_out, False, rng))
+             + _path_poses(config, "train", n_across, False, rng)
+             + _path_poses(config, "test", n_inner, True, rng, radii="inner", z_offset=updown))
     test = _path_poses(config, "test", config.num_test, True, rng)
     cams = {"train": [config.camera(p) for p in train], "test": [config.camera(p) for p in test]}
     for split, cs in cams.items():
