@@ -41,7 +41,8 @@ def load_extension() -> ModuleType:
         module = cpp_extension.load(
             name="stdloc_rasterize_cpu",
             sources=[str(p) for p in _SOURCES],
-            extra_cflags=["-O3", "-fno-math-errno"],
+            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],  # at::parallel_for is serial without OpenMP
             verbose=False,
         )
     except Exception as exc:  # compiler missing, headers missing, ...
