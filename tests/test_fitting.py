@@ -60,7 +60,7 @@ def test_rgb_fit_reaches_24db_on_queries(room):
         loss.backward()
         opt.step()
         decay.step()
-    assert math.isfinite(float(loss))
+    assert math.isfinite(float(loss.detach()))
     with torch.no_grad():
         psnrs = [_psnr(render(gs, f.camera, render_features=False).rgb.clamp(0, 1),
                        images[f.name]) for f in test]
