@@ -1,0 +1,167 @@
+"""``stdloc demo``: build the embedded synthetic room and run the pipeline on it.
+
+Every stage writes its artefact under ``OUTPUT/`` and is skipped on a rerun when the artefact
+is complete (``--force`` rebuilds). The result is ``OUTPUT/summary.json`` plus pictures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from stdloc.data.frames import Scene
+from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
+from stdloc.gaussians import FeatureGaussians
+from stdloc.geometry import project_points
+from stdloc.mapdir import atomic_write_text
+from stdloc.render import render
+
+__all__ = ["DemoConfig", "check_dataset", "run_demo"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What ``stdloc demo`` builds.
+
+    Attributes:
+        output: output folder.
+        force: rebuild every stage even if its artefact exists.
+        backend: render backend (``auto`` picks the native kernel on CPU, gsplat on CUDA).
+        synthetic: the synthetic room (defaults: 160x120, 60 mapping views, 20 queries).
+        seed: seed for everything random in the demo itself.
+    """
+
+    output: Path = Path("stdloc_demo")
+    force: bool = False
+    backend: str = "auto"
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    seed: int = 0
+
+
+def load_rgb(path: str | Path) -> torch.Tensor:
+    """An image file as float RGB in [0, 1]. -> # [H, W, 3]"""
+    with Image.open(path) as im:
+        return torch.from_numpy(np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0)
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Peak signal-to-noise ratio in dB of images in [0, 1]."""
+    return float(-10.0 * torch.log10(torch.mean((a - b) ** 2).clamp_min(1e-12)))
+
+
+def check_dataset(scene: Scene, max_frames: int = 10) -> dict:
+    """Check that the COLMAP points agree with the ground-truth depth maps.
+
+    Projects the points into up to ``max_frames`` frames and compares their camera depth with
+    the depth map at the pixel they land on (unoccluded points agree to a few millimetres).
+
+    Returns:
+        ``{"frames_checked", "points_compared", "depth_agreement"}``: the fraction of
+        projected points within 1 cm of the depth map (occluded ones count as disagreeing).
+    """
+    xyz = scene.points.xyz
+    agree, total = 0, 0
+    frames = [f for f in scene.frames if f.depth_path is not None][:max_frames]
+    for frame in frames:
+        cam = frame.camera
+        depth = np.load(frame.depth_path)
+        uv, z = project_points(xyz, cam.K, cam.w2c)
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
+            uv[:, 1] < cam.height)
+        px = np.floor(uv[inside]).astype(int)
+        d = depth[px[:, 1], px[:, 0]]
+        agree += int((np.abs(d - z[inside]) < 0.01).sum())
+        total += int(inside.sum())
+    return {"frames_checked": len(frames), "points_compared": total,
+            "depth_agreement": agree / max(total, 1)}
+
+
+def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
+    """Render the queries from Gaussians initialised on the COLMAP points; time the backends."""
+    gen = torch.Generator().manual_seed(config.seed)
+    gaussians = FeatureGaussians.from_point_cloud(scene.points, feature_dim=64,
+                                                  init_opacity=0.8, seed=config.seed)
+    queries = scene.split("test")
+    times, psnrs, previews = [], [], []
+    for i, frame in enumerate(tqdm(queries, desc="render queries", unit="view")):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            out = render(gaussians, frame.camera, backend=config.backend)
+        times.append(time.perf_counter() - t0)
+        image = load_rgb(frame.image_path)
+        psnrs.append(psnr(out.rgb.clamp(0, 1), image))
+        if i < 3:
+            depth = out.depth / max(float(out.depth.max()), 1e-6)
+            previews.append(torch.cat([image, out.rgb.clamp(0, 1),
+                                       depth[..., None].expand(-1, -1, 3)], 1))
+    # parity of the chosen backend with the pure-torch reference on one view
+    probe = queries[int(torch.randint(len(queries), (1,), generator=gen))]
+    with torch.no_grad():
+        ref = render(gaussians, probe.camera, backend="torch")
+        got = render(gaussians, probe.camera, backend=config.backend)
+    preview_path = out_dir / "render_preview.png"
+    grid = (torch.cat(previews, 0).numpy() * 255).round().astype(np.uint8)
+    Image.fromarray(grid).save(preview_path)
+    return {
+        "backend": got.backend,
+        "num_gaussians": len(gaussians),
+        "median_render_ms": 1000 * float(np.median(times[1:] if len(times) > 1 else times)),
+        "init_query_psnr_db": float(np.mean(psnrs)),
+        "max_abs_diff_vs_torch": float(max((ref.rgb - got.rgb).abs().max(),
+                                           (ref.features - got.features).abs().max())),
+        "preview": str(preview_path),
+    }
+
+
+def run_demo(config: DemoConfig = DemoConfig()) -> dict:
+    """Run the demo; returns (and writes to ``OUTPUT/summary.json``) its summary."""
+    out_dir = Path(config.output).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data_dir = out_dir / "data"
+    if config.force or not is_complete(data_dir, config.synthetic):
+        log.info("generating the synthetic room into %s", data_dir)
+        generate(data_dir, config.synthetic) if not config.force else _regenerate(data_dir, config)
+    else:
+        log.info("reusing the synthetic room in %s", data_dir)
+    scene = load_synthetic(data_dir)
+    summary = {
+        "dataset": {"path": str(data_dir), "num_train": len(scene.split("train")),
+                    "num_test": len(scene.split("test")), "num_points": len(scene.points),
+                    "resolution": [config.synthetic.width, config.synthetic.height],
+                    **check_dataset(scene)},
+        "render": _render_stage(scene, config, out_dir),
+        "config": _jsonable(asdict(config)),
+    }
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
+    log.info("summary written to %s", out_dir / "summary.json")
+    return summary
+
+
+def _regenerate(data_dir: Path, config: DemoConfig) -> None:
+    """Remove a previous synthetic room and generate it again (``--force``)."""
+    import shutil
+
+    if data_dir.exists():
+        shutil.rmtree(data_dir)
+    generate(data_dir, config.synthetic)
+
+
+def _jsonable(obj):
+    """Paths and tuples to JSON-friendly values, recursively."""
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
