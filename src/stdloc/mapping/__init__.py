@@ -1,0 +1,53 @@
+"""Mapping: Feature Gaussian training (stage 1 of ``stdloc map``).
+
+Example::
+
+    from stdloc.mapping import get_preset, train_gaussians_from_dir
+    from stdloc.mapdir import load_map
+
+    train_gaussians_from_dir("data/room", "maps/room", get_preset("cpu-quick"))
+    m = load_map("maps/room")     # map.json checked, gaussians.ply loaded
+    m.stage("gaussians")["metrics"]["query_psnr"]
+"""
+
+from stdloc.mapping.config import (
+    PRESETS,
+    RUNTIME_FIELDS,
+    GaussianTrainConfig,
+    available_presets,
+    get_preset,
+)
+from stdloc.mapping.densify import (
+    DensifyReport,
+    DensifyStats,
+    TrainableGaussians,
+    densify_and_prune,
+    reset_opacity,
+)
+from stdloc.mapping.losses import feature_gs_loss, psnr, ssim
+from stdloc.mapping.train import (
+    evaluate_gaussians,
+    load_scene,
+    train_gaussians,
+    train_gaussians_from_dir,
+)
+
+__all__ = [
+    "PRESETS",
+    "RUNTIME_FIELDS",
+    "DensifyReport",
+    "DensifyStats",
+    "GaussianTrainConfig",
+    "TrainableGaussians",
+    "available_presets",
+    "densify_and_prune",
+    "evaluate_gaussians",
+    "feature_gs_loss",
+    "get_preset",
+    "load_scene",
+    "psnr",
+    "reset_opacity",
+    "ssim",
+    "train_gaussians",
+    "train_gaussians_from_dir",
+]

@@ -1,0 +1,327 @@
+"""Configuration of Feature Gaussian training (``stdloc map`` stage 1) and its named presets.
+
+:class:`GaussianTrainConfig` is a frozen dataclass: variants are made with
+:func:`dataclasses.replace` (or :func:`get_preset` with overrides), never by mutation. Every
+field is documented on the class; the defaults are the paper's (3DGS schedules, feature lr 1e-3,
+``L = 1.0 [(1 - 0.2) L1 + 0.2 D-SSIM](rgb) + 1.0 L1(features)``).
+
+Steps are numbered from 1 to :attr:`GaussianTrainConfig.steps`, as 3DGS numbers its
+iterations; every schedule below refers to these numbers.
+
+Presets (:data:`PRESETS`):
+
+* ``"paper"``: 30k steps with the 3DGS schedules at the images' native resolution.
+* ``"cpu-quick"``: the same method scaled down to finish on the demo synthetic room (60 train
+  views at 160x120) in a few minutes on 2 CPU cores; see the comments in :data:`PRESETS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from types import MappingProxyType
+from typing import Any
+
+__all__ = [
+    "PRESETS",
+    "RUNTIME_FIELDS",
+    "GaussianTrainConfig",
+    "available_presets",
+    "get_preset",
+]
+
+
+@dataclass(frozen=True)
+class GaussianTrainConfig:
+    """Everything that defines a Feature Gaussian training run (frozen; JSON round-trips).
+
+    Attributes:
+        seed: seed of the one ``torch.Generator`` behind the feature initialisation, the view
+            order and split sampling; the same seed and config give byte-identical output.
+        steps: number of optimisation steps (one training view per step, as 3DGS).
+        longest_edge: working resolution: every image is resized so its longest side has this
+            many pixels and its K rescaled with it (:meth:`Camera.with_longest_edge`);
+            ``None`` trains at the images' native resolution.
+        extractor: registered dense extractor giving the target feature maps
+            (:func:`stdloc.features.create_extractor`); ``"alike-t"`` (64-D) is the CPU default.
+        sh_degree: highest spherical-harmonic degree of the colour (0..3).
+        sh_increase_every: the active SH degree starts at 0 and grows by one every this many
+            steps (3DGS: 1000), i.e. it is ``min(sh_degree, step // sh_increase_every)``.
+        init_opacity: opacity of the Gaussians initialised from the SfM points (3DGS: 0.1).
+        position_lr_init: learning rate of the means at step 1, before scaling by the scene
+            extent (3DGS ``position_lr_init``).
+        position_lr_final: learning rate of the means at ``position_lr_max_steps`` (3DGS
+            ``position_lr_final``); in between the rate decays exponentially (log-linear).
+        position_lr_max_steps: step at which the means' rate reaches ``position_lr_final``;
+            ``None`` means ``steps`` (3DGS uses 30k for 30k steps).
+        feature_lr: learning rate of the per-Gaussian features (paper / Feature 3DGS: 1e-3).
+        opacity_lr: learning rate of the opacity logits (3DGS: 0.05).
+        scaling_lr: learning rate of the log-scales (3DGS: 5e-3).
+        rotation_lr: learning rate of the quaternions (3DGS: 1e-3).
+        sh_dc_lr: learning rate of the DC colour coefficients (3DGS ``feature_lr``: 2.5e-3).
+        sh_rest_lr: learning rate of the higher SH bands (3DGS: ``sh_dc_lr / 20``).
+        lambda_dssim: weight of D-SSIM inside the RGB loss, ``(1 - l) L1 + l D-SSIM`` (0.2).
+        rgb_weight: weight alpha of the RGB loss in ``alpha L_rgb + beta L_f`` (1.0).
+        feature_weight: weight beta of the feature L1 loss (1.0).
+        densify_from: first step at which Gaussians are densified.
+        densify_until: densification statistics are gathered and Gaussians densified (and
+            opacities reset) only at steps strictly below this one (3DGS: 15k).
+        densify_interval: densify at ``densify_from`` and every this many steps after it.
+        densify_grad_threshold: clone/split Gaussians whose mean screen-space gradient norm
+            reaches this, in 3DGS's NDC units: the pixel-space gradient of ``means2d`` times
+            ``(W / 2, H / 2)`` (3DGS: 2e-4; resolution independent, see :mod:`..densify`).
+        percent_dense: Gaussians whose largest scale is at most ``percent_dense * extent`` are
+            cloned, larger ones split (3DGS: 0.01).
+        opacity_reset_interval: every this many steps (while densifying) every opacity is
+            clamped to at most ``opacity_reset_value`` (3DGS: 3000); 0 disables resets.
+        opacity_reset_value: the clamp of an opacity reset (3DGS: 0.01).
+        prune_opacity: at each densification, Gaussians with opacity below this are removed
+            (3DGS: 0.005).
+        prune_world_size: after the first opacity reset, densification also removes Gaussians
+            whose largest scale exceeds ``prune_world_size * extent`` (3DGS: 0.1).
+        max_screen_size: after the first opacity reset, densification also removes Gaussians
+            whose largest screen radius since the previous densification exceeded this many
+            pixels. 3DGS passes 20 but zeroes the radii just before testing them, so the test
+            never fires there (gsplat disables it by default too); ``None`` (default) matches
+            that effective behaviour. Screen sizes depend on resolution: scale with care.
+        background: RGB colour behind the Gaussians (3DGS default: black).
+        backend: render backend (:func:`stdloc.render.render`): ``"auto"``, ``"cpu"``,
+            ``"torch"`` or ``"gsplat"``.
+        checkpoint_every: write a resumable checkpoint every this many steps (0: never). Does
+            not change the result, so resuming with another value is allowed.
+        log_every: update the progress bar / log line every this many steps (runtime only).
+    """
+
+    seed: int = 0
+    steps: int = 30_000
+    longest_edge: int | None = None
+    extractor: str = "alike-t"
+    sh_degree: int = 3
+    sh_increase_every: int = 1000
+    init_opacity: float = 0.1
+    position_lr_init: float = 1.6e-4
+    position_lr_final: float = 1.6e-6
+    position_lr_max_steps: int | None = None
+    feature_lr: float = 1e-3
+    opacity_lr: float = 0.05
+    scaling_lr: float = 5e-3
+    rotation_lr: float = 1e-3
+    sh_dc_lr: float = 2.5e-3
+    sh_rest_lr: float = 2.5e-3 / 20.0
+    lambda_dssim: float = 0.2
+    rgb_weight: float = 1.0
+    feature_weight: float = 1.0
+    densify_from: int = 500
+    densify_until: int = 15_000
+    densify_interval: int = 100
+    densify_grad_threshold: float = 2e-4
+    percent_dense: float = 0.01
+    opacity_reset_interval: int = 3000
+    opacity_reset_value: float = 0.01
+    prune_opacity: float = 0.005
+    prune_world_size: float = 0.1
+    max_screen_size: float | None = None
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    backend: str = "auto"
+    checkpoint_every: int = 5000
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "background", tuple(float(v) for v in self.background))
+        bad = [f"{name}={getattr(self, name)!r}" for name, ok in self._checks().items() if not ok]
+        if bad:
+            raise ValueError(f"invalid GaussianTrainConfig values: {', '.join(bad)}")
+
+    def _checks(self) -> dict[str, bool]:
+        """Validity of each checked field, by name."""
+        positive_lrs = ("position_lr_init", "position_lr_final", "feature_lr", "opacity_lr",
+                        "scaling_lr", "rotation_lr", "sh_dc_lr", "sh_rest_lr")
+        checks = {name: math.isfinite(getattr(self, name)) and getattr(self, name) > 0
+                  for name in positive_lrs}
+        checks.update({
+            "steps": self.steps >= 1,
+            "longest_edge": self.longest_edge is None or self.longest_edge >= 8,
+            "extractor": bool(self.extractor),
+            "sh_degree": self.sh_degree in (0, 1, 2, 3),
+            "sh_increase_every": self.sh_increase_every >= 1,
+            "init_opacity": 0.0 < self.init_opacity < 1.0,
+            "position_lr_max_steps": (self.position_lr_max_steps is None
+                                      or self.position_lr_max_steps >= 1),
+            "lambda_dssim": 0.0 <= self.lambda_dssim <= 1.0,
+            "rgb_weight": self.rgb_weight >= 0.0,
+            "feature_weight": self.feature_weight >= 0.0,
+            "densify_from": self.densify_from >= 1,
+            "densify_until": self.densify_until >= 0,
+            "densify_interval": self.densify_interval >= 1,
+            "densify_grad_threshold": self.densify_grad_threshold > 0.0,
+            "percent_dense": self.percent_dense > 0.0,
+            "opacity_reset_interval": self.opacity_reset_interval >= 0,
+            "opacity_reset_value": 0.0 < self.opacity_reset_value < 1.0,
+            "prune_opacity": 0.0 <= self.prune_opacity < 1.0,
+            "prune_world_size": self.prune_world_size > 0.0,
+            "max_screen_size": self.max_screen_size is None or self.max_screen_size > 0,
+            "background": len(self.background) == 3,
+            "backend": self.backend in ("auto", "cpu", "torch", "gsplat"),
+            "checkpoint_every": self.checkpoint_every >= 0,
+            "log_every": self.log_every >= 1,
+        })
+        return checks
+
+    # -- derived schedules ---------------------------------------------------------------------
+    @property
+    def lr_max_steps(self) -> int:
+        """Step at which the means' learning rate reaches its final value."""
+        return self.steps if self.position_lr_max_steps is None else self.position_lr_max_steps
+
+    def position_lr(self, step: int, spatial_scale: float = 1.0) -> float:
+        """The means' learning rate at ``step`` (3DGS ``get_expon_lr_func``, no delay).
+
+        ``exp((1 - t) log(init) + t log(final)) * spatial_scale`` with
+        ``t = clip(step / lr_max_steps, 0, 1)``; 3DGS scales by the camera extent.
+        """
+        t = min(max(step / self.lr_max_steps, 0.0), 1.0)
+        log_lr = (1.0 - t) * math.log(self.position_lr_init) + t * math.log(self.position_lr_final)
+        return math.exp(log_lr) * spatial_scale
+
+    def active_sh_degree(self, step: int) -> int:
+        """SH degree rendered at ``step``: one more every ``sh_increase_every`` steps."""
+        return min(self.sh_degree, max(step, 0) // self.sh_increase_every)
+
+    def is_densify_step(self, step: int) -> bool:
+        """Whether Gaussians are densified and pruned after ``step``.
+
+        True at ``densify_from`` and every ``densify_interval`` steps after it, for steps
+        strictly below ``densify_until``.
+        """
+        return (self.densify_from <= step < self.densify_until
+                and (step - self.densify_from) % self.densify_interval == 0)
+
+    def gathers_densify_stats(self, step: int) -> bool:
+        """Whether screen-space gradients of ``step`` are accumulated (steps < densify_until)."""
+        return step < self.densify_until
+
+    def is_opacity_reset_step(self, step: int) -> bool:
+        """Whether opacities are reset after ``step`` (multiples of the interval, while densifying).
+
+        As 3DGS, resets happen at ``k * opacity_reset_interval`` for ``k >= 1`` and only for
+        steps strictly below ``densify_until``.
+        """
+        return (self.opacity_reset_interval > 0 and 0 < step < self.densify_until
+                and step % self.opacity_reset_interval == 0)
+
+    def prunes_big(self, step: int) -> bool:
+        """Whether densification at ``step`` also prunes too-large Gaussians (after 1st reset)."""
+        return self.opacity_reset_interval > 0 and step > self.opacity_reset_interval
+
+    # -- serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict of every field (tuples become lists)."""
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> GaussianTrainConfig:
+        """Inverse of :meth:`to_dict`; missing keys take their defaults.
+
+        Raises:
+            ValueError: unknown keys (named, with the valid ones) or invalid values.
+        """
+        _check_keys(data.keys(), "GaussianTrainConfig keys")
+        return cls(**{k: tuple(v) if k == "background" else v for k, v in data.items()})
+
+    def to_json(self) -> str:
+        """The config as an indented JSON string."""
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> GaussianTrainConfig:
+        """Inverse of :meth:`to_json`."""
+        data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError(f"a GaussianTrainConfig JSON must be an object, got {type(data)}")
+        return cls.from_dict(data)
+
+    def result_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the :data:`RUNTIME_FIELDS` (what a resumed run must match)."""
+        return {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
+
+
+#: Fields that do not change the trained Gaussians; a run may resume with other values.
+RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in fields(GaussianTrainConfig)]
+
+
+def _check_keys(keys: Any, what: str) -> None:
+    """Raise ``ValueError`` naming any key that is not a config field."""
+    valid = _field_names()
+    unknown = sorted(set(keys) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown {what} {unknown}; valid keys: {', '.join(valid)}")
+
+
+# cpu-quick: the paper's method scaled to the demo setting (default SyntheticConfig: 60 train
+# views at 160x120, 20k SfM points) so that it finishes in <= 5 min on 2 CPU cores and still
+# reaches >= 25 dB query PSNR and >= 0.80 feature cosine. Steps and schedules are scaled by
+# 1/25 of the paper's 30k steps (1200 steps) where that keeps their meaning:
+#   * the means' lr decays 1.6e-4 -> 1.6e-6 over the whole run (3DGS: over its 30k steps);
+#   * the densification window [densify_from, densify_until) covers the same fraction of the
+#     run as 3DGS's [500, 15k) of 30k: [20, 600) of 1200;
+#   * the SH degree grows every 1000/25 = 40 steps (degree 3 from step 120);
+#   * opacity reset every 3000/25 = 120 steps would reset 4 times in the window and leave
+#     no time to recover, so only one reset at step 300 (3DGS: first reset after 1/10 of the run);
+#   * the densification interval is 100/25 = 4 steps would average the gradient over only 4
+#     views (3DGS: 100 views), making the statistics noisy; 50 steps (~a pass over the 60
+#     views) keeps them meaningful.
+# Resolution: the native 160 px (the demo images).
+_CPU_QUICK = GaussianTrainConfig(
+    steps=1200,
+    longest_edge=160,
+    extractor="alike-t",
+    sh_increase_every=40,
+    densify_from=50,
+    densify_until=600,
+    densify_interval=50,
+    opacity_reset_interval=300,
+    checkpoint_every=500,
+    log_every=10,
+)
+
+_PRESETS: dict[str, GaussianTrainConfig] = {
+    # The paper: 3DGS schedules (30k steps, densify 500..15k every 100, opacity reset every
+    # 3k, SH degree +1 every 1k), feature lr 1e-3, native resolution. The paper uses
+    # SuperPoint (256-D), which stdloc does not register yet; ALIKE-N (128-D) is the closest
+    # registered extractor.
+    "paper": GaussianTrainConfig(steps=30_000, longest_edge=None, extractor="alike-n"),
+    "cpu-quick": _CPU_QUICK,
+}
+
+#: Named presets (read-only); derive variants with :func:`get_preset` overrides.
+PRESETS: Mapping[str, GaussianTrainConfig] = MappingProxyType(_PRESETS)
+
+
+def available_presets() -> tuple[str, ...]:
+    """Names accepted by :func:`get_preset`."""
+    return tuple(PRESETS)
+
+
+def get_preset(name: str, **overrides: Any) -> GaussianTrainConfig:
+    """The preset ``name`` with ``overrides`` applied through :func:`dataclasses.replace`.
+
+    Args:
+        name: one of :func:`available_presets`.
+        **overrides: field values to change, e.g. ``steps=100``.
+
+    Raises:
+        ValueError: unknown preset (the message lists the valid ones), unknown override key
+            (the message lists the valid fields) or an invalid value.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+    _check_keys(overrides.keys(), "GaussianTrainConfig override keys")
+    return dataclasses.replace(PRESETS[name], **overrides)
