@@ -25,7 +25,6 @@ import errno
 import logging
 import math
 import os
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -35,6 +34,8 @@ import numpy as np
 import plyfile
 import torch
 from scipy.spatial import cKDTree
+
+from stdloc.atomic import atomic_write
 
 if TYPE_CHECKING:
     from stdloc.data.frames import PointCloud
@@ -360,22 +361,6 @@ def _vertex_element(g: FeatureGaussians) -> plyfile.PlyElement:
     return plyfile.PlyElement.describe(records, _PLY_ELEMENT)
 
 
-def _atomic_write(path: Path, data: plyfile.PlyData) -> None:
-    """Write ``data`` to a temp file next to ``path``, fsync, then ``os.replace`` it."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
-    # os.open with 0o666 lets the umask set the permissions, as a plain open() would
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            data.write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def save_ply(gaussians: FeatureGaussians, path: str | os.PathLike[str]) -> Path:
     """Write Gaussians as a binary little-endian float32 PLY in the 3DGS vertex layout.
 
@@ -395,7 +380,7 @@ def save_ply(gaussians: FeatureGaussians, path: str | os.PathLike[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = plyfile.PlyData([_vertex_element(gaussians)], text=False, byte_order="<")
-    _atomic_write(path, data)
+    atomic_write(path, data.write)
     logger.debug("wrote %d Gaussians (SH %d, D=%d) to %s", len(gaussians),
                  gaussians.sh_degree, gaussians.feature_dim, path)
     return path
