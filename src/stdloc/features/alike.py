@@ -91,15 +91,11 @@ class _ConvBlock(nn.Module):
         return F.relu(self.bn2(self.conv2(x)))
 
 
-class _ResBlock(nn.Module):
+class _ResBlock(_ConvBlock):
     """Residual basic block, 1x1 biased conv shortcut: ``[B, cin, H, W] -> [B, cout, H, W]``."""
 
     def __init__(self, cin: int, cout: int) -> None:
-        super().__init__()
-        self.conv1 = _conv3x3(cin, cout)
-        self.bn1 = nn.BatchNorm2d(cout)
-        self.conv2 = _conv3x3(cout, cout)
-        self.bn2 = nn.BatchNorm2d(cout)
+        super().__init__(cin, cout)
         self.downsample = nn.Conv2d(cin, cout, kernel_size=1, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
