@@ -88,13 +88,12 @@ def tiny_config(**overrides) -> GaussianTrainConfig:
 
 
 @pytest.fixture(scope="module")
-def reference_map(tiny_synthetic_dataset: Path, tmp_path_factory: pytest.TempPathFactory
-                  ) -> Path:
-    """An uninterrupted tiny run through the data-dir entry point (weights via the env)."""
+def reference_map(tiny_synthetic_dataset: Path, tmp_path_factory: pytest.TempPathFactory,
+                  alike_t: DenseExtractor) -> Path:
+    """An uninterrupted tiny run (its feature cache kept for the other runs)."""
     out = tmp_path_factory.mktemp("reference") / "map"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("STDLOC_WEIGHTS_DIR", str(_weights_dir()))
-        train_gaussians_from_dir(tiny_synthetic_dataset, out, tiny_config(), progress=False)
+    train_gaussians(load_synthetic(tiny_synthetic_dataset), out, tiny_config(),
+                    extractor=alike_t, progress=False, keep_feature_cache=True)
     return out
 
 
@@ -492,12 +491,17 @@ def test_feature_targets_are_cached_on_disk(reference_map: Path, tiny_synthetic_
 
 
 def test_same_seed_gives_byte_identical_ply(reference_map: Path, tiny_synthetic_dataset: Path,
-                                           alike_t: DenseExtractor, map_dir: Path) -> None:
-    scene = load_synthetic(tiny_synthetic_dataset)
-    again = train_gaussians(scene, map_dir, tiny_config(), extractor=alike_t, progress=False)
+                                           alike_t: DenseExtractor, map_dir: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    # again through the data-dir entry point, the extractor found via STDLOC_WEIGHTS_DIR
+    monkeypatch.setenv("STDLOC_WEIGHTS_DIR", str(_weights_dir()))
+    again = train_gaussians_from_dir(tiny_synthetic_dataset, map_dir, tiny_config(),
+                                     progress=False)
     assert _ply_bytes(again) == _ply_bytes(reference_map)
+    assert not (again / CACHE_DIR).exists()  # the feature cache goes with the checkpoints
+    scene = load_synthetic(tiny_synthetic_dataset)
     other_dir = map_dir.parent / "other"
-    shutil.copytree(map_dir / CACHE_DIR, other_dir / CACHE_DIR)
+    shutil.copytree(reference_map / CACHE_DIR, other_dir / CACHE_DIR)
     other = train_gaussians(scene, other_dir, tiny_config(seed=1, steps=6), extractor=alike_t,
                             progress=False)
     assert _ply_bytes(other) != _ply_bytes(reference_map)

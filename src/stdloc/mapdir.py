@@ -6,7 +6,7 @@ Layout::
       map.json        metadata (below); written last, it marks the map as complete
       gaussians.ply   Feature Gaussians (3DGS PLY + feat_* channels), stage "gaussians"
       checkpoints/    resumable training state (removed when a stage completes)
-      cache/          extracted training-image features (reusable by later stages)
+      cache/          extracted training-image features (while training; kept on request)
 
 ``map.json`` (format version :data:`FORMAT_VERSION`)::
 
@@ -28,7 +28,8 @@ Layout::
 
 Later stages (``landmarks``, ``detector``) add their own entry under ``stages`` with
 :func:`update_stage`. Every write goes through :func:`atomic_write_bytes` (temp file in the same
-directory, fsync, ``os.replace``), so a reader never sees a half-written file, and
+directory, fsync, ``os.replace``; the helpers live in :mod:`stdloc.atomic` and are
+re-exported here), so a reader never sees a half-written file, and
 :func:`load_map` checks the version and every shape and says which file and field is wrong,
 with what was expected and what was found.
 """
@@ -91,7 +92,7 @@ class MapFormatError(ValueError):
     """A map directory is missing, incomplete or inconsistent; the message names file and field."""
 
 
-# -- atomic writes ----------------------------------------------------------------------------
+# -- files ------------------------------------------------------------------------------------
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:

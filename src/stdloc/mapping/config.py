@@ -266,29 +266,43 @@ def _check_keys(keys: Any, what: str) -> None:
 
 
 # cpu-quick: the paper's method scaled to the demo setting (default SyntheticConfig: 60 train
-# views at 160x120, 20k SfM points) so that it finishes in <= 5 min on 2 CPU cores and still
-# reaches >= 25 dB query PSNR and >= 0.80 feature cosine. Steps and schedules are scaled by
-# 1/25 of the paper's 30k steps (1200 steps) where that keeps their meaning:
-#   * the means' lr decays 1.6e-4 -> 1.6e-6 over the whole run (3DGS: over its 30k steps);
-#   * the densification window [densify_from, densify_until) covers the same fraction of the
-#     run as 3DGS's [500, 15k) of 30k: [20, 600) of 1200;
-#   * the SH degree grows every 1000/25 = 40 steps (degree 3 from step 120);
-#   * opacity reset every 3000/25 = 120 steps would reset 4 times in the window and leave
-#     no time to recover, so only one reset at step 300 (3DGS: first reset after 1/10 of the run);
-#   * the densification interval is 100/25 = 4 steps would average the gradient over only 4
-#     views (3DGS: 100 views), making the statistics noisy; 50 steps (~a pass over the 60
-#     views) keeps them meaningful.
-# Resolution: the native 160 px (the demo images).
+# views at 160x120, 20k SfM points) to finish in <= 5 min on 2 CPU cores and still reach
+# >= 25 dB query PSNR and >= 0.80 feature cosine. Measured on the demo room (see
+# benchmarks/train_bench.py); what changes from "paper" and why:
+#   * 1000 steps (1/30 of 30k); the means' lr still decays 100x over the whole run, as 3DGS's
+#     does over its 30k steps. Past ~1000 steps query PSNR stays flat (1500 steps: +0.0 dB).
+#   * densification: the 3DGS rule and threshold (2e-4 NDC) at steps 100, 200 and 300
+#     (interval 100, window [100, 350)). Scaling 3DGS's window [500, 15k) every 100 to this
+#     run length would densify every 3 steps; each densification splits most of the
+#     under-reconstructed room (20k -> 35k -> 60k -> 100k Gaussians) and the map needs ~200
+#     steps to recover, so three early ones leave 700 steps to converge. A 4th (160k
+#     Gaussians) gave no better PSNR at 40% more time per step.
+#   * no opacity reset: 3DGS resets every 3k steps (10% of its run) to remove floaters; here
+#     the reset at step 200 cost 0.6 dB at step 1000 (the map has no time to recover).
+#   * learning rates raised to converge in 1/30 of the steps: features 1e-2 (paper 1e-3;
+#     query cosine 0.75 vs 0.45 after 100 steps), SH DC 2e-2 (3DGS 2.5e-3; rest /20 as in
+#     3DGS), scales 1e-2 (3DGS 5e-3), means 6.4e-4 -> 6.4e-6 (3DGS 1.6e-4 -> 1.6e-6; both x
+#     the camera extent). Opacity (0.05) and rotation (1e-3) lrs stay 3DGS's.
+#   * SH degree 0: the demo room is Lambertian, and the 45 higher-band coefficients per
+#     Gaussian cost Adam and shading time for nothing; sh_increase_every is scaled (1000/30).
+#   * native resolution (160 px longest edge, the demo images).
 _CPU_QUICK = GaussianTrainConfig(
-    steps=1200,
+    steps=1000,
     longest_edge=160,
     extractor="alike-t",
-    sh_increase_every=40,
-    densify_from=50,
-    densify_until=600,
-    densify_interval=50,
-    opacity_reset_interval=300,
-    checkpoint_every=500,
+    sh_degree=0,
+    sh_increase_every=33,
+    position_lr_init=6.4e-4,
+    position_lr_final=6.4e-6,
+    feature_lr=1e-2,
+    sh_dc_lr=2e-2,
+    sh_rest_lr=2e-2 / 20.0,
+    scaling_lr=1e-2,
+    densify_from=100,
+    densify_until=350,
+    densify_interval=100,
+    opacity_reset_interval=0,
+    checkpoint_every=250,
     log_every=10,
 )
 

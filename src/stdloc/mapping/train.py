@@ -10,8 +10,8 @@ What happens, in order:
    (:attr:`GaussianTrainConfig.longest_edge`) with their K rescaled
    (:meth:`Camera.with_longest_edge`).
 2. The extractor's feature map of every image is computed once at that resolution and kept
-   in memory as float16 (and on disk under ``MAP_DIR/cache/``, where later stages and resumed
-   runs find them).
+   in memory as float16 (and, while training, on disk under ``MAP_DIR/cache/``, where a
+   resumed run finds them; removed with the checkpoints unless ``keep_feature_cache``).
 3. Gaussians are initialised from the SfM points
    (:meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
 4. Each step renders one training view (views in a random order, a new permutation per pass,
@@ -23,12 +23,13 @@ What happens, in order:
 5. Held-out (test split) views are rendered at the working resolution for the metrics
    (:func:`evaluate_gaussians`).
 6. ``gaussians.ply`` is written (atomically), then ``map.json`` (atomically, last: its
-   presence marks a complete map), then the checkpoints are removed.
+   presence marks a complete map), then the checkpoints (and feature cache) are removed.
 
 Determinism: one ``torch.Generator`` seeded with :attr:`GaussianTrainConfig.seed` drives the
 feature initialisation, the view order and the split samples, so the same inputs and config
-give byte-identical ``gaussians.ply`` on the same machine and thread count (the native CPU
-rasterizer's reductions are ordered).
+give byte-identical ``gaussians.ply`` on the same machine and torch thread count (the native
+CPU rasterizer's backward assigns tiles to threads in a fixed order; a different thread count
+may change the last bits of gradient sums).
 
 Checkpoints (``MAP_DIR/checkpoints/step_XXXXXXX.pt``, every
 :attr:`GaussianTrainConfig.checkpoint_every` steps, written atomically, only the latest kept)
@@ -59,6 +60,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
+from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame, Scene
 from stdloc.features import DenseExtractor, create_extractor
@@ -69,7 +71,6 @@ from stdloc.mapdir import (
     GAUSSIANS_PLY,
     MAP_JSON,
     STAGE_COMPLETE,
-    atomic_write,
     file_sha256,
     new_map_meta,
     read_map_json,
@@ -616,6 +617,7 @@ def train_gaussians(
     *,
     extractor: DenseExtractor | None = None,
     cache_features: bool = True,
+    keep_feature_cache: bool = False,
     progress: bool = True,
     callback: StepCallback | None = None,
     device: torch.device | str = "cpu",
@@ -632,7 +634,11 @@ def train_gaussians(
         config: the training configuration.
         extractor: the dense extractor to use (default: ``create_extractor(config.extractor)``,
             pretrained); its name must equal ``config.extractor``.
-        cache_features: keep extracted feature maps under ``map_dir/cache``.
+        cache_features: also keep the extracted feature maps on disk under
+            ``map_dir/cache`` while training, so a resumed run does not extract again.
+        keep_feature_cache: keep that cache once the map is complete (it holds
+            ``views x h x w x D`` float16 values: ~200 MB for the demo room, far more for
+            real scenes, so it is removed by default, with the checkpoints).
         progress: show progress bars.
         callback: called as ``callback(step, model)`` after every step (and after that step's
             checkpoint); an exception raised there aborts training, leaving the checkpoints.
@@ -706,6 +712,8 @@ def train_gaussians(
         "total_seconds": time.perf_counter() - t_start,
     }
     _write_map(map_dir, gaussians, extractor, config, views, center, extent, metrics)
+    if cache_dir is not None and not keep_feature_cache:
+        shutil.rmtree(cache_dir, ignore_errors=True)
     logger.info("Feature Gaussians done: %s", json.dumps(metrics))
     return map_dir
 
