@@ -17,11 +17,12 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
+from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Scene
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
-from stdloc.mapdir import atomic_write_text
+from stdloc.mapping.losses import psnr
 from stdloc.render import render
 
 __all__ = ["DemoConfig", "check_dataset", "run_demo"]
@@ -52,11 +53,6 @@ def load_rgb(path: str | Path) -> torch.Tensor:
     """An image file as float RGB in [0, 1]. -> # [H, W, 3]"""
     with Image.open(path) as im:
         return torch.from_numpy(np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0)
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Peak signal-to-noise ratio in dB of images in [0, 1]."""
-    return float(-10.0 * torch.log10(torch.mean((a - b) ** 2).clamp_min(1e-12)))
 
 
 def check_dataset(scene: Scene, max_frames: int = 10) -> dict:
@@ -99,7 +95,7 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
             out = render(gaussians, frame.camera, backend=config.backend)
         times.append(time.perf_counter() - t0)
         image = load_rgb(frame.image_path)
-        psnrs.append(psnr(out.rgb.clamp(0, 1), image))
+        psnrs.append(float(psnr(out.rgb.clamp(0, 1), image)))
         if i < 3:
             depth = out.depth / max(float(out.depth.max()), 1e-6)
             previews.append(torch.cat([image, out.rgb.clamp(0, 1),

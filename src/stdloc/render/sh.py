@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from stdloc.gaussians import SH_C0
+
 __all__ = ["SH_C0", "eval_sh"]
 
-SH_C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005,
        -1.0925484305920792, 0.5462742152960396)
