@@ -49,3 +49,19 @@ def small_map(small_room: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
 
     out = tmp_path_factory.mktemp("small_map") / "map"
     return build_map(load_scene(small_room), out, small_map_config(), progress=False)
+
+
+@pytest.fixture(scope="session")
+def localizer(small_map: Path):
+    """The default :class:`~stdloc.localize.Localizer` of :func:`small_map`."""
+    from stdloc.localize import Localizer
+
+    return Localizer.from_map(small_map)
+
+
+@pytest.fixture(scope="session")
+def queries(small_room: Path):
+    """The room's 20 query frames (with GT poses)."""
+    from stdloc.mapping.train import load_scene
+
+    return load_scene(small_room).split("test")

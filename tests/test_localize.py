@@ -31,16 +31,6 @@ from stdloc.mapping.train import load_scene
 
 
 @pytest.fixture(scope="module")
-def localizer(small_map: Path) -> Localizer:
-    return Localizer.from_map(small_map)
-
-
-@pytest.fixture(scope="module")
-def queries(small_room: Path):
-    return load_scene(small_room).split("test")
-
-
-@pytest.fixture(scope="module")
 def evaluation(localizer: Localizer, queries):
     return evaluate_queries(localizer, queries, progress=False)
 
@@ -130,11 +120,45 @@ def test_unlocalizable_query_is_a_failure_with_a_reason(localizer: Localizer, qu
     image = (np.full((cam.height, cam.width, 3), 0.5, np.float32) if kind == "blank"
              else rng.random((cam.height, cam.width, 3), dtype=np.float32))
     result = localizer.localize(image, cam)
-    assert not result.success
-    assert result.w2c is None and result.sparse.pose.w2c is None
-    assert result.reason.startswith("sparse stage: ") and len(result.reason) > 15
+    assert not result.success and result.confidence == 0.0
+    assert result.w2c is None
+    assert result.reason.startswith(("sparse stage: ", "verification: "))
+    assert len(result.reason) > 25
     d = result.to_dict()
     assert d["success"] is False and d["w2c"] is None and d["reason"] == result.reason
+
+
+def _realdata_images() -> list[Path]:
+    root = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+    return sorted(p for p in root.glob("*/images") if p.is_dir())
+
+
+def test_no_false_positives_and_every_query_accepted(localizer: Localizer, queries,
+                                                     small_room: Path,
+                                                     tiny_synthetic_dataset: Path) -> None:
+    """60 seeded images that no pose explains are all rejected; every true query passes.
+
+    The negatives mix uniform and smooth noise, blank frames, photos of another synthetic
+    room (and of the real scenes when ../shared/realdata is there) and mirrored photos of
+    this room; they are the kinds that the 12-inlier rule of the PnP stage accepted.
+    """
+    from stdloc.rejection import negative_images, rejection_report
+
+    foreign = [tiny_synthetic_dataset / "images", *_realdata_images()]
+    negatives = negative_images(queries[0].camera, 60, seed=1, foreign=foreign,
+                                own=[small_room / "images"])
+    assert {n.kind for n in negatives} == {"noise", "smooth_noise", "blank", "foreign",
+                                           "flipped"}
+    report = rejection_report(localizer, negatives, queries[0].camera, queries)
+    neg, pos = report["negatives"], report["positives"]
+    assert neg["accepted"] == 0, neg["accepted_labels"]
+    assert pos["accepted"] == pos["num"] == len(queries)
+    # the verification margin separates the two sets with room to spare on both sides of
+    # the threshold (VerifyConfig.min_margin = 0.15)
+    assert neg["max_margin"] is None or neg["max_margin"] < 0.13, neg["max_margin"]
+    assert pos["min_margin"] > 0.2, pos["min_margin"]
+    confidences = [r["confidence"] for r in report["rows"] if r["role"] == "positive"]
+    assert min(confidences) > 0.9
 
 
 def test_image_camera_size_mismatch_is_an_error(localizer: Localizer, queries) -> None:

@@ -173,7 +173,8 @@ def _mapping_stage(scene: Scene, config: DemoConfig, map_dir: Path) -> dict:
 def _localizer(config: DemoConfig, map_dir: Path) -> Localizer:
     dense = dataclasses.replace(DENSE_INDOOR, iterations=config.dense_iterations,
                                 fine_longest_edge=config.fine_longest_edge)
-    return Localizer.from_map(map_dir, LocalizerConfig(dense=dense, upsample_fine=True))
+    return Localizer.from_map(map_dir, LocalizerConfig(dense=dense, upsample_fine=True,
+                                                       max_fine_factor=None))
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> dict:

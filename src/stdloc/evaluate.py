@@ -13,7 +13,14 @@ success, reason, errors per stage, inliers, per-stage milliseconds) and ``summar
                 "recall": {"5m_10deg", "2m_5deg", "5cm_5deg", "2cm_2deg"}},
      "dense": {... same keys ...},                       # when the dense stage ran
      "timing_ms": {"feature_extraction", "detector", "sparse_matching", "sparse_pnp",
-                   "rasterization", "dense_matching", "dense_pnp", "total"}}   # medians
+                   "rasterization", "dense_matching", "dense_pnp", "verification",
+                   "total"}}   # medians
+
+With a scene radius (``--scene-radius``, default :func:`scene_radius` of the map's Gaussian
+centres) each stage also has ``recall_relative`` at :data:`RELATIVE_THRESHOLDS` and the
+summary its ``scene_radius``. A pose the verification (:mod:`stdloc.localize.verify`)
+rejected counts as a failure in both stages; every row has its ``confidence`` and
+``verification_margin``.
 """
 
 from __future__ import annotations
@@ -36,8 +43,9 @@ from stdloc.data.frames import Frame
 from stdloc.geometry import pose_errors
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 
-__all__ = ["RECALL_THRESHOLDS", "evaluate_queries", "recall_curve", "stage_summary",
-           "write_evaluation"]
+__all__ = ["RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries", "jsonable",
+           "recall_curve", "scene_radius", "stage_summary", "summarize", "write_evaluation",
+           "write_json"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +58,28 @@ RECALL_THRESHOLDS: dict[str, tuple[float, float]] = {
 }
 
 
+#: name -> (translation threshold as a fraction of the scene radius, rotation in degrees):
+#: thresholds that mean the same on a 10 cm object and a 50 m facade.
+RELATIVE_THRESHOLDS: dict[str, tuple[float, float]] = {
+    "1pct_1deg": (0.01, 1.0),
+    "2pct_2deg": (0.02, 2.0),
+    "5pct_5deg": (0.05, 5.0),
+}
+
+
+def scene_radius(points: np.ndarray) -> float:
+    """Half the diagonal of the box holding the central 90 % of ``points`` # [N, 3] per axis.
+
+    The scale of :data:`RELATIVE_THRESHOLDS`: for an object-centric map, about the object's
+    radius; percentiles keep a few floaters from inflating it.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return math.nan
+    lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
+    return float(np.linalg.norm(hi - lo) / 2.0)
+
+
 def _errors(w2c: np.ndarray | None, gt: np.ndarray) -> tuple[float, float]:
     """(rotation deg, translation) or (inf, inf) for no pose."""
     if w2c is None:
@@ -58,18 +88,23 @@ def _errors(w2c: np.ndarray | None, gt: np.ndarray) -> tuple[float, float]:
 
 
 def stage_summary(rot_deg: Sequence[float], trans: Sequence[float],
-                  success: Sequence[bool]) -> dict[str, Any]:
-    """Medians, success rate and the recalls of :data:`RECALL_THRESHOLDS`."""
+                  success: Sequence[bool], radius: float | None = None) -> dict[str, Any]:
+    """Medians, success rate, the recalls of :data:`RECALL_THRESHOLDS` and, given the scene
+    radius, those of :data:`RELATIVE_THRESHOLDS` (``recall_relative``)."""
     r, t = np.asarray(rot_deg, float), np.asarray(trans, float)
     n = max(len(r), 1)
     med = (lambda x: float(np.median(x)) if len(x) else None)  # noqa: E731
-    return {
+    out = {
         "median_translation_error": med(t),
         "median_rotation_error_deg": med(r),
         "success_rate": float(np.sum(success)) / n,
         "recall": {name: float(np.sum((t <= tt) & (r <= rr))) / n
                    for name, (tt, rr) in RECALL_THRESHOLDS.items()},
     }
+    if radius is not None and math.isfinite(radius) and radius > 0:
+        out["recall_relative"] = {name: float(np.sum((t <= f * radius) & (r <= rr))) / n
+                                  for name, (f, rr) in RELATIVE_THRESHOLDS.items()}
+    return out
 
 
 def recall_curve(rot_deg: Sequence[float], trans: Sequence[float],
@@ -82,9 +117,14 @@ def recall_curve(rot_deg: Sequence[float], trans: Sequence[float],
 
 def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
     gt = frame.camera.w2c
-    rs, ts = _errors(result.sparse.pose.w2c, gt)
+    # a pose the verification rejected is no answer: it counts as a failure in every stage
+    rs, ts = _errors(result.sparse.pose.w2c if result.success else None, gt)
+    ver = result.verification
     row: dict[str, Any] = {"name": frame.name, "success": result.success,
-                           "reason": result.reason,
+                           "reason": result.reason, "confidence": result.confidence,
+                           "verification_margin": ver.margin if ver is not None else math.nan,
+                           "verification_coverage": (ver.coverage if ver is not None
+                                                     else math.nan),
                            "sparse_rotation_error_deg": rs, "sparse_translation_error": ts,
                            "sparse_inliers": result.sparse.pose.num_inliers,
                            "sparse_matches": int(len(result.sparse.match_landmarks))}
@@ -98,43 +138,65 @@ def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
     return row
 
 
-def evaluate_queries(localizer: Localizer, frames: Sequence[Frame],
-                     progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Localize ``frames`` (with GT poses); per-query rows and the summary dict."""
+def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bool = True,
+                     radius: float | None = None, *, dense: bool | None = None
+                     ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Localize ``frames`` (with GT poses); per-query rows and the summary dict.
+
+    ``radius``: the scene radius of the relative recalls (default: :func:`scene_radius` of
+    the map's Gaussian centres). ``dense``: summarise the dense stage (default: whether
+    ``localizer.config.dense`` is set). Other localizers with the same ``localize(image_path,
+    camera) -> LocalizationResult`` (e.g. :mod:`stdloc.baselines`) pass both.
+    """
+    if radius is None:
+        radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
+    if dense is None:
+        dense = localizer.config.dense is not None
     rows = []
     for frame in tqdm(frames, desc="localize", unit="query", disable=not progress):
         result = localizer.localize(frame.image_path, frame.camera)
         rows.append(_row(frame, result))
-    return rows, summarize(rows, dense=localizer.config.dense is not None)
+    return rows, summarize(rows, dense=dense, radius=radius)
 
 
-def summarize(rows: Sequence[dict[str, Any]], dense: bool) -> dict[str, Any]:
+def summarize(rows: Sequence[dict[str, Any]], dense: bool,
+              radius: float | None = None) -> dict[str, Any]:
     """The ``summary.json`` dict of per-query rows (module docstring)."""
     summary: dict[str, Any] = {
         "num_queries": len(rows),
+        "scene_radius": radius,
         "sparse": stage_summary([r["sparse_rotation_error_deg"] for r in rows],
                                 [r["sparse_translation_error"] for r in rows],
-                                [r["success"] for r in rows]),
+                                [r["success"] for r in rows], radius),
     }
     if dense:
         rot = [r.get("dense_rotation_error_deg", math.inf) for r in rows]
         trans = [r.get("dense_translation_error", math.inf) for r in rows]
-        summary["dense"] = stage_summary(rot, trans, [bool(r.get("dense_refined")) for r in rows])
-    keys = TIMING_KEYS if dense else TIMING_KEYS[:4] + ("total",)
+        summary["dense"] = stage_summary(rot, trans, [bool(r.get("dense_refined")) for r in rows],
+                                         radius)
+    keys = TIMING_KEYS if dense else TIMING_KEYS[:4] + TIMING_KEYS[-2:]
     summary["timing_ms"] = {k: float(np.median([r[f"ms_{k}"] for r in rows])) if rows else None
                             for k in keys}
     return summary
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
     """inf/NaN -> None (strict JSON), recursively."""
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     return x
+
+
+def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
+    """Write ``obj`` as strict JSON (inf/NaN as null) atomically, creating the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(jsonable(obj), indent=1))
+    return path
 
 
 def write_evaluation(output: str | os.PathLike[str], rows: Sequence[dict[str, Any]],
@@ -149,6 +211,6 @@ def write_evaluation(output: str | os.PathLike[str], rows: Sequence[dict[str, An
     for r in rows:
         writer.writerow(r)
     atomic_write_text(out / "queries.csv", buf.getvalue())
-    atomic_write_text(out / "queries.json", json.dumps(_jsonable(list(rows)), indent=1))
-    atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2))
+    atomic_write_text(out / "queries.json", json.dumps(jsonable(list(rows)), indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(jsonable(summary), indent=2))
     return out

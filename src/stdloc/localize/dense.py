@@ -136,8 +136,12 @@ class DenseConfig:
             iteration. MNN always returns matches, even between unrelated feature maps; a
             correct alignment makes many of them agree with one pose, chance does not.
             Measured with the default threshold: random query features 1-2 % inliers,
-            correct alignments 14-60 % at fine 320 and 32-71 % at 160, hence 0.1 (0.2
-            rejected a correct first iteration at 320).
+            correct alignments 14-60 % at fine 320 and 32-71 % at 160 on the demo room, but
+            6.5-9.2 % for the first iteration of 3 of the 9 temple-ring queries whose sparse
+            pose was 7-14 cm off (0.1 stopped them there; their refined errors are
+            0.3-0.9 cm). Hence 0.05 (was 0.1; 0.2 rejected a correct first iteration at
+            320); the final pose is checked against the whole query by the Localizer's
+            verification, which is what rejects chance poses.
         ransac: PnP RANSAC settings (default :data:`TUNED_DENSE_RANSAC`: 4 px at 640,
             100-1,000 iterations; the paper's is :data:`~stdloc.localize.pnp.DENSE_RANSAC`,
             8 px). With ``reference_longest_edge`` set, ``max_reproj_error`` is in pixels of
@@ -193,7 +197,7 @@ class DenseConfig:
     iterations: int = 4
     min_matches: int = 20
     min_inliers: int = 20
-    min_inlier_ratio: float = 0.1
+    min_inlier_ratio: float = 0.05
     ransac: RansacConfig = TUNED_DENSE_RANSAC
     reference_longest_edge: int | None = 640
     min_reproj_error: float = 1.0

@@ -22,6 +22,7 @@ keeps the last good pose and says so in ``dense_reason``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -42,6 +43,7 @@ from stdloc.geometry import rotmat_to_quat
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse
+from stdloc.localize.verify import Verification, VerifyConfig, texture_mask, verify_pose
 from stdloc.mapdir import MapFormatError, load_map
 
 __all__ = ["LocalizationResult", "Localizer", "LocalizerConfig", "TIMING_KEYS", "load_image"]
@@ -50,7 +52,7 @@ logger = logging.getLogger(__name__)
 
 #: The per-module times of the paper's appendix table, in milliseconds.
 TIMING_KEYS = ("feature_extraction", "detector", "sparse_matching", "sparse_pnp",
-               "rasterization", "dense_matching", "dense_pnp", "total")
+               "rasterization", "dense_matching", "dense_pnp", "verification", "total")
 
 
 @dataclass(frozen=True)
@@ -65,12 +67,24 @@ class LocalizerConfig:
         upsample_fine: let the dense stage's fine resolution exceed the query image's own
             size (the image is upsampled). Off by default: the fine side is then
             ``min(dense.fine_longest_edge, image longest side)``.
+        max_fine_factor: the dense stage's fine side is at most this many times the map's
+            working resolution (a map trained at 320 px holds no detail a 1,600 px render
+            could match; an 800 px query against a 200 px map is matched at 200 px, not 800).
+            None: no bound. Default 1: matching at the map's own resolution was both more
+            accurate and 2-4x faster than at twice it on the object scene (0.56 vs 1.23 cm)
+            and temple-ring (0.37 vs 0.91 cm); see docs/tuning.md. The rule is
+            ``fine = min(dense.fine_longest_edge, image side (unless upsample_fine),
+            max_fine_factor x map side)``.
+        verify: acceptance of the final pose (:mod:`stdloc.localize.verify`): the map
+            rendered there must agree with the query's features beyond chance.
     """
 
     sparse_longest_edge: int | None = None
     sparse: SparseConfig = field(default_factory=SparseConfig)
     dense: DenseConfig | None = field(default_factory=DenseConfig)
     upsample_fine: bool = False
+    max_fine_factor: float | None = 1.0
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,12 +92,14 @@ class LocalizationResult:
     """The pose of one query and how it was found.
 
     Attributes:
-        success: a pose was found (sparse stage succeeded).
+        success: a pose was found (sparse stage succeeded and the pose was verified).
         reason: why not ("" on success).
         w2c: final world-to-camera pose, None on failure. # [4, 4]
         sparse: the sparse stage.
         dense: the dense stage (None if disabled or not run).
         timing_ms: :data:`TIMING_KEYS` -> milliseconds.
+        verification: the check of the final pose (None if the sparse stage failed or
+            verification is disabled).
     """
 
     success: bool
@@ -92,6 +108,14 @@ class LocalizationResult:
     sparse: SparseResult
     dense: DenseResult | None
     timing_ms: dict[str, float]
+    verification: Verification | None = None
+
+    @property
+    def confidence(self) -> float:
+        """In [0, 1]: the verification's confidence (0 on failure, 1 if not verified)."""
+        if not self.success:
+            return 0.0
+        return 1.0 if self.verification is None else self.verification.confidence
 
     @property
     def sparse_w2c(self) -> np.ndarray | None:
@@ -100,6 +124,7 @@ class LocalizationResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: pose (4x4, wxyz quaternion + translation), inliers, timings."""
         out: dict[str, Any] = {"success": self.success, "reason": self.reason,
+                               "confidence": self.confidence,
                                **_pose_dict(self.w2c),
                                "sparse": {"success": self.sparse.pose.success,
                                           "reason": self.sparse.pose.reason,
@@ -110,6 +135,8 @@ class LocalizationResult:
                                "timing_ms": dict(self.timing_ms)}
         if self.dense is not None:
             out["dense"] = self.dense.to_dict()
+        if self.verification is not None:
+            out["verification"] = self.verification.to_dict()
         out["num_inliers"] = (self.dense.num_inliers if self.dense is not None
                               and self.dense.refined else self.sparse.pose.num_inliers)
         return out
@@ -133,7 +160,7 @@ def _as_image(image: torch.Tensor | np.ndarray | str | os.PathLike[str]) -> torc
     """Path, uint8 or float array -> float32 RGB in [0, 1]. # [H, W, 3]"""
     if isinstance(image, (str, os.PathLike)):
         return load_image(image)
-    t = torch.as_tensor(np.asarray(image) if not isinstance(image, torch.Tensor) else image)
+    t = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.array(image))
     if t.dim() != 3 or t.shape[2] != 3:
         raise ValueError(f"query image must be [H, W, 3] RGB, got shape {tuple(t.shape)}")
     return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
@@ -190,6 +217,12 @@ class Localizer:
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
                    device=device)
 
+    def _verify(self, desc: torch.Tensor, image: torch.Tensor, camera: Camera,
+                w2c: np.ndarray) -> Verification:
+        """:func:`verify_pose` of ``w2c`` with this map and config."""
+        return verify_pose(self.gaussians, desc, self.extractor.stride, image, camera, w2c,
+                           self.config.verify)
+
     @torch.no_grad()
     def _extract(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Descriptors # [D, h, w] and score map # [hs, ws] (or None) of an image # [H, W, 3]."""
@@ -234,11 +267,16 @@ class Localizer:
         longest = self.config.sparse_longest_edge or self.map_longest_edge
         cam_s = camera.with_longest_edge(longest) if longest else camera
         t0 = time.perf_counter()
-        desc, scores = self._extract(_resize(img, cam_s.width, cam_s.height))
+        img_s = _resize(img, cam_s.width, cam_s.height)
+        desc, scores = self._extract(img_s)
         timing["feature_extraction"] = 1e3 * (time.perf_counter() - t0)
+        vcfg = self.config.verify
+        textured = (texture_mask(img_s, tuple(desc.shape[1:]), vcfg.min_texture)
+                    if vcfg.min_texture > 0 else None)
         sparse = localize_sparse(desc, self.extractor.stride, cam_s, self._landmark_features,
                                  self.landmarks.positions, self.config.sparse,
-                                 detector=self.detector, score_map=scores)
+                                 detector=self.detector, score_map=scores,
+                                 keypoint_mask=textured)
         timing.update(sparse.timing_ms)
         if not sparse.success:
             timing["total"] = 1e3 * (time.perf_counter() - t_start)
@@ -251,6 +289,8 @@ class Localizer:
             fine = dcfg.fine_longest_edge
             if not self.config.upsample_fine:
                 fine = min(fine, max(camera.width, camera.height))
+            if self.config.max_fine_factor is not None and self.map_longest_edge:
+                fine = min(fine, round(self.config.max_fine_factor * self.map_longest_edge))
             cam_f = camera.with_longest_edge(fine)
             if (cam_f.width, cam_f.height) == (cam_s.width, cam_s.height):
                 desc_f = desc
@@ -262,5 +302,22 @@ class Localizer:
             for key in ("rasterization", "dense_matching", "dense_pnp"):
                 timing[key] = dense.timing_ms.get(key, 0.0)
             w2c = dense.w2c
+        verification = None
+        if self.config.verify.enabled:
+            verification = self._verify(desc, img_s, cam_s, w2c)
+            if not verification.accepted and dense is not None and dense.refined:
+                # the dense stage may have walked away from a good sparse pose: keep the
+                # sparse pose when it passes where the refined one does not
+                fallback = self._verify(desc, img_s, cam_s, sparse.pose.w2c)
+                fallback = dataclasses.replace(fallback, ms=fallback.ms + verification.ms)
+                if fallback.accepted:
+                    logger.debug("dense pose rejected (%s); keeping the sparse pose",
+                                 verification.reason)
+                    w2c, verification = sparse.pose.w2c, fallback
+                    dense = dataclasses.replace(dense, w2c=w2c.copy(), refined=False)
+            timing["verification"] = verification.ms
         timing["total"] = 1e3 * (time.perf_counter() - t_start)
-        return LocalizationResult(True, "", w2c, sparse, dense, timing)
+        if verification is not None and not verification.accepted:
+            return LocalizationResult(False, f"verification: {verification.reason}", None,
+                                      sparse, dense, timing, verification)
+        return LocalizationResult(True, "", w2c, sparse, dense, timing, verification)

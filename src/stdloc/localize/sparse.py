@@ -154,8 +154,9 @@ def match_landmarks(query: torch.Tensor, landmarks: torch.Tensor, method: str = 
 
 def _keypoints(descriptors: torch.Tensor, stride: int, detector: SceneDetector | None,
                score_map: torch.Tensor | None, config: SparseConfig,
-               scale: float = 1.0) -> Keypoints:
-    """Keypoints from the scene detector or the extractor's score map (NMS radius x scale)."""
+               scale: float = 1.0, mask: torch.Tensor | None = None) -> Keypoints:
+    """Keypoints from the scene detector or the extractor's score map (NMS radius x scale),
+    only where ``mask`` # [h', w'] bool (any size; nearest-resized) allows."""
     if config.keypoints == "scene":
         if detector is None:
             raise ValueError("SparseConfig.keypoints='scene' needs the scene-specific detector "
@@ -174,6 +175,12 @@ def _keypoints(descriptors: torch.Tensor, stride: int, detector: SceneDetector |
     if config.max_keypoints is not None:
         k = config.max_keypoints
     radius = max(1, round(radius * scale)) if radius > 0 else 0
+    if mask is not None:
+        if tuple(mask.shape) != tuple(heat.shape):
+            mask = torch.nn.functional.interpolate(mask[None, None].float(),
+                                                   size=tuple(heat.shape),
+                                                   mode="nearest-exact")[0, 0] > 0.5
+        heat = torch.where(mask.to(heat.device), heat, torch.zeros_like(heat))
     kp = nms_topk(heat, radius, k, threshold, score_stride)
     if score_stride != stride:  # score map finer than the descriptors: index the coarse map
         ij = (kp.xy / stride).floor().long()
@@ -237,7 +244,8 @@ def localize_sparse(descriptors: torch.Tensor, stride: int, camera: Camera,
                     landmark_features: torch.Tensor, landmark_positions: np.ndarray,
                     config: SparseConfig = SparseConfig(), *,
                     detector: SceneDetector | None = None,
-                    score_map: torch.Tensor | None = None) -> SparseResult:
+                    score_map: torch.Tensor | None = None,
+                    keypoint_mask: torch.Tensor | None = None) -> SparseResult:
     """Estimate a query pose from its descriptor map and the map's landmarks.
 
     Args:
@@ -249,6 +257,8 @@ def localize_sparse(descriptors: torch.Tensor, stride: int, camera: Camera,
         config: the stage settings.
         detector: the scene-specific detector (``keypoints="scene"``).
         score_map: the extractor's score map (``keypoints="extractor"``). # [hs, ws]
+        keypoint_mask: where keypoints may lie (e.g. the query's textured pixels; None:
+            anywhere). # [h', w'] bool
 
     Returns:
         The :class:`SparseResult`; ``result.pose.success`` is False (with a reason and no
@@ -260,7 +270,7 @@ def localize_sparse(descriptors: torch.Tensor, stride: int, camera: Camera,
                          f"{camera.width}x{camera.height} camera at stride {stride}")
     scale, threshold = config.scaled(max(camera.width, camera.height))
     t0 = time.perf_counter()
-    kp = _keypoints(descriptors, stride, detector, score_map, config, scale)
+    kp = _keypoints(descriptors, stride, detector, score_map, config, scale, keypoint_mask)
     t1 = time.perf_counter()
     qdesc = sample_descriptors(descriptors, kp.ij)
     qi, li, sim = match_landmarks(qdesc, landmark_features.to(qdesc.device), config.matching,

@@ -1,0 +1,74 @@
+"""False positives and true positives of the pose verification, per map.
+
+For each ``--case MAP_DIR:DATA_DIR``: ``--num`` seeded images that must fail
+(:func:`stdloc.rejection.negative_images`: noise, smooth noise, blank, photos of the other
+cases' scenes, mirrored photos of the map's own scene) and the dataset's queries, which
+should succeed. Prints a table and writes JSON with every row (verification margin, coverage,
+confidence), the material the thresholds of :class:`stdloc.localize.verify.VerifyConfig` are
+calibrated on (docs/tuning.md).
+
+    python benchmarks/rejection.py --case stdloc_demo/map:stdloc_demo/data \
+        --case maps/temple:../shared/realdata/temple-ring --num 100 --json outputs/rejection.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from stdloc.data.formats import load_dataset
+from stdloc.evaluate import write_json
+from stdloc.localize import Localizer
+from stdloc.rejection import rejection_report
+
+
+def _image_dir(data_dir: Path) -> Path:
+    return data_dir / "images" if (data_dir / "images").is_dir() else data_dir
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--case", action="append", required=True, help="MAP_DIR:DATA_DIR")
+    p.add_argument("--foreign", action="append", type=Path, default=[],
+                   help="more folders of photos of other scenes (negatives for every map)")
+    p.add_argument("--num", type=int, default=100, help="negatives per map")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-verify", action="store_true",
+                   help="accept every PnP pose (the paper's rule), for comparison")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    from stdloc.rejection import negative_images
+
+    cases = [tuple(Path(x) for x in c.split(":", 1)) for c in args.case]
+    results = {}
+    for i, (map_dir, data_dir) in enumerate(cases):
+        scene = load_dataset(data_dir)
+        queries = scene.split("test")
+        others = [_image_dir(d) for j, (_, d) in enumerate(cases) if j != i]
+        others += [d for d in args.foreign if d.resolve() != _image_dir(data_dir).resolve()]
+        negs = negative_images(queries[0].camera, args.num, seed=args.seed + i,
+                               foreign=others, own=[_image_dir(data_dir)])
+        from stdloc.localize import LocalizerConfig
+        from stdloc.localize.verify import VerifyConfig
+
+        config = LocalizerConfig(verify=VerifyConfig(enabled=not args.no_verify))
+        if args.no_verify:  # still compute the statistics, accept everything
+            config = LocalizerConfig(verify=VerifyConfig(min_margin=-2.0, min_coverage=0.0))
+        loc = Localizer.from_map(map_dir, config)
+        rep = rejection_report(loc, negs, queries[0].camera, queries, progress=True)
+        results[str(map_dir)] = rep
+        n, q = rep["negatives"], rep["positives"]
+        print(f"{map_dir}: negatives accepted {n['accepted']}/{n['num']} "
+              f"(max margin {n['max_margin']}), by kind {n['by_kind']}; "
+              f"queries accepted {q['accepted']}/{q['num']} (min margin {q['min_margin']})")
+        print("  accepted negatives:", n["accepted_labels"][:10])
+    if args.json is not None:
+        write_json(args.json, results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
