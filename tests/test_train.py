@@ -612,8 +612,9 @@ def test_training_without_points_is_a_clear_error(tiny_synthetic_dataset: Path,
                                                   tmp_path: Path) -> None:
     scene = load_synthetic(tiny_synthetic_dataset)
     no_points = dataclasses.replace(scene, points=PointCloud(np.zeros((0, 3)), np.zeros((0, 3))))
-    with pytest.raises(ValueError, match="no SfM point cloud"):
-        train_gaussians(no_points, tmp_path, tiny_config(), extractor=alike_t, progress=False)
+    with pytest.raises(ValueError, match="the dataset has no point cloud .init='dataset'"):
+        train_gaussians(no_points, tmp_path, tiny_config(init="dataset"), extractor=alike_t,
+                        progress=False)
     with pytest.raises(ValueError, match="config names 'alike-n'"):
         train_gaussians(scene, tmp_path, tiny_config(extractor="alike-n"), extractor=alike_t,
                         progress=False)

@@ -75,15 +75,36 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    help="named mapping settings (cpu-quick, paper)")
     p.add_argument("--longest-edge", type=int, default=None,
                    help="working resolution: longest image side in pixels (K rescaled)")
+    p.add_argument("--init", choices=["auto", "dataset", "triangulate", "random"],
+                   default=None,
+                   help="initial points: the dataset's, triangulated from the posed images, "
+                        "or random (default auto: dataset, else triangulate, else random)")
+    p.add_argument("--background", default=None,
+                   help="training background r,g,b in [0, 1] (default: the dataset's, e.g. "
+                        "white for Blender RGBA; else black)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_dataset_args(p)
     p.set_defaults(func=_run_map)
 
 
+def _parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != n:
+        raise ValueError(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
 def _run_map(args: argparse.Namespace) -> int:
     from stdloc.mapping.pipeline import STAGES, build_map, get_map_preset
 
-    overrides = {} if args.longest_edge is None else {"longest_edge": args.longest_edge}
+    overrides: dict = {} if args.longest_edge is None else {"longest_edge": args.longest_edge}
+    if args.init is not None:
+        overrides["init"] = args.init
+    if args.background is not None:
+        overrides["background"] = _parse_floats(args.background, 3, "--background")
     config = get_map_preset(args.preset, **overrides)
     stages = STAGES if args.stage == "all" else STAGES[:STAGES.index(args.stage) + 1]
     build_map(_scene(args), args.map_dir, config, stages=stages,
@@ -147,11 +168,7 @@ def _run_localize(args: argparse.Namespace) -> int:
         with Image.open(path) as im:
             width, height = im.size
         if args.intrinsics is not None:
-            try:
-                fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(","))
-            except ValueError as err:
-                raise ValueError(f"--intrinsics: expected fx,fy,cx,cy, got "
-                                 f"{args.intrinsics!r}") from err
+            fx, fy, cx, cy = _parse_floats(args.intrinsics, 4, "--intrinsics (fx,fy,cx,cy)")
             camera = Camera.from_params(fx, fy, cx, cy, width, height)
         else:
             camera = read_cameras_text(args.cameras, args.camera_id)
@@ -169,10 +186,18 @@ def _run_localize(args: argparse.Namespace) -> int:
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="localize the held-out queries of a dataset with GT")
-    p.add_argument("map_dir", type=Path)
+    p.add_argument("map_dir", type=Path,
+                   help="the stdloc map; with --method sift-pnp, the folder for the "
+                        "baseline's SIFT database and triangulated model (built if absent)")
     p.add_argument("data_dir", type=Path)
     p.add_argument("--output", type=Path, required=True, help="folder for CSV/JSON results")
     p.add_argument("--split", default="test", help="which split holds the queries")
+    p.add_argument("--method", choices=["stdloc", "sift-pnp"], default="stdloc",
+                   help="stdloc (default) or the classic SIFT + PnP baseline "
+                        "(stdloc.baselines.sift_pnp) on the same queries")
+    p.add_argument("--scene-radius", type=float, default=None,
+                   help="scene radius for the relative recalls (default: from the map's "
+                        "Gaussians, the central 90 %% of their centres)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     _add_localizer_args(p)
     _add_dataset_args(p)
@@ -183,11 +208,21 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from stdloc.evaluate import evaluate_queries, write_evaluation
     from stdloc.localize import Localizer
 
-    frames = _scene(args).split(args.split)
+    scene = _scene(args)
+    frames = scene.split(args.split)
     if not frames:
         raise ValueError(f"{args.data_dir}: no frames in split {args.split!r}")
-    localizer = Localizer.from_map(args.map_dir, _localizer_config(args))
-    rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress)
+    if args.method == "sift-pnp":
+        from stdloc.baselines import SiftPnPLocalizer, evaluate_sift_pnp
+
+        baseline = SiftPnPLocalizer.build(scene.split("train"), args.map_dir,
+                                          progress=not args.no_progress)
+        rows, summary = evaluate_sift_pnp(baseline, frames, progress=not args.no_progress)
+    else:
+        localizer = Localizer.from_map(args.map_dir, _localizer_config(args))
+        rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
+                                         radius=args.scene_radius)
+    summary["method"] = args.method
     write_evaluation(args.output, rows, summary)
     print(json.dumps(summary, indent=2))
     return 0

@@ -23,7 +23,7 @@ import json
 import logging
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -181,6 +181,7 @@ def export_blender(
     layout: str = "blender",
     alpha: Callable[[int, int], np.ndarray] | None = default_alpha,
     with_points: bool = False,
+    alphas: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, str]:
     """Write ``scene`` as a Blender or nerfstudio dataset.
 
@@ -194,6 +195,8 @@ def export_blender(
         alpha: ``(width, height) -> alpha [H, W] uint8`` making every image RGBA (the RGB
             is kept), or None to write RGB images.
         with_points: nerfstudio only: write ``points3D.ply`` and ``ply_file_path``.
+        alphas: per-frame alpha masks by frame name (``[H, W]`` uint8), used instead of
+            ``alpha`` for the frames they name (an object's silhouette, say).
 
     Returns:
         ``{frame name: exported image path relative to out_dir}``.
@@ -207,8 +210,9 @@ def export_blender(
         for i, f in enumerate(scene.split(split)):
             rel = f"{split}/r_{i}.png" if layout == "blender" else f"images/{split}_{i:04d}.png"
             rgb = read_rgb(f.image_path)
-            img = (np.concatenate([rgb, alpha(rgb.shape[1], rgb.shape[0])[..., None]], -1)
-                   if alpha is not None else rgb)
+            a = (alphas[f.name] if alphas is not None and f.name in alphas
+                 else alpha(rgb.shape[1], rgb.shape[0]) if alpha is not None else None)
+            img = np.concatenate([rgb, a[..., None]], -1) if a is not None else rgb
             buf = io.BytesIO()
             Image.fromarray(img).save(buf, format="PNG")
             atomic_write(out / rel, lambda fh, b=buf: fh.write(b.getvalue()))

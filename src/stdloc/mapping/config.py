@@ -87,7 +87,15 @@ class GaussianTrainConfig:
             pixels. 3DGS passes 20 but zeroes the radii just before testing them, so the test
             never fires there (gsplat disables it by default too); ``None`` (default) matches
             that effective behaviour. Screen sizes depend on resolution: scale with care.
-        background: RGB colour behind the Gaussians (3DGS default: black).
+        background: RGB colour in [0, 1] behind the Gaussians; None (default): the
+            dataset's (``Scene.info["background"]``: the colour a Blender/nerfstudio RGBA
+            set was composited on, white by default), else black (3DGS's default). Training
+            on the images' own background lets the Gaussians leave it empty, so no floaters
+            grow to paint a uniform white or black backdrop.
+        init: where the initial Gaussians come from (:mod:`stdloc.mapping.initialize`):
+            ``"auto"`` (the dataset's points, else triangulation with the known poses, else
+            random), ``"dataset"``, ``"triangulate"`` or ``"random"``.
+        num_random_points: number of points of a random initialisation.
         backend: render backend (:func:`stdloc.render.render`): ``"auto"``, ``"cpu"``,
             ``"torch"`` or ``"gsplat"``.
         checkpoint_every: write a resumable checkpoint every this many steps (0: never). Does
@@ -124,13 +132,16 @@ class GaussianTrainConfig:
     prune_opacity: float = 0.005
     prune_world_size: float = 0.1
     max_screen_size: float | None = None
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    background: tuple[float, float, float] | None = None
+    init: str = "auto"
+    num_random_points: int = 20_000
     backend: str = "auto"
     checkpoint_every: int = 5000
     log_every: int = 10
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "background", tuple(float(v) for v in self.background))
+        if self.background is not None:
+            object.__setattr__(self, "background", tuple(float(v) for v in self.background))
         bad = [f"{name}={getattr(self, name)!r}" for name, ok in self._checks().items() if not ok]
         if bad:
             raise ValueError(f"invalid GaussianTrainConfig values: {', '.join(bad)}")
@@ -163,7 +174,9 @@ class GaussianTrainConfig:
             "prune_opacity": 0.0 <= self.prune_opacity < 1.0,
             "prune_world_size": self.prune_world_size > 0.0,
             "max_screen_size": self.max_screen_size is None or self.max_screen_size > 0,
-            "background": len(self.background) == 3,
+            "background": self.background is None or len(self.background) == 3,
+            "init": self.init in ("auto", "dataset", "triangulate", "random"),
+            "num_random_points": self.num_random_points >= 100,
             "backend": self.backend in ("auto", "cpu", "torch", "gsplat"),
             "checkpoint_every": self.checkpoint_every >= 0,
             "log_every": self.log_every >= 1,
@@ -230,7 +243,8 @@ class GaussianTrainConfig:
             ValueError: unknown keys (named, with the valid ones) or invalid values.
         """
         _check_keys(data.keys(), "GaussianTrainConfig keys")
-        return cls(**{k: tuple(v) if k == "background" else v for k, v in data.items()})
+        return cls(**{k: tuple(v) if k == "background" and v is not None else v
+                      for k, v in data.items()})
 
     def to_json(self) -> str:
         """The config as an indented JSON string."""
@@ -243,6 +257,13 @@ class GaussianTrainConfig:
         if not isinstance(data, dict):
             raise ValueError(f"a GaussianTrainConfig JSON must be an object, got {type(data)}")
         return cls.from_dict(data)
+
+    def with_scene_background(self, scene_background: Any) -> GaussianTrainConfig:
+        """This config with ``background`` resolved: its own, the scene's, else black."""
+        if self.background is not None:
+            return self
+        bg = (0.0, 0.0, 0.0) if scene_background is None else tuple(scene_background)
+        return dataclasses.replace(self, background=bg)
 
     def result_dict(self) -> dict[str, Any]:
         """:meth:`to_dict` without the :data:`RUNTIME_FIELDS` (what a resumed run must match)."""

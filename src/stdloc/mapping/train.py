@@ -12,8 +12,9 @@ What happens, in order:
 2. The extractor's feature map of every image is computed once at that resolution and kept
    in memory as float16 (and, while training, on disk under ``MAP_DIR/cache/``, where a
    resumed run finds them; removed with the checkpoints unless ``keep_feature_cache``).
-3. Gaussians are initialised from the SfM points
-   (:meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
+3. Gaussians are initialised from the initial points (:mod:`stdloc.mapping.initialize`:
+   the dataset's SfM points, else points triangulated with the known poses, else random;
+   :meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
 4. Each step renders one training view (views in a random order, a new permutation per pass,
    as 3DGS) and minimises ``1.0 [(1 - 0.2) L1 + 0.2 D-SSIM](rgb) + 1.0 L1(features)``
    (:func:`~stdloc.mapping.losses.feature_gs_loss`) with Adam and the 3DGS schedules; then
@@ -42,6 +43,7 @@ Running it on a complete map with the same config returns at once.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -83,6 +85,7 @@ from stdloc.mapping.densify import (
     densify_and_prune,
     reset_opacity,
 )
+from stdloc.mapping.initialize import initial_points
 from stdloc.mapping.losses import (
     feature_cosine,
     feature_gs_loss,
@@ -397,6 +400,7 @@ class _TrainState:
     generator: torch.Generator
     view_queue: list[int]
     elapsed: float  # seconds spent in earlier (interrupted) runs of the loop
+    init: dict[str, Any] = dataclasses.field(default_factory=dict)  # how it was initialised
 
 
 def _scene_key(views: Sequence[TrainView]) -> str:
@@ -434,6 +438,7 @@ def _save_checkpoint(map_dir: Path, state: _TrainState, config: GaussianTrainCon
         "generator": state.generator.get_state(),
         "view_queue": list(state.view_queue),
         "elapsed": float(elapsed),
+        "init": json.dumps(state.init),
     }
     path = _checkpoint_dir(map_dir) / f"step_{state.step:07d}.pt"
     atomic_write(path, lambda f: torch.save(payload, f))
@@ -475,31 +480,26 @@ def _load_checkpoint(path: Path, config: GaussianTrainConfig, scene_key: str,
     gen = torch.Generator()
     gen.set_state(payload["generator"].cpu())
     return _TrainState(payload["step"], model, DensifyStats.from_state_dict(payload["stats"]),
-                       gen, list(payload["view_queue"]), float(payload["elapsed"]))
+                       gen, list(payload["view_queue"]), float(payload["elapsed"]),
+                       json.loads(payload.get("init", "{}")))
 
 
 # -- the training loop ---------------------------------------------------------------------------
 
 
-def _check_points(scene: Scene) -> None:
-    """Raise ``ValueError`` unless the scene has an SfM point cloud to initialise from."""
-    if scene.points is None or len(scene.points) < 2:
-        raise ValueError(
-            f"scene {scene.root} has no SfM point cloud (or fewer than 2 points): Feature "
-            "Gaussians are initialised from SfM points (the COLMAP model's points3D)")
-
-
 def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
-                   extent: float, device: torch.device) -> _TrainState:
-    """Gaussians from the SfM points, a fresh optimizer and generator."""
-    _check_points(scene)
+                   extent: float, device: torch.device, work_dir: Path) -> _TrainState:
+    """Gaussians from the initial points, a fresh optimizer and generator."""
+    points, record = initial_points(scene, config.init, work_dir, seed=config.seed,
+                                    num_random=config.num_random_points)
+    shutil.rmtree(work_dir, ignore_errors=True)  # the SIFT database is not needed any more
     gen = torch.Generator().manual_seed(config.seed)
     feature_seed = int(torch.randint(0, 2**62, (1,), generator=gen))
-    g = FeatureGaussians.from_point_cloud(scene.points, feature_dim, sh_degree=config.sh_degree,
+    g = FeatureGaussians.from_point_cloud(points, feature_dim, sh_degree=config.sh_degree,
                                           init_opacity=config.init_opacity,
                                           seed=feature_seed).to(device)
     model = TrainableGaussians(g, learning_rates(config, extent))
-    return _TrainState(0, model, DensifyStats.zeros(len(g), device), gen, [], 0.0)
+    return _TrainState(0, model, DensifyStats.zeros(len(g), device), gen, [], 0.0, record)
 
 
 def _next_view(state: _TrainState, num_views: int) -> int:
@@ -687,6 +687,7 @@ def train_gaussians(
             different config, or an extractor that does not match the config.
     """
     map_dir = Path(map_dir)
+    config = config.with_scene_background(scene.info.get("background"))
     if _existing_result(map_dir, config):
         logger.info("%s already holds Feature Gaussians trained with this config; skipping",
                     map_dir)
@@ -696,7 +697,6 @@ def train_gaussians(
     train_frames, test_frames = scene.split("train"), scene.split("test")
     if not train_frames:
         raise ValueError(f"scene {scene.root} has no training frames")
-    _check_points(scene)
     device = torch.device(device)
     extractor = _resolve_extractor(config, extractor, device)
     views = load_views(train_frames, config.longest_edge, device)
@@ -717,7 +717,8 @@ def train_gaussians(
         state = _load_checkpoint(ckpt, config, scene_key, extent, device)
         logger.info("resuming from %s (step %d of %d)", ckpt, state.step, config.steps)
     else:
-        state = _initial_state(scene, config, extractor.descriptor_dim, extent, device)
+        state = _initial_state(scene, config, extractor.descriptor_dim, extent, device,
+                               map_dir / CACHE_DIR / "triangulation")
     loop_seconds = _run_loop(state, views, targets, extractor.stride, config, extent, map_dir,
                              scene_key, progress, callback)
 
@@ -744,6 +745,7 @@ def train_gaussians(
         "feature_extraction_seconds": feature_seconds,
         "eval_seconds": time.perf_counter() - t_eval,
         "total_seconds": time.perf_counter() - t_start,
+        "init": state.init,
     }
     _write_map(map_dir, gaussians, extractor, config, views, center, extent, metrics)
     if cache_dir is not None and not keep_feature_cache:

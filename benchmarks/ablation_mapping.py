@@ -1,0 +1,97 @@
+"""Which mapping factor limits the accuracy on a scene: one map per variant, same queries.
+
+Each ``--variant NAME:key=value,key=value`` overrides fields of the ``cpu-quick`` Gaussian
+config (``longest_edge``, ``steps``, ``extractor``, ``densify_until``, ``sh_degree``, ...;
+see :class:`stdloc.mapping.config.GaussianTrainConfig`) and optionally the localizer with
+``dense.iterations=``, ``loc.max_fine_factor=``. Prints a table (dense and sparse medians,
+relative recall at (2 %, 2 deg), query PSNR, feature cosine, mapping minutes, ms/query) and
+writes JSON. Maps are kept under ``--work`` and reused.
+
+    python benchmarks/ablation_mapping.py --data ../shared/realdata/temple-ring \
+        --variant base: --variant res160:longest_edge=160 --json outputs/ablation_temple.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from stdloc.data.formats import load_dataset
+from stdloc.evaluate import evaluate_queries, write_json
+from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
+from stdloc.mapping.pipeline import build_map, get_map_preset
+
+
+def _value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_variant(spec: str) -> tuple[str, dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """``NAME:k=v,...`` -> (name, Gaussian overrides, dense overrides, localizer overrides)."""
+    name, _, rest = spec.partition(":")
+    gauss: dict[str, Any] = {}
+    dense: dict[str, Any] = {}
+    loc: dict[str, Any] = {}
+    for item in filter(None, rest.split(",")):
+        key, _, val = item.partition("=")
+        target = dense if key.startswith("dense.") else loc if key.startswith("loc.") else gauss
+        target[key.split(".", 1)[-1]] = _value(val)
+    return name, gauss, dense, loc
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--format", default="auto")
+    p.add_argument("--work", type=Path, default=Path("outputs/ablation_mapping"))
+    p.add_argument("--longest-edge", type=int, default=320, help="default working side")
+    p.add_argument("--variant", action="append", required=True)
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    scene = load_dataset(args.data, args.format)
+    queries = scene.split("test")
+    records = []
+    for spec in args.variant:
+        name, gauss, dense, loc = parse_variant(spec)
+        config = get_map_preset("cpu-quick", **{"longest_edge": args.longest_edge, **gauss})
+        map_dir = args.work / args.data.name / name
+        t0 = time.perf_counter()
+        build_map(scene, map_dir, config, progress=False)
+        meta = json.loads((map_dir / "map.json").read_text())
+        metrics = meta["stages"]["gaussians"]["metrics"]
+        lcfg = LocalizerConfig(dense=dataclasses.replace(DenseConfig(), **dense), **loc)
+        rows, summary = evaluate_queries(Localizer.from_map(map_dir, lcfg), queries,
+                                         progress=False)
+        records.append({"variant": name, "overrides": {**gauss, **dense, **loc},
+                        "map_seconds_this_run": time.perf_counter() - t0,
+                        "train_seconds": metrics["train_seconds"],
+                        "query_psnr": metrics["query_psnr"],
+                        "query_feature_cosine": metrics["query_feature_cosine"],
+                        "num_gaussians": metrics["num_gaussians"], "summary": summary})
+        d, s = summary["dense"], summary["sparse"]
+        print(f"{name:14s} dense {100 * d['median_translation_error']:.2f} cm / "
+              f"{d['median_rotation_error_deg']:.2f} deg, 2%/2deg "
+              f"{100 * d.get('recall_relative', {}).get('2pct_2deg', float('nan')):.0f} %, "
+              f"refined {100 * d['success_rate']:.0f} % | sparse "
+              f"{100 * s['median_translation_error']:.2f} cm | PSNR {metrics['query_psnr']:.2f} "
+              f"cos {metrics['query_feature_cosine']:.3f} | train "
+              f"{metrics['train_seconds'] / 60:.1f} min | {summary['timing_ms']['total']:.0f} "
+              "ms/query", flush=True)
+    if args.json is not None:
+        write_json(args.json, records)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,685 @@
+"""Point triangulation from posed images: SIFT, pose-chosen pairs, COLMAP's point triangulator.
+
+:func:`triangulate_frames` builds a sparse 3D point cloud for frames whose poses and intrinsics
+are known and stay fixed (hloc's "triangulation from a reference model", here for frames
+without any points), through ``pycolmap`` (4.x API)::
+
+    frames --SIFT--> database.db (cameras, trivial rigs/frames, images, keypoints, descriptors)
+           --pairs from the poses--> mutual-NN + ratio matches
+           --epipolar check with the known poses--> two-view geometries
+           --pycolmap.triangulate_points (poses and intrinsics fixed)--> filter --> points
+
+Steps and their choices:
+
+* Features: COLMAP's SIFT (``pycolmap.FeatureExtractor``, CPU) on the grey image resized so
+  that its longest side is at most ``max_image_size`` (never upsampled); keypoints are mapped
+  back to the image's native resolution. Like stdloc, COLMAP puts pixel centres at +0.5, so
+  keypoints, ``Camera.K`` and the model share one convention.
+* Pairs (:func:`select_pairs`): for each image its ``pairs_per_image`` nearest other images
+  under ``d / d_nn + angle / angle_nn`` (camera-centre distance and optical-axis angle, each in
+  units of its median nearest-neighbour value, so the score is scale-free); pairs whose optical
+  axes differ by more than 90 degrees are never matched.
+* Matching (:func:`match_descriptors`): COLMAP's SIFT matching rule (angle between descriptors,
+  ratio test 0.8 and cross check in both directions, max angle 0.7 rad) computed with matrix
+  products in torch; on a temple-ring pair it returns exactly COLMAP's matches.
+  ``pycolmap.match_image_pairs`` implements the same rule with pair lists, but its CPU
+  matcher took 13 s for one 9k x 9k pair on two cores, against under a second here.
+* Verification: with known poses no two-view model has to be estimated (hloc's default for
+  triangulation, ``geometric_verification``): a match is kept when both keypoints lie within
+  ``max_reproj_error_px`` of the epipolar lines the poses predict; pairs keeping fewer than
+  ``min_num_matches`` are dropped.
+* Triangulation: ``pycolmap.triangulate_points`` on a ``Reconstruction`` with the given
+  ``PINHOLE`` cameras and poses (image ids equal the database's), intrinsics and poses held
+  fixed (its bundle adjustment moves only points). Then every point whose largest
+  reprojection error exceeds ``max_reproj_error_px`` or whose largest triangulation angle is
+  below ``min_tri_angle_deg`` is removed; colours are the mean image colour at the point's
+  observations.
+
+The ``work_dir`` holds ``database.db`` and ``sparse/`` (the filtered binary model); both are
+rebuilt on every call. Same frames and config give the same points (no RANSAC in the
+verification, COLMAP seeded with ``seed``; tested).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from stdloc.cameras import Camera
+from stdloc.configs import ConfigDict
+from stdloc.data.frames import Frame, PointCloud
+
+__all__ = [
+    "SiftFeatures",
+    "TriangulationConfig",
+    "TriangulationResult",
+    "descriptor_tensor",
+    "extract_sift",
+    "match_descriptors",
+    "point3d_ids_per_keypoint",
+    "select_pairs",
+    "sift_extractor",
+    "triangulate_frames",
+]
+
+logger = logging.getLogger(__name__)
+
+#: COLMAP stores SIFT descriptors as ``round(512 * d)`` of unit-length float descriptors.
+_DESCRIPTOR_SCALE = 512.0
+
+
+@dataclass(frozen=True)
+class TriangulationConfig(ConfigDict):
+    """Settings of :func:`triangulate_frames`.
+
+    Attributes:
+        max_image_size: longest image side SIFT runs at (larger images are downscaled).
+        max_num_features: SIFT features kept per image (COLMAP counts them before extra
+            orientations, so an image may get somewhat more).
+        pairs_per_image: nearest images (by pose) each image is matched with.
+        min_tri_angle_deg: points whose largest triangulation angle is smaller are removed.
+        max_reproj_error_px: largest reprojection error a kept point may have (native pixels);
+            also the epipolar tolerance of the match verification.
+        seed: seed of COLMAP's triangulator and bundle adjustment.
+        num_threads: threads of COLMAP's SIFT and triangulation (the descriptor matching
+            runs on one torch thread: :func:`match_descriptors`).
+        max_ratio: ratio test of the descriptor matching (COLMAP's 0.8).
+        max_distance: largest descriptor angle of a match in radians (COLMAP's 0.7).
+        min_num_matches: verified matches a pair needs to enter triangulation (COLMAP's 15).
+        min_num_points: fewer triangulated points than this is an error.
+        keep_two_view_tracks: also triangulate points seen in only two images (COLMAP's
+            ``ignore_two_view_tracks=False``). COLMAP drops them in SfM, where poses are
+            uncertain; with known poses they pass the same epipolar, reprojection and angle
+            checks. On the 320x240 synthetic room (24 views) they take the map from 1.1k to
+            4.1k points and the SIFT + PnP baseline from 4 of 6 queries within 2 cm to all
+            six within 3 mm.
+    """
+
+    max_image_size: int = 1024
+    max_num_features: int = 8192
+    pairs_per_image: int = 10
+    min_tri_angle_deg: float = 1.5
+    max_reproj_error_px: float = 4.0
+    seed: int = 0
+    num_threads: int = 2
+    max_ratio: float = 0.8
+    max_distance: float = 0.7
+    min_num_matches: int = 15
+    min_num_points: int = 50
+    keep_two_view_tracks: bool = True
+
+    def __post_init__(self) -> None:
+        checks = {
+            "max_image_size": self.max_image_size > 0,
+            "max_num_features": self.max_num_features > 0,
+            "pairs_per_image": self.pairs_per_image >= 1,
+            "min_tri_angle_deg": 0.0 < self.min_tri_angle_deg < 90.0,
+            "max_reproj_error_px": self.max_reproj_error_px > 0.0,
+            "num_threads": self.num_threads >= 1,
+            "max_ratio": 0.0 < self.max_ratio <= 1.0,
+            "max_distance": self.max_distance > 0.0,
+            "min_num_matches": self.min_num_matches >= 1,
+            "min_num_points": self.min_num_points >= 1,
+        }
+        bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid TriangulationConfig values: {', '.join(bad)}")
+
+
+@dataclass(frozen=True, eq=False)
+class SiftFeatures:
+    """SIFT features of one image at its native resolution.
+
+    Attributes:
+        keypoints: ``x, y, a11, a12, a21, a22`` (position with pixel centres at +0.5 and the
+            affine shape, COLMAP's layout). # [N, 6] float32
+        descriptors: COLMAP's uint8 SIFT descriptors. # [N, 128] uint8
+        width: image width in pixels.
+        height: image height in pixels.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    width: int
+    height: int
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    @property
+    def xy(self) -> np.ndarray:
+        """Keypoint positions. # [N, 2] float64"""
+        return self.keypoints[:, :2].astype(np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class TriangulationResult:
+    """Output of :func:`triangulate_frames`.
+
+    Attributes:
+        points: the filtered points with colours in [0, 1].
+        reconstruction: cameras, fixed poses, every image's SIFT keypoints as ``points2D``
+            and the points with their tracks (``Image.points2D[k].point3D_id`` says which
+            point keypoint ``k`` observes). Image ``i + 1`` is ``frames[i]``.
+        database_path: the COLMAP database (same image ids, keypoints and descriptors).
+        pairs: the matched image pairs as 0-based frame indices ``(i, j)``, ``i < j``.
+        stats: ``num_images``, ``num_pairs``, ``num_verified_pairs``, ``num_points``,
+            ``mean_track_length``, ``mean_reprojection_error_px``, ``seconds``.
+    """
+
+    points: PointCloud
+    reconstruction: pycolmap.Reconstruction
+    database_path: Path
+    pairs: list[tuple[int, int]]
+    stats: dict[str, Any]
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the previous number."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def sift_extractor(max_num_features: int, num_threads: int) -> pycolmap.FeatureExtractor:
+    """COLMAP's CPU SIFT extractor with default settings except the feature count."""
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = num_threads
+    options.sift.max_num_features = max_num_features
+    return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+
+
+def extract_sift(image: str | os.PathLike[str] | np.ndarray, max_image_size: int = 1024,
+                 max_num_features: int = 8192, num_threads: int = 2,
+                 extractor: pycolmap.FeatureExtractor | None = None) -> SiftFeatures:
+    """COLMAP SIFT of one image, downscaled to ``max_image_size`` and mapped back.
+
+    Args:
+        image: an image file, or RGB / grey pixels (uint8, or float in [0, 1]).
+            # [H, W, 3] or [H, W]
+        max_image_size: the longest side SIFT sees (never upsampled).
+        max_num_features: features kept at most.
+        num_threads: extractor threads (ignored when ``extractor`` is given).
+        extractor: a reusable extractor (:func:`sift_extractor`).
+
+    Returns:
+        :class:`SiftFeatures` in the image's native pixel coordinates.
+
+    Raises:
+        FileNotFoundError: ``image`` is a path that does not exist.
+        ValueError: the pixel array has a wrong shape.
+    """
+    if isinstance(image, (str, os.PathLike)):
+        path = Path(image)
+        if not path.is_file():
+            raise FileNotFoundError(f"image file not found: {path}")
+        with Image.open(path) as im:
+            grey = im.convert("L")
+    else:
+        arr = np.asarray(image)
+        if arr.ndim == 3 and arr.shape[2] == 3:
+            arr = arr.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        elif arr.ndim != 2:
+            raise ValueError(f"image must be [H, W, 3] or [H, W], got shape {arr.shape}")
+        if np.issubdtype(np.asarray(image).dtype, np.floating):
+            arr = arr * 255.0
+        grey = Image.fromarray(np.clip(np.round(arr), 0, 255).astype(np.uint8))
+    width, height = grey.size
+    scale = min(1.0, max_image_size / max(width, height))
+    if scale < 1.0:
+        grey = grey.resize((max(1, round(width * scale)), max(1, round(height * scale))),
+                           Image.Resampling.LANCZOS)
+    pixels = np.ascontiguousarray(np.asarray(grey, dtype=np.float32) / 255.0)  # [h, w]
+    if extractor is None:
+        extractor = sift_extractor(max_num_features, num_threads)
+    kps, desc = extractor.extract_from_float32_array(pixels)
+    sx, sy = width / grey.size[0], height / grey.size[1]
+    keypoints = np.array([[k.x, k.y, k.a11, k.a12, k.a21, k.a22] for k in kps],
+                         dtype=np.float32).reshape(-1, 6)
+    # continuous coordinates with pixel centres at +0.5 scale without a half-pixel shift
+    keypoints[:, [0, 2, 3]] *= sx
+    keypoints[:, [1, 4, 5]] *= sy
+    return SiftFeatures(keypoints, np.ascontiguousarray(desc.data, dtype=np.uint8)
+                        .reshape(-1, 128), width, height)
+
+
+def descriptor_tensor(descriptors: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """uint8 COLMAP descriptors -> float32 (about unit length). # [N, 128]"""
+    if isinstance(descriptors, torch.Tensor):
+        return descriptors.float() / _DESCRIPTOR_SCALE
+    return torch.from_numpy(np.asarray(descriptors, dtype=np.float32)) / _DESCRIPTOR_SCALE
+
+
+def match_descriptors(desc1: np.ndarray | torch.Tensor, desc2: np.ndarray | torch.Tensor,
+                      max_ratio: float = 0.8, max_distance: float = 0.7,
+                      chunk: int = 4096) -> np.ndarray:
+    """COLMAP's SIFT matching rule: mutual nearest neighbours passing the ratio test both ways.
+
+    The distance of two descriptors is the angle ``acos(d1 . d2)`` of their unit versions
+    (uint8 / 512, as COLMAP). A match ``(i, j)`` needs ``j`` to be ``i``'s nearest neighbour
+    and ``i`` to be ``j``'s, each with best angle ``< max_ratio *`` second-best angle and
+    ``<= max_distance``.
+
+    Args:
+        desc1: uint8 descriptors (or their float / 512 tensor). # [N, 128]
+        desc2: uint8 descriptors (or their float / 512 tensor). # [M, 128]
+        max_ratio: ratio test threshold.
+        max_distance: largest accepted angle in radians.
+        chunk: rows of ``desc1`` scored at once (bounds memory to ``chunk x M`` floats).
+
+    Returns:
+        ``(index in desc1, index in desc2)`` rows, sorted by the first. # [K, 2] int64
+    """
+    a = desc1 if isinstance(desc1, torch.Tensor) and desc1.is_floating_point() else \
+        descriptor_tensor(desc1)
+    b = desc2 if isinstance(desc2, torch.Tensor) and desc2.is_floating_point() else \
+        descriptor_tensor(desc2)
+    n, m = a.shape[0], b.shape[0]
+    if n < 2 or m < 2:  # the ratio test needs a second neighbour on both sides
+        return np.zeros((0, 2), dtype=np.int64)
+    # two products (a b^T and b a^T) instead of one: top-k along a strided dimension is
+    # several times slower than the second product. One thread: at these sizes OpenMP's
+    # synchronisation cost more than it gained on two busy cores (2-3x slower with two).
+    with _torch_threads(1):
+        row_top, row_arg = _best_two(a, b, chunk)
+        col_top, col_arg = _best_two(b, a, chunk)
+    row_ok = _ratio_ok(row_top.numpy(), max_ratio, max_distance)  # [N]
+    col_ok = _ratio_ok(col_top.numpy(), max_ratio, max_distance)  # [M]
+    i = np.arange(n)
+    j = row_arg.numpy()
+    keep = row_ok & col_ok[j] & (col_arg.numpy()[j] == i)
+    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
+
+
+def _best_two(a: torch.Tensor, b: torch.Tensor, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two largest similarities of each row of ``a`` to ``b`` and the best index. [N, 2], [N]"""
+    tops, args = [], []
+    for s in range(0, a.shape[0], chunk):
+        top, arg = (a[s:s + chunk] @ b.T).topk(2, dim=1)
+        tops.append(top)
+        args.append(arg[:, 0])
+    return torch.cat(tops), torch.cat(args)
+
+
+def _ratio_ok(top2: np.ndarray, max_ratio: float, max_distance: float) -> np.ndarray:
+    """COLMAP's ratio and distance test on the two best similarities per row. # [K, 2] -> [K]"""
+    ang = np.arccos(np.clip(top2, -1.0, 1.0))
+    return (ang[:, 0] < max_ratio * ang[:, 1]) & (ang[:, 0] <= max_distance)
+
+
+def select_pairs(cameras: Sequence[Camera], pairs_per_image: int,
+                 max_axis_angle_deg: float = 90.0) -> list[tuple[int, int]]:
+    """Image pairs to match, chosen from the poses alone.
+
+    Each image is paired with its ``pairs_per_image`` lowest-scoring other images under
+    ``d_ij / d_nn + a_ij / a_nn``: ``d`` the distance of the camera centres, ``a`` the angle of
+    the optical axes, ``d_nn`` / ``a_nn`` the median over images of the nearest other image's
+    distance / angle (floored to stay positive). Pairs with ``a_ij > max_axis_angle_deg`` are
+    never chosen.
+
+    Args:
+        cameras: the posed cameras.
+        pairs_per_image: neighbours per image.
+        max_axis_angle_deg: largest optical-axis angle of a pair.
+
+    Returns:
+        Sorted unique pairs ``(i, j)`` with ``i < j``.
+    """
+    n = len(cameras)
+    if n < 2:
+        return []
+    centers = np.stack([c.center for c in cameras])  # [N, 3]
+    axes = np.stack([c.R[2] for c in cameras])  # [N, 3] optical axes in world coordinates
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)  # [N, N]
+    angle = np.degrees(np.arccos(np.clip(axes @ axes.T, -1.0, 1.0)))  # [N, N]
+    off = ~np.eye(n, dtype=bool)
+    d_nn = float(np.median(np.where(off, dist, np.inf).min(axis=1)))
+    a_nn = float(np.median(np.where(off, angle, np.inf).min(axis=1)))
+    scale = float(np.median(dist[off]))
+    d_nn = max(d_nn, 1e-3 * scale, 1e-12)
+    a_nn = max(a_nn, 1.0)
+    score = np.where(off & (angle <= max_axis_angle_deg), dist / d_nn + angle / a_nn, np.inf)
+    pairs: set[tuple[int, int]] = set()
+    for i in range(n):
+        order = np.argsort(score[i], kind="stable")[:pairs_per_image]
+        pairs.update((min(i, int(j)), max(i, int(j))) for j in order if np.isfinite(score[i, j]))
+    return sorted(pairs)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _epipolar_inliers(cam1: Camera, cam2: Camera, xy1: np.ndarray, xy2: np.ndarray,
+                      max_error: float) -> np.ndarray:
+    """Matches within ``max_error`` px of both epipolar lines of the known poses. -> # [K]"""
+    rel = cam2.w2c @ cam1.c2w  # cam1 -> cam2
+    E = _skew(rel[:3, 3]) @ rel[:3, :3]
+    F = np.linalg.inv(cam2.K).T @ E @ np.linalg.inv(cam1.K)
+    h1 = np.concatenate([xy1, np.ones((len(xy1), 1))], axis=1)  # [K, 3]
+    h2 = np.concatenate([xy2, np.ones((len(xy2), 1))], axis=1)
+    l2 = h1 @ F.T  # lines in image 2
+    l1 = h2 @ F  # lines in image 1
+    e2 = np.abs(np.sum(l2 * h2, axis=1)) / np.maximum(np.linalg.norm(l2[:, :2], axis=1), 1e-12)
+    e1 = np.abs(np.sum(l1 * h1, axis=1)) / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
+    return (e1 <= max_error) & (e2 <= max_error)
+
+
+def _check_frames(frames: Sequence[Frame]) -> None:
+    """Names unique, image files present, image sizes equal to the cameras'."""
+    if len(frames) < 2:
+        raise ValueError(f"triangulation needs at least 2 posed frames, got {len(frames)}")
+    names = [f.name for f in frames]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"duplicate frame names: {dup[:3]}")
+    for f in frames:
+        if not Path(f.image_path).is_file():
+            raise FileNotFoundError(f"frame {f.name!r}: image file not found: {f.image_path}")
+        with Image.open(f.image_path) as im:
+            f.camera.check_image_size(*im.size, what=f"image {f.image_path}")
+
+
+def _build_reconstruction(frames: Sequence[Frame]) -> pycolmap.Reconstruction:
+    """Cameras (PINHOLE, one per frame), trivial rigs/frames and posed images, ids from 1."""
+    rec = pycolmap.Reconstruction()
+    for image_id, frame in enumerate(frames, start=1):
+        cam = frame.camera
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(
+            camera_id=image_id, model="PINHOLE", width=cam.width, height=cam.height,
+            params=[cam.fx, cam.fy, cam.cx, cam.cy]))
+        image = pycolmap.Image(name=frame.name, camera_id=image_id, image_id=image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(cam.w2c[:3, :]))
+    return rec
+
+
+def _write_database(path: Path, rec: pycolmap.Reconstruction,
+                    features: Sequence[SiftFeatures]) -> None:
+    """Cameras, rigs, frames and images of ``rec`` (same ids) with their SIFT features."""
+    with pycolmap.Database.open(path) as db:
+        for camera_id in sorted(rec.cameras):
+            db.write_camera(rec.cameras[camera_id], use_camera_id=True)
+        for rig_id in sorted(rec.rigs):
+            db.write_rig(rec.rigs[rig_id], use_rig_id=True)
+        for frame_id in sorted(rec.frames):
+            db.write_frame(rec.frames[frame_id], use_frame_id=True)
+        for image_id in sorted(rec.images):
+            db.write_image(rec.images[image_id], use_image_id=True)
+            feats = features[image_id - 1]
+            db.write_keypoints(image_id, feats.keypoints)
+            db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT, feats.descriptors))
+
+
+def _match_pairs(db_path: Path, frames: Sequence[Frame], features: Sequence[SiftFeatures],
+                 pairs: Sequence[tuple[int, int]], config: TriangulationConfig,
+                 progress: bool) -> tuple[int, list[int]]:
+    """Match and verify ``pairs``; writes matches and two-view geometries.
+
+    Returns:
+        ``(number of verified pairs, verified matches per pair)``.
+    """
+    desc = [descriptor_tensor(f.descriptors) for f in features]
+    verified, counts = 0, []
+    with pycolmap.Database.open(db_path) as db:
+        for i, j in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
+            matches = match_descriptors(desc[i], desc[j], config.max_ratio, config.max_distance)
+            db.write_matches(i + 1, j + 1, matches.astype(np.uint32))
+            ok = _epipolar_inliers(frames[i].camera, frames[j].camera,
+                                   features[i].xy[matches[:, 0]], features[j].xy[matches[:, 1]],
+                                   config.max_reproj_error_px)
+            inliers = matches[ok]
+            counts.append(len(inliers))
+            if len(inliers) < config.min_num_matches:
+                continue
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+            geometry.inlier_matches = inliers.astype(np.uint32)
+            db.write_two_view_geometry(i + 1, j + 1, geometry)
+            verified += 1
+    return verified, counts
+
+
+@contextlib.contextmanager
+def _quiet_colmap() -> Iterator[None]:
+    """COLMAP's per-image INFO lines off (warnings stay); stdloc logs the summary."""
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 1
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _pipeline_options(config: TriangulationConfig) -> pycolmap.IncrementalPipelineOptions:
+    """COLMAP options: poses and intrinsics fixed, this config's thresholds and seed."""
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_num_matches = config.min_num_matches
+    options.num_threads = config.num_threads
+    options.random_seed = config.seed
+    options.extract_colors = False  # colours are averaged over the observations here
+    options.ba_refine_focal_length = False
+    options.ba_refine_principal_point = False
+    options.ba_refine_extra_params = False
+    options.ba_refine_sensor_from_rig = False
+    mapper = options.mapper
+    mapper.filter_max_reproj_error = config.max_reproj_error_px
+    mapper.filter_min_tri_angle = config.min_tri_angle_deg
+    mapper.num_threads = config.num_threads
+    mapper.random_seed = config.seed
+    tri = options.triangulation
+    tri.min_angle = config.min_tri_angle_deg
+    tri.merge_max_reproj_error = config.max_reproj_error_px
+    tri.complete_max_reproj_error = config.max_reproj_error_px
+    tri.random_seed = config.seed
+    tri.ignore_two_view_tracks = not config.keep_two_view_tracks
+    return options
+
+
+def _observations(rec: pycolmap.Reconstruction
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every track element: ``(point3D ids [P], point index [O], image id [O], xy [O, 2])``."""
+    ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    pidx, iid, xy = [], [], []
+    for k, pid in enumerate(ids):
+        for el in rec.points3D[int(pid)].track.elements:
+            pidx.append(k)
+            iid.append(el.image_id)
+            xy.append(rec.images[el.image_id].points2D[el.point2D_idx].xy)
+    return (ids, np.asarray(pidx, np.int64), np.asarray(iid, np.int64),
+            np.asarray(xy, np.float64).reshape(-1, 2))
+
+
+def _reprojection_errors(xyz: np.ndarray, pidx: np.ndarray, iid: np.ndarray, xy: np.ndarray,
+                         frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-observation pixel error and unit ray (world) from the camera centre. -> [O], [O, 3]"""
+    w2c = np.stack([f.camera.w2c for f in frames])[iid - 1]  # [O, 4, 4]
+    K = np.stack([f.camera.K for f in frames])[iid - 1]  # [O, 3, 3]
+    X = xyz[pidx]  # [O, 3]
+    Xc = np.einsum("oij,oj->oi", w2c[:, :3, :3], X) + w2c[:, :3, 3]
+    uv = np.einsum("oij,oj->oi", K, Xc)
+    z = Xc[:, 2]
+    proj = uv[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
+    err = np.where(z > 0, np.linalg.norm(proj - xy, axis=1), np.inf)
+    centers = -np.einsum("oji,oj->oi", w2c[:, :3, :3], w2c[:, :3, 3])  # R^T t
+    ray = X - centers
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    return err, ray
+
+
+def _max_tri_angle_deg(pidx: np.ndarray, ray: np.ndarray, num_points: int) -> np.ndarray:
+    """Largest angle between two observation rays of each point. -> # [P] degrees"""
+    counts = np.bincount(pidx, minlength=num_points)
+    lmax = int(counts.max()) if len(counts) else 0
+    rays = np.zeros((num_points, max(lmax, 1), 3))
+    valid = np.zeros((num_points, max(lmax, 1)), dtype=bool)
+    order = np.argsort(pidx, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(pidx)) - starts[pidx[order]]
+    rays[pidx[order], slot] = ray[order]
+    valid[pidx[order], slot] = True
+    cos = np.einsum("pad,pbd->pab", rays, rays)  # [P, L, L]
+    cos = np.where(valid[:, :, None] & valid[:, None, :], cos, 1.0)
+    return np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0)))
+
+
+def _filter_points(rec: pycolmap.Reconstruction, frames: Sequence[Frame],
+                   config: TriangulationConfig) -> tuple[np.ndarray, ...]:
+    """Delete points over the error / under the angle limit; the kept points' arrays.
+
+    Returns:
+        ``(ids [P], xyz [P, 3], point index [O], image id [O], xy [O, 2], reprojection error
+        [O])`` of the kept points and their observations.
+    """
+    ids, pidx, iid, xy = _observations(rec)
+    xyz = np.array([rec.points3D[int(p)].xyz for p in ids], dtype=np.float64).reshape(-1, 3)
+    err, ray = _reprojection_errors(xyz, pidx, iid, xy, frames)
+    worst = np.zeros(len(ids))
+    np.maximum.at(worst, pidx, err)
+    angle = _max_tri_angle_deg(pidx, ray, len(ids))
+    keep = (worst <= config.max_reproj_error_px) & (angle >= config.min_tri_angle_deg)
+    for pid in ids[~keep]:
+        rec.delete_point3D(int(pid))
+    remap = np.cumsum(keep) - 1
+    obs = keep[pidx]
+    logger.info("point filter: kept %d of %d points (removed %d over %.1f px, %d under %.1f deg)",
+                int(keep.sum()), len(ids), int((worst > config.max_reproj_error_px).sum()),
+                config.max_reproj_error_px, int((angle < config.min_tri_angle_deg).sum()),
+                config.min_tri_angle_deg)
+    return ids[keep], xyz[keep], remap[pidx[obs]], iid[obs], xy[obs], err[obs]
+
+
+def _point_colors(frames: Sequence[Frame], num_points: int, pidx: np.ndarray,
+                  iid: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Mean RGB in [0, 1] of each point over its observations (nearest pixel). -> # [P, 3]"""
+    total = np.zeros((num_points, 3))
+    count = np.zeros(num_points)
+    for image_id in np.unique(iid):
+        sel = np.nonzero(iid == image_id)[0]
+        with Image.open(frames[int(image_id) - 1].image_path) as im:
+            rgb = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0  # [H, W, 3]
+        u = np.clip(np.floor(xy[sel, 0]).astype(int), 0, rgb.shape[1] - 1)
+        v = np.clip(np.floor(xy[sel, 1]).astype(int), 0, rgb.shape[0] - 1)
+        np.add.at(total, pidx[sel], rgb[v, u])
+        np.add.at(count, pidx[sel], 1.0)
+    return total / np.maximum(count, 1.0)[:, None]
+
+
+def _image_root(frames: Sequence[Frame], fallback: Path) -> Path:
+    """The folder that ``name`` is relative to for every frame (COLMAP reads colours there)."""
+    roots = set()
+    for f in frames:
+        path, name = Path(f.image_path), Path(f.name)
+        if path.parts[-len(name.parts):] != name.parts:
+            return fallback
+        roots.add(Path(*path.parts[:-len(name.parts)]))
+    return roots.pop() if len(roots) == 1 else fallback
+
+
+def point3d_ids_per_keypoint(rec: pycolmap.Reconstruction, image_id: int) -> np.ndarray:
+    """The point3D id each keypoint of image ``image_id`` observes (-1: none). -> # [N] int64"""
+    image = rec.images[image_id]
+    out = np.full(image.num_points2D(), -1, dtype=np.int64)
+    for k in image.get_observation_point2D_idxs():
+        out[k] = image.points2D[k].point3D_id
+    return out
+
+
+def triangulate_frames(frames: Sequence[Frame], work_dir: str | Path,
+                       config: TriangulationConfig = TriangulationConfig(),
+                       progress: bool = True) -> TriangulationResult:
+    """Triangulate a point cloud from posed frames with fixed poses and intrinsics.
+
+    See the module docstring for the steps. ``work_dir`` gets ``database.db`` and ``sparse/``
+    (binary model of the filtered reconstruction), both replaced on every call.
+
+    Args:
+        frames: posed images (``name``, absolute ``image_path``, ``camera`` with ``K`` and
+            ``w2c`` at the image's native resolution). Frame ``i`` becomes image ``i + 1``.
+        work_dir: folder for the database and the model (created).
+        config: triangulation settings.
+        progress: show progress bars.
+
+    Returns:
+        A :class:`TriangulationResult`.
+
+    Raises:
+        ValueError: fewer than 2 frames, duplicate names, an image whose size is not its
+            camera's, or fewer than ``config.min_num_points`` points triangulated.
+        FileNotFoundError: an image file is missing.
+    """
+    t0 = time.perf_counter()
+    frames = list(frames)
+    _check_frames(frames)
+    logger.info("triangulating %d posed frames: %s", len(frames), config.to_dict())
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    db_path = work_dir / "database.db"
+    db_path.unlink(missing_ok=True)
+    model_dir = work_dir / "sparse"
+    shutil.rmtree(model_dir, ignore_errors=True)
+    model_dir.mkdir(parents=True)
+
+    extractor = sift_extractor(config.max_num_features, config.num_threads)
+    features = [extract_sift(f.image_path, config.max_image_size, config.max_num_features,
+                             extractor=extractor)
+                for f in tqdm(frames, desc="SIFT", unit="image", disable=not progress)]
+    logger.info("SIFT: median %d features per image (max side %d)",
+                int(np.median([len(f) for f in features])), config.max_image_size)
+    rec = _build_reconstruction(frames)
+    _write_database(db_path, rec, features)
+    pairs = select_pairs([f.camera for f in frames], config.pairs_per_image)
+    num_verified, counts = _match_pairs(db_path, frames, features, pairs, config, progress)
+    logger.info("matched %d pairs (%d images x %d neighbours): %d verified, median %d "
+                "verified matches", len(pairs), len(frames), config.pairs_per_image,
+                num_verified, int(np.median(counts)) if counts else 0)
+    if num_verified == 0:
+        raise ValueError(f"no image pair kept {config.min_num_matches} verified matches "
+                         f"({len(pairs)} pairs of {len(frames)} images matched); the images "
+                         "may be textureless or their poses wrong")
+
+    with _quiet_colmap():
+        rec = pycolmap.triangulate_points(rec, db_path, _image_root(frames, work_dir),
+                                          model_dir, clear_points=True,
+                                          options=_pipeline_options(config),
+                                          refine_intrinsics=False)
+    ids, xyz, pidx, iid, xy, err = _filter_points(rec, frames, config)
+    if len(ids) < config.min_num_points:
+        raise ValueError(f"only {len(ids)} points triangulated (min_num_points="
+                         f"{config.min_num_points}) from {num_verified} verified of "
+                         f"{len(pairs)} matched pairs of {len(frames)} images")
+    rgb = _point_colors(frames, len(ids), pidx, iid, xy)
+    for pid, color in zip(ids, np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8),
+                          strict=True):
+        rec.points3D[int(pid)].color = color
+    rec.write_binary(str(model_dir))
+    stats = {
+        "num_images": len(frames),
+        "num_pairs": len(pairs),
+        "num_verified_pairs": num_verified,
+        "num_points": len(ids),
+        "mean_track_length": float(len(pidx) / len(ids)),
+        "mean_reprojection_error_px": float(np.mean(err)),
+        "seconds": time.perf_counter() - t0,
+    }
+    logger.info("triangulated %d points (mean track length %.2f, mean reprojection error "
+                "%.3f px) in %.1f s", stats["num_points"], stats["mean_track_length"],
+                stats["mean_reprojection_error_px"], stats["seconds"])
+    return TriangulationResult(PointCloud(xyz, rgb), rec, db_path, list(pairs), stats)
