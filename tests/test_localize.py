@@ -217,7 +217,8 @@ def test_cli_evaluate_writes_summary(small_map: Path, small_room: Path, tmp_path
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert summary["num_queries"] == SMALL_ROOM.num_test and "dense" not in summary
     assert set(summary["timing_ms"]) == {"feature_extraction", "detector", "sparse_matching",
-                                         "sparse_pnp", "total"}
+                                         "sparse_pnp", "verification", "total"}
+    assert summary["sparse"]["success_rate"] == 1.0 and summary["scene_radius"] > 1.0
 
 
 def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,

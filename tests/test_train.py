@@ -462,8 +462,11 @@ def test_reference_map_is_complete_and_loadable(reference_map: Path) -> None:
     assert meta["working_resolution"] == {"longest_edge": None, "sizes": [[80, 60]]}
     assert stage["status"] == "complete" and stage["num_gaussians"] == len(m.gaussians)
     assert m.gaussians.feature_dim == 64 and m.gaussians.sh_degree == 1
-    assert GaussianTrainConfig.from_dict(stage["config"]) == tiny_config()
+    # the saved config has the background resolved (the synthetic room has none: black)
+    assert GaussianTrainConfig.from_dict(stage["config"]) == tiny_config(
+        background=(0.0, 0.0, 0.0))
     metrics = stage["metrics"]
+    assert metrics["init"] == {"method": "dataset", "num_points": 3000}
     for key in ("query_psnr", "query_feature_cosine", "num_gaussians", "steps",
                 "train_seconds"):
         assert key in metrics

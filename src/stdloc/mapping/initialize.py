@@ -49,7 +49,8 @@ def _random(scene: Scene, num: int, seed: int) -> PointCloud:
 
 
 def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
-                   num_random: int = 20_000) -> tuple[PointCloud, dict[str, Any]]:
+                   num_random: int = 20_000, progress: bool = True
+                   ) -> tuple[PointCloud, dict[str, Any]]:
     """The initial points of ``scene`` by ``method`` (module docstring).
 
     Args:
@@ -58,6 +59,7 @@ def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
         work_dir: scratch folder for triangulation (its SIFT database).
         seed: seed of random points and triangulation.
         num_random: number of random points.
+        progress: show triangulation's progress bars.
 
     Returns:
         ``(points, record)``; ``record["method"]`` is the method actually used.
@@ -82,7 +84,8 @@ def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
 
     tri_cfg = TriangulationConfig(seed=seed)
     try:
-        result = triangulate_frames(scene.split("train"), Path(work_dir), tri_cfg)
+        result = triangulate_frames(scene.split("train"), Path(work_dir), tri_cfg,
+                                    progress=progress)
     except ValueError as err:
         if method == "triangulate":
             raise

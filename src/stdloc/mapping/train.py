@@ -488,10 +488,11 @@ def _load_checkpoint(path: Path, config: GaussianTrainConfig, scene_key: str,
 
 
 def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
-                   extent: float, device: torch.device, work_dir: Path) -> _TrainState:
+                   extent: float, device: torch.device, work_dir: Path,
+                   progress: bool = True) -> _TrainState:
     """Gaussians from the initial points, a fresh optimizer and generator."""
     points, record = initial_points(scene, config.init, work_dir, seed=config.seed,
-                                    num_random=config.num_random_points)
+                                    num_random=config.num_random_points, progress=progress)
     shutil.rmtree(work_dir, ignore_errors=True)  # the SIFT database is not needed any more
     gen = torch.Generator().manual_seed(config.seed)
     feature_seed = int(torch.randint(0, 2**62, (1,), generator=gen))
@@ -718,7 +719,7 @@ def train_gaussians(
         logger.info("resuming from %s (step %d of %d)", ckpt, state.step, config.steps)
     else:
         state = _initial_state(scene, config, extractor.descriptor_dim, extent, device,
-                               map_dir / CACHE_DIR / "triangulation")
+                               map_dir / CACHE_DIR / "triangulation", progress)
     loop_seconds = _run_loop(state, views, targets, extractor.stride, config, extent, map_dir,
                              scene_key, progress, callback)
 
