@@ -660,3 +660,14 @@ def test_load_views_reads_the_frame_masks(tiny_synthetic_dataset: Path, tmp_path
         assert v.mask is not None and v.mask.shape == (v.camera.height, v.camera.width)
         assert not v.mask[:, :20].any() and v.mask[:, 20:].all()
     assert load_views(frames, None)[0].mask is None
+
+
+def test_cpu_real_preset_widens_only_the_densification() -> None:
+    from stdloc.mapping.pipeline import get_map_preset
+
+    quick, real = get_preset("cpu-quick").to_dict(), get_preset("cpu-real").to_dict()
+    assert {k for k in quick if quick[k] != real[k]} == {"steps", "densify_until"}
+    assert real["steps"] == 1500 and real["densify_until"] == 900
+    maps = get_map_preset("cpu-real")
+    assert maps.detector == get_map_preset("cpu-quick").detector
+    assert get_map_preset("cpu-real", longest_edge=320).gaussians.longest_edge == 320

@@ -327,6 +327,14 @@ _CPU_QUICK = GaussianTrainConfig(
     log_every=10,
 )
 
+# cpu-real: cpu-quick with the densification window widened to [100, 900) (nine
+# densifications instead of three) and 1,500 steps. On a real scene mapped from sparse
+# triangulated points, cpu-quick's three early densifications leave the map blurry: on
+# temple-ring at 320 px (benchmarks/ablation_mapping.py) the dense median went from
+# 3.73 mm / 0.385 deg to 1.3 mm / 0.19 deg (sparse 70 -> 33 mm, query PSNR 20.7 -> 21.5 dB),
+# at 12.3 instead of ~8 min of training on 2 idle cores. Measured on temple-ring only.
+_CPU_REAL = dataclasses.replace(_CPU_QUICK, steps=1500, densify_until=900)
+
 _PRESETS: dict[str, GaussianTrainConfig] = {
     # The paper: 3DGS schedules (30k steps, densify 500..15k every 100, opacity reset every
     # 3k, SH degree +1 every 1k), feature lr 1e-3, native resolution. The paper uses
@@ -334,6 +342,7 @@ _PRESETS: dict[str, GaussianTrainConfig] = {
     # registered extractor.
     "paper": GaussianTrainConfig(steps=30_000, longest_edge=None, extractor="alike-n"),
     "cpu-quick": _CPU_QUICK,
+    "cpu-real": _CPU_REAL,
 }
 
 #: Named presets (read-only); derive variants with :func:`get_preset` overrides.

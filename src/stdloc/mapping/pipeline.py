@@ -68,6 +68,10 @@ def _presets() -> dict[str, MapConfig]:
         "cpu-quick": MapConfig(get_preset("cpu-quick"), LandmarkConfig(),
                                DetectorTrainConfig(steps=500, batch_size=2,
                                                    hidden=(32, 32, 16))),
+        # CPU, real scenes: cpu-quick's detector, Gaussians densified over a longer window
+        "cpu-real": MapConfig(get_preset("cpu-real"), LandmarkConfig(),
+                              DetectorTrainConfig(steps=500, batch_size=2,
+                                                  hidden=(32, 32, 16))),
     }
 
 
