@@ -218,10 +218,11 @@ class Localizer:
                    device=device)
 
     def _verify(self, desc: torch.Tensor, image: torch.Tensor, camera: Camera,
-                w2c: np.ndarray) -> Verification:
-        """:func:`verify_pose` of ``w2c`` with this map and config."""
+                w2c: np.ndarray, textured: torch.Tensor | None) -> Verification:
+        """:func:`verify_pose` of ``w2c`` with this map and config (``textured``: the query's
+        texture mask, computed once per query)."""
         return verify_pose(self.gaussians, desc, self.extractor.stride, image, camera, w2c,
-                           self.config.verify)
+                           self.config.verify, textured)
 
     @torch.no_grad()
     def _extract(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -304,11 +305,11 @@ class Localizer:
             w2c = dense.w2c
         verification = None
         if self.config.verify.enabled:
-            verification = self._verify(desc, img_s, cam_s, w2c)
+            verification = self._verify(desc, img_s, cam_s, w2c, textured)
             if not verification.accepted and dense is not None and dense.refined:
                 # the dense stage may have walked away from a good sparse pose: keep the
                 # sparse pose when it passes where the refined one does not
-                fallback = self._verify(desc, img_s, cam_s, sparse.pose.w2c)
+                fallback = self._verify(desc, img_s, cam_s, sparse.pose.w2c, textured)
                 fallback = dataclasses.replace(fallback, ms=fallback.ms + verification.ms)
                 if fallback.accepted:
                     logger.debug("dense pose rejected (%s); keeping the sparse pose",

@@ -145,7 +145,8 @@ def _confidence(margin: float, config: VerifyConfig) -> float:
 @torch.no_grad()
 def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: int,
                 image: torch.Tensor, camera: Camera, w2c: np.ndarray,
-                config: VerifyConfig = VerifyConfig()) -> Verification:
+                config: VerifyConfig = VerifyConfig(),
+                textured: torch.Tensor | None = None) -> Verification:
     """Check a pose against the whole query (module docstring).
 
     Args:
@@ -156,6 +157,8 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
         camera: intrinsics at that resolution (pose ignored).
         w2c: the pose to check. # [4, 4]
         config: thresholds.
+        textured: the query's :func:`texture_mask` at ``(h, w)`` if already computed
+            (else computed here from ``image``). # [h, w] bool
 
     Returns:
         The :class:`Verification`.
@@ -170,7 +173,9 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
     if stride != 1:
         alpha = F.avg_pool2d(alpha[None, None], stride, stride, ceil_mode=True)[0, 0]
     covered = alpha >= config.min_alpha
-    textured = texture_mask(image.to(alpha.device), (h, w), config.min_texture)
+    if textured is None:
+        textured = texture_mask(image.to(alpha.device), (h, w), config.min_texture)
+    textured = textured.to(alpha.device)
     evidence = covered & textured
     n_tex, n_ev = int(textured.sum()), int(evidence.sum())
 

@@ -59,19 +59,16 @@ class MapConfig:
 
 
 def _presets() -> dict[str, MapConfig]:
+    # CPU: a narrower detector (a 3x3 conv stack costs ~0.15 s per 160x120 view and step at
+    # widths 64-64-32 on 2 cores, 0.05 s at 32-32-16) trained for 1/60 of the paper's steps
+    cpu_detector = DetectorTrainConfig(steps=500, batch_size=2, hidden=(32, 32, 16))
     return {
         # paper: 30k Feature-GS steps, 16,384 RS anchors, k = 32, detector 30k steps at 1e-3
         "paper": MapConfig(get_preset("paper"), LandmarkConfig(), DetectorTrainConfig()),
-        # CPU: the Gaussians' cpu-quick preset; a narrower detector (a 3x3 conv stack costs
-        # ~0.15 s per 160x120 view and step at widths 64-64-32 on 2 cores, 0.05 s at
-        # 32-32-16) trained for 1/60 of the paper's steps
-        "cpu-quick": MapConfig(get_preset("cpu-quick"), LandmarkConfig(),
-                               DetectorTrainConfig(steps=500, batch_size=2,
-                                                   hidden=(32, 32, 16))),
-        # CPU, real scenes: cpu-quick's detector, Gaussians densified over a longer window
-        "cpu-real": MapConfig(get_preset("cpu-real"), LandmarkConfig(),
-                              DetectorTrainConfig(steps=500, batch_size=2,
-                                                  hidden=(32, 32, 16))),
+        # CPU: the Gaussians' cpu-quick preset with the CPU detector
+        "cpu-quick": MapConfig(get_preset("cpu-quick"), LandmarkConfig(), cpu_detector),
+        # CPU, real scenes: the same, Gaussians densified over a longer window
+        "cpu-real": MapConfig(get_preset("cpu-real"), LandmarkConfig(), cpu_detector),
     }
 
 
