@@ -1,7 +1,8 @@
 """Which mapping factor limits the accuracy on a scene: one map per variant, same queries.
 
-Each ``--variant NAME:key=value,key=value`` overrides fields of the ``cpu-quick`` Gaussian
-config (``longest_edge``, ``steps``, ``extractor``, ``densify_until``, ``sh_degree``, ...;
+Each ``--variant NAME:key=value,key=value`` overrides fields of the ``--preset`` (default
+``cpu-quick``) Gaussian config (``longest_edge``, ``steps``, ``extractor``,
+``densify_until``, ``sh_degree``, ...;
 see :class:`stdloc.mapping.config.GaussianTrainConfig`) and optionally the localizer with
 ``dense.iterations=``, ``loc.max_fine_factor=``. Prints a table (dense and sparse medians,
 relative recall at (2 %, 2 deg), query PSNR, feature cosine, mapping minutes, ms/query) and
@@ -56,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("outputs/ablation_mapping"))
     p.add_argument("--longest-edge", type=int, default=320, help="default working side")
     p.add_argument("--variant", action="append", required=True)
+    p.add_argument("--preset", default="cpu-quick", help="the mapping preset variants override")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -64,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     records = []
     for spec in args.variant:
         name, gauss, dense, loc = parse_variant(spec)
-        config = get_map_preset("cpu-quick", **{"longest_edge": args.longest_edge, **gauss})
+        config = get_map_preset(args.preset, **{"longest_edge": args.longest_edge, **gauss})
         map_dir = args.work / args.data.name / name
         t0 = time.perf_counter()
         build_map(scene, map_dir, config, progress=False)
@@ -73,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         lcfg = LocalizerConfig(dense=dataclasses.replace(DenseConfig(), **dense), **loc)
         rows, summary = evaluate_queries(Localizer.from_map(map_dir, lcfg), queries,
                                          progress=False)
-        records.append({"variant": name, "overrides": {**gauss, **dense, **loc},
+        records.append({"variant": name, "preset": args.preset,
+                        "overrides": {**gauss, **dense, **loc},
                         "map_seconds_this_run": time.perf_counter() - t0,
                         "train_seconds": metrics["train_seconds"],
                         "query_psnr": metrics["query_psnr"],

@@ -67,13 +67,14 @@ def _row(method: str, summary: dict[str, Any], stage: str) -> dict[str, Any]:
             "r2pct": rel.get("2pct_2deg"), "ms": summary["timing_ms"]["total"]}
 
 
-def run_scene(name: str, data: Path, work: Path, longest_edge: int) -> dict[str, Any]:
+def run_scene(name: str, data: Path, work: Path, longest_edge: int,
+              preset: str = "cpu-quick") -> dict[str, Any]:
     """Map, evaluate stdloc and the baseline on one scene; returns the JSON record."""
     scene = load_dataset(data)
     queries = scene.split("test")
     map_dir = work / "maps" / name
     t0 = time.perf_counter()
-    build_map(scene, map_dir, get_map_preset("cpu-quick", longest_edge=longest_edge),
+    build_map(scene, map_dir, get_map_preset(preset, longest_edge=longest_edge),
               progress=False)
     mapping_s = time.perf_counter() - t0
     loc = Localizer.from_map(map_dir)
@@ -86,7 +87,8 @@ def run_scene(name: str, data: Path, work: Path, longest_edge: int) -> dict[str,
     b_rows, b_summary = evaluate_sift_pnp(baseline, queries, progress=False)
     write_evaluation(work / "eval" / name / "sift-pnp", b_rows, b_summary)
     meta = json.loads((map_dir / "map.json").read_text())
-    return {"scene": name, "num_queries": len(queries), "scene_radius": summary["scene_radius"],
+    return {"scene": name, "preset": preset, "longest_edge": longest_edge,
+            "num_queries": len(queries), "scene_radius": summary["scene_radius"],
             "stdloc": summary, "sift_pnp": b_summary, "mapping_s": mapping_s,
             "sift_pnp_build_s": base_build_s,
             "map_metrics": meta["stages"]["gaussians"]["metrics"],
@@ -102,13 +104,14 @@ def _fmt(v: Any, scale: float = 1.0, digits: int = 2) -> str:
 
 
 def print_table(records: list[dict[str, Any]]) -> None:
-    print("| scene | method | median t (mm) | median R (deg) | success | 5cm/5deg | "
+    print("| scene (preset) | method | median t (mm) | median R (deg) | success | 5cm/5deg | "
           "2cm/2deg | 2%/2deg | ms/query | map s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for rec in records:
         for r in rec["rows"]:
             build = rec["sift_pnp_build_s"] if r["method"] == "sift-pnp" else rec["mapping_s"]
-            print(f"| {rec['scene']} | {r['method']} | {_fmt(r['median_t'], 1e3)} | "
+            scene = f"{rec['scene']} ({rec.get('preset', 'cpu-quick')})"
+            print(f"| {scene} | {r['method']} | {_fmt(r['median_t'], 1e3)} | "
                   f"{_fmt(r['median_r'], 1, 3)} | {_fmt(r['success'], 100, 0)} % | "
                   f"{_fmt(r['r5cm'], 100, 0)} % | {_fmt(r['r2cm'], 100, 0)} % | "
                   f"{_fmt(r['r2pct'], 100, 0)} % | {_fmt(r['ms'], 1, 0)} | {build:.0f} |")
@@ -124,15 +127,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("outputs/realdata"))
     p.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--preset", action="append", default=[], metavar="SCENE=PRESET",
+                   help="mapping preset of a scene (default cpu-quick for every scene), e.g. "
+                        "temple-ring=cpu-real")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    presets = dict(item.split("=", 1) for item in args.preset)
+    unknown = sorted(set(presets) - set(SCENES))
+    if unknown:
+        p.error(f"--preset: unknown scenes {unknown}")
     records = []
     for name in args.scenes:
         data = _dataset(name, args.work)
         if data is None:
             print(f"{name}: not found under {_realdata_root()}; skipped", file=sys.stderr)
             continue
-        records.append(run_scene(name, data, args.work, SCENES[name][1]))
+        records.append(run_scene(name, data, args.work, SCENES[name][1],
+                                 presets.get(name, "cpu-quick")))
     print_table(records)
     if args.json is not None:
         write_json(args.json, records)

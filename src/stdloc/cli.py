@@ -151,8 +151,33 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-id", type=int, default=None)
     p.add_argument("--output", type=Path, default=None,
                    help="write the results as JSON here (default: print only)")
+    p.add_argument("--poses", type=Path, default=None,
+                   help="also write 'name qw qx qy qz tx ty tz' lines (world-to-camera, the "
+                        "visloc evaluation format) for the localized images")
+    p.add_argument("--prior", default=None,
+                   help="tracking mode: a world-to-camera pose prior 'qw,qx,qy,qz,tx,ty,tz' "
+                        "(COLMAP convention) for the first image; the dense stage refines it "
+                        "and the sparse stage is skipped")
+    p.add_argument("--track", action="store_true",
+                   help="with --prior: use each image's result as the next image's prior "
+                        "(a sequence); a failed frame falls back to the full pipeline")
     _add_localizer_args(p)
     p.set_defaults(func=_run_localize)
+
+
+def _parse_prior(text: str):
+    import numpy as np
+
+    from stdloc.geometry import quat_to_rotmat
+
+    values = _parse_floats(text, 7, "--prior (qw,qx,qy,qz,tx,ty,tz)")
+    q = np.asarray(values[:4])
+    if not np.linalg.norm(q) > 0:
+        raise ValueError(f"--prior: the quaternion {values[:4]} has zero norm")
+    w2c = np.eye(4)
+    w2c[:3, :3] = quat_to_rotmat(q)
+    w2c[:3, 3] = values[4:]
+    return w2c
 
 
 def _run_localize(args: argparse.Namespace) -> int:
@@ -161,10 +186,15 @@ def _run_localize(args: argparse.Namespace) -> int:
     from stdloc.atomic import atomic_write_text
     from stdloc.cameras import Camera
     from stdloc.data.intrinsics import read_cameras_text
+    from stdloc.evaluate import pose_lines
     from stdloc.localize import Localizer
 
+    if args.track and args.prior is None:
+        raise ValueError("--track needs --prior (the first image's pose prior)")
+    prior = None if args.prior is None else _parse_prior(args.prior)
     localizer = Localizer.from_map(args.map_dir, _localizer_config(args))
     results = {}
+    poses = {}
     for path in args.images:
         with Image.open(path) as im:
             width, height = im.size
@@ -173,8 +203,15 @@ def _run_localize(args: argparse.Namespace) -> int:
             camera = Camera.from_params(fx, fy, cx, cy, width, height)
         else:
             camera = read_cameras_text(args.cameras, args.camera_id)
-        result = localizer.localize(path, camera).to_dict()
+        res = localizer.localize(path, camera, prior_w2c=prior)
+        if args.track:
+            prior = res.w2c  # None after a failure: the next frame runs the full pipeline
+        elif prior is not None:
+            prior = None  # --prior alone applies to the first image
+        result = res.to_dict()
         results[str(path)] = result
+        if res.success:
+            poses[path.name] = res.w2c
         status = "ok" if result["success"] else f"FAILED ({result['reason']})"
         log.info("%s: %s, %d inliers, %.0f ms", path, status, result["num_inliers"],
                  result["timing_ms"]["total"])
@@ -182,6 +219,8 @@ def _run_localize(args: argparse.Namespace) -> int:
     print(text)
     if args.output is not None:
         atomic_write_text(args.output, text)
+    if args.poses is not None:
+        atomic_write_text(args.poses, pose_lines(poses))
     return 0 if all(r["success"] for r in results.values()) else 1
 
 
@@ -200,9 +239,30 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="scene radius for the relative recalls (default: from the map's "
                         "Gaussians, the central 90 %% of their centres)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument("--restart", action="store_true",
+                   help="discard OUTPUT/queries.jsonl from an earlier run (default: resume "
+                        "it and localize only the queries it misses)")
     _add_localizer_args(p)
     _add_dataset_args(p)
     p.set_defaults(func=_run_evaluate)
+
+
+def _journal(args: argparse.Namespace, localizer_config):
+    """The resumable row journal of an evaluation (``OUTPUT/queries.jsonl``)."""
+    import dataclasses
+
+    from stdloc.evaluate import Journal
+    from stdloc.mapdir import file_sha256
+
+    path = args.output / "queries.jsonl"
+    if args.restart and path.exists():
+        path.unlink()
+    map_json = args.map_dir / "map.json"
+    key = {"method": args.method, "data_dir": str(args.data_dir.resolve()),
+           "split": args.split, "scene_radius": args.scene_radius,
+           "map": file_sha256(map_json) if map_json.is_file() else str(args.map_dir.resolve()),
+           "config": dataclasses.asdict(localizer_config) if localizer_config else None}
+    return Journal(path, key)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -218,11 +278,14 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
         baseline = SiftPnPLocalizer.build(scene.split("train"), args.map_dir,
                                           progress=not args.no_progress)
-        rows, summary = evaluate_sift_pnp(baseline, frames, progress=not args.no_progress)
+        rows, summary = evaluate_sift_pnp(baseline, frames, progress=not args.no_progress,
+                                          journal=_journal(args, baseline.config))
     else:
-        localizer = Localizer.from_map(args.map_dir, _localizer_config(args))
+        config = _localizer_config(args)
+        localizer = Localizer.from_map(args.map_dir, config)
         rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
-                                         radius=args.scene_radius)
+                                         radius=args.scene_radius,
+                                         journal=_journal(args, config))
     summary["method"] = args.method
     write_evaluation(args.output, rows, summary)
     print(json.dumps(summary, indent=2))
@@ -247,6 +310,38 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="serve maps over HTTP (FastAPI; needs stdloc[serve])")
+    p.add_argument("maps", nargs="+",
+                   help="map folders, each NAME=PATH or PATH (named after the folder)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key-file", type=Path, default=None,
+                   help="file holding the API key (else $STDLOC_API_KEY)")
+    p.add_argument("--no-auth", action="store_true",
+                   help="no API key (allowed only on a loopback address)")
+    p.add_argument("--workers", type=int, default=1, help="localization threads (default 1)")
+    p.add_argument("--max-queue", type=int, default=8,
+                   help="localizations admitted at once; more get 503 (default 8)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.add_argument("--max-body-mb", type=float, default=32.0)
+    p.add_argument("--max-megapixels", type=float, default=40.0)
+    _add_localizer_args(p)
+    p.set_defaults(func=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    from stdloc.service.serve import load_maps, read_api_key, serve
+
+    maps = load_maps(args.maps, _localizer_config(args))
+    key = read_api_key(args.api_key_file, args.no_auth, args.host)
+    serve(maps, host=args.host, port=args.port, api_key=key, workers=args.workers,
+          max_queue=args.max_queue, request_timeout_s=args.timeout,
+          max_body_bytes=int(args.max_body_mb * 2**20),
+          max_pixels=int(args.max_megapixels * 1e6))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``stdloc`` command."""
     from stdloc import __version__
@@ -261,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_localize(sub)
     _add_evaluate(sub)
     _add_demo(sub)
+    _add_serve(sub)
     return parser
 
 

@@ -64,6 +64,8 @@ def _query_figures(localizer: Localizer, frame: Frame,
     image = load_image(frame.image_path).numpy()
     figures = []
     sp = result.sparse
+    if sp is None:  # tracking mode: no sparse stage to draw
+        return figures
     sparse_cam = frame.camera.with_longest_edge(
         localizer.config.sparse_longest_edge or localizer.map_longest_edge
         or max(frame.camera.width, frame.camera.height))

@@ -21,6 +21,12 @@ centres) each stage also has ``recall_relative`` at :data:`RELATIVE_THRESHOLDS` 
 summary its ``scene_radius``. A pose the verification (:mod:`stdloc.localize.verify`)
 rejected counts as a failure in both stages; every row has its ``confidence`` and
 ``verification_margin``.
+
+**No lost work**: with a ``journal`` (``stdloc evaluate`` writes ``OUTPUT/queries.jsonl``),
+each row is appended and flushed as soon as its query is done, so an interrupted run keeps
+what it did; a rerun with the same journal reuses those rows and localizes only the missing
+queries (a journal of another map or configuration is refused). A query whose image cannot
+be read or decoded becomes a failed row with its reason, not the end of the run.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import json
 import logging
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,12 +46,12 @@ from tqdm import tqdm
 
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Frame
-from stdloc.geometry import pose_errors
+from stdloc.geometry import pose_errors, rotmat_to_quat
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 
-__all__ = ["RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries", "jsonable",
-           "recall_curve", "scene_radius", "stage_summary", "summarize", "write_evaluation",
-           "write_json"]
+__all__ = ["Journal", "RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries",
+           "jsonable", "pose_lines", "recall_curve", "scene_radius", "stage_summary",
+           "summarize", "write_evaluation", "write_json"]
 
 logger = logging.getLogger(__name__)
 
@@ -118,7 +124,8 @@ def recall_curve(rot_deg: Sequence[float], trans: Sequence[float],
 def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
     gt = frame.camera.w2c
     # a pose the verification rejected is no answer: it counts as a failure in every stage
-    rs, ts = _errors(result.sparse.pose.w2c if result.success else None, gt)
+    sp = result.sparse
+    rs, ts = _errors(result.sparse_w2c if result.success else None, gt)
     ver = result.verification
     row: dict[str, Any] = {"name": frame.name, "success": result.success,
                            "reason": result.reason, "confidence": result.confidence,
@@ -126,37 +133,158 @@ def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
                            "verification_coverage": (ver.coverage if ver is not None
                                                      else math.nan),
                            "sparse_rotation_error_deg": rs, "sparse_translation_error": ts,
-                           "sparse_inliers": result.sparse.pose.num_inliers,
-                           "sparse_matches": int(len(result.sparse.match_landmarks))}
+                           "sparse_inliers": sp.pose.num_inliers if sp is not None else 0,
+                           "sparse_matches": int(len(sp.match_landmarks)) if sp is not None
+                           else 0}
     if result.dense is not None or result.success:
         rd, td = _errors(result.w2c, gt)
         row.update({"dense_rotation_error_deg": rd, "dense_translation_error": td,
                     "dense_refined": bool(result.dense is not None and result.dense.refined),
                     "dense_inliers": result.dense.num_inliers if result.dense else 0,
                     "dense_reason": result.dense.reason if result.dense else ""})
+    row["pose"] = _pose7(result.w2c) if result.success else None
     row.update({f"ms_{k}": result.timing_ms.get(k, 0.0) for k in TIMING_KEYS})
     return row
 
 
+def _pose7(w2c: np.ndarray) -> list[float]:
+    """``[qw, qx, qy, qz, tx, ty, tz]`` of a world-to-camera pose."""
+    w2c = np.asarray(w2c, dtype=np.float64)
+    return [*rotmat_to_quat(w2c[:3, :3]).tolist(), *w2c[:3, 3].tolist()]
+
+
+def _failed_row(frame: Frame, reason: str) -> dict[str, Any]:
+    """The row of a query that could not be processed at all (e.g. an unreadable image)."""
+    row: dict[str, Any] = {"name": frame.name, "success": False, "reason": reason,
+                           "confidence": 0.0, "verification_margin": math.nan,
+                           "verification_coverage": math.nan,
+                           "sparse_rotation_error_deg": math.inf,
+                           "sparse_translation_error": math.inf, "sparse_inliers": 0,
+                           "sparse_matches": 0}
+    row["pose"] = None
+    row.update({f"ms_{k}": 0.0 for k in TIMING_KEYS})
+    return row
+
+
+def _localize_row(localizer: Localizer, frame: Frame) -> dict[str, Any]:
+    """Localize one query; an unreadable or undecodable image is a failed row."""
+    try:
+        result = localizer.localize(frame.image_path, frame.camera)
+    except (OSError, SyntaxError) as err:  # PIL: missing, truncated or corrupt files
+        logger.warning("%s: cannot read the query image (%s)", frame.image_path, err)
+        return _failed_row(frame, f"unreadable query image: {type(err).__name__}: {err}")
+    return _row(frame, result)
+
+
+class Journal:
+    """Rows appended to a JSON-lines file as they are made, for resuming (module docstring).
+
+    The first line records ``key`` (what the rows depend on: map, configuration); a journal
+    with another key is refused. A torn last line (the run was killed while writing it) is
+    dropped.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], key: Mapping[str, Any]) -> None:
+        self.path = Path(path)
+        self.key = jsonable(dict(key))
+        self.rows: dict[str, dict[str, Any]] = {}
+        if self.path.exists():
+            self._load()
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._append({"journal": "stdloc-evaluate", "key": self.key})
+
+    def _load(self) -> None:
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        try:
+            head = json.loads(lines[0]) if lines else {}
+        except json.JSONDecodeError:
+            head = {}
+        if head.get("journal") != "stdloc-evaluate":
+            raise ValueError(f"{self.path}: not an stdloc evaluation journal; remove it or "
+                             "choose another --output")
+        if head.get("key") != self.key:
+            raise ValueError(f"{self.path}: this journal belongs to another map or "
+                             f"configuration ({head.get('key')} != {self.key}); remove it or "
+                             "choose another --output")
+        good = 1
+        for i, line in enumerate(lines[1:], 2):
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                if i == len(lines):  # torn last line of an interrupted run
+                    logger.warning("%s:%d: dropping a partly written row", self.path, i)
+                    break
+                raise ValueError(f"{self.path}:{i}: not a JSON row") from None
+            self.rows[row["name"]] = _unjson(row)
+            good = i
+        if good < len(lines):  # rewrite without the torn line before appending
+            atomic_write_text(self.path, "\n".join(lines[:good]) + "\n")
+        logger.info("%s: resuming, %d queries already localized", self.path, len(self.rows))
+
+    def _append(self, obj: dict[str, Any]) -> None:
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(jsonable(obj)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Record one finished row (durably, before returning)."""
+        self._append(row)
+        self.rows[row["name"]] = row
+
+
+def _unjson(row: dict[str, Any]) -> dict[str, Any]:
+    """A journal row back to a result row: null errors were infinite, null margins NaN."""
+    out = dict(row)
+    for k, v in row.items():
+        if v is None and (k.endswith("_error") or k.endswith("_error_deg")):
+            out[k] = math.inf
+        elif v is None and k.startswith("verification_"):
+            out[k] = math.nan
+    return out
+
+
 def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bool = True,
-                     radius: float | None = None, *, dense: bool | None = None
+                     radius: float | None = None, *, dense: bool | None = None,
+                     journal: Journal | None = None
                      ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Localize ``frames`` (with GT poses); per-query rows and the summary dict.
 
     ``radius``: the scene radius of the relative recalls (default: :func:`scene_radius` of
     the map's Gaussian centres). ``dense``: summarise the dense stage (default: whether
     ``localizer.config.dense`` is set). Other localizers with the same ``localize(image_path,
-    camera) -> LocalizationResult`` (e.g. :mod:`stdloc.baselines`) pass both.
+    camera) -> LocalizationResult`` (e.g. :mod:`stdloc.baselines`) pass both. ``journal``:
+    reuse its rows and record new ones as they are made (module docstring).
     """
     if radius is None:
         radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
     if dense is None:
         dense = localizer.config.dense is not None
     rows = []
-    for frame in tqdm(frames, desc="localize", unit="query", disable=not progress):
-        result = localizer.localize(frame.image_path, frame.camera)
-        rows.append(_row(frame, result))
+    done = {} if journal is None else journal.rows
+    todo = [f for f in frames if f.name not in done]
+    if journal is not None and len(todo) < len(frames):
+        logger.info("%d of %d queries reused from %s", len(frames) - len(todo), len(frames),
+                    journal.path)
+    fresh = {}
+    for frame in tqdm(todo, desc="localize", unit="query", disable=not progress):
+        fresh[frame.name] = _localize_row(localizer, frame)
+        if journal is not None:
+            journal.add(fresh[frame.name])
+    rows = [done[f.name] if f.name in done else fresh[f.name] for f in frames]
     return rows, summarize(rows, dense=dense, radius=radius)
+
+
+def pose_lines(poses: Mapping[str, np.ndarray]) -> str:
+    """``name qw qx qy qz tx ty tz`` lines (world-to-camera, COLMAP convention), the format
+    of the visloc pseudo-GT evaluation scripts."""
+    return _pose_text((name, _pose7(w2c)) for name, w2c in poses.items())
+
+
+def _pose_text(items: Iterable[tuple[str, Sequence[float]]]) -> str:
+    lines = [" ".join([name, *(f"{v:.10g}" for v in pose)]) for name, pose in items]
+    return "\n".join(lines) + ("\n" if lines else "")
 
 
 def summarize(rows: Sequence[dict[str, Any]], dense: bool,
@@ -201,7 +329,8 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
 
 def write_evaluation(output: str | os.PathLike[str], rows: Sequence[dict[str, Any]],
                      summary: dict[str, Any]) -> Path:
-    """Write ``queries.csv``, ``queries.json`` and ``summary.json`` atomically; returns dir."""
+    """Write ``queries.csv``, ``queries.json``, ``summary.json`` and ``poses.txt`` (the
+    localized queries, :func:`pose_lines` format) atomically; returns the folder."""
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
@@ -213,4 +342,6 @@ def write_evaluation(output: str | os.PathLike[str], rows: Sequence[dict[str, An
     atomic_write_text(out / "queries.csv", buf.getvalue())
     atomic_write_text(out / "queries.json", json.dumps(jsonable(list(rows)), indent=1))
     atomic_write_text(out / "summary.json", json.dumps(jsonable(summary), indent=2))
+    atomic_write_text(out / "poses.txt", _pose_text((r["name"], r["pose"]) for r in rows
+                                                    if r.get("pose") is not None))
     return out

@@ -50,7 +50,7 @@ from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict
 from stdloc.data.frames import Frame
 from stdloc.detector import Keypoints
-from stdloc.evaluate import evaluate_queries, scene_radius
+from stdloc.evaluate import Journal, evaluate_queries, scene_radius
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult
 from stdloc.localize.pnp import PoseEstimate
 from stdloc.localize.sparse import SparseResult
@@ -354,7 +354,8 @@ def _sparse_times(timing: dict[str, float]) -> dict[str, float]:
 
 
 def evaluate_sift_pnp(localizer: SiftPnPLocalizer, frames: Sequence[Frame],
-                      progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+                      progress: bool = True, journal: Journal | None = None
+                      ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Localize ``frames`` (with GT poses): the rows and summary of
     :func:`stdloc.evaluate.evaluate_queries`, sparse stage only.
 
@@ -364,4 +365,4 @@ def evaluate_sift_pnp(localizer: SiftPnPLocalizer, frames: Sequence[Frame],
     radius = scene_radius(localizer.triangulation.points.xyz)
     # a Localizer-like object: evaluate_queries only calls localize(image_path, camera)
     return evaluate_queries(localizer, frames, progress=progress,  # type: ignore[arg-type]
-                            radius=radius, dense=False)
+                            radius=radius, dense=False, journal=journal)

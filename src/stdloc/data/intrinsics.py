@@ -12,38 +12,53 @@ from pathlib import Path
 
 from stdloc.cameras import Camera
 
-__all__ = ["read_cameras_text"]
+__all__ = ["parse_camera_line", "read_cameras_text"]
+
+
+def parse_camera_line(line: str, where: str = "camera") -> tuple[int, Camera]:
+    """One COLMAP camera line ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`` -> ``(id, camera)``.
+
+    ``where`` prefixes every error message (e.g. ``"cameras.txt:3"``).
+
+    Raises:
+        ValueError: a malformed line, a wrong parameter count, or a model other than
+            ``PINHOLE`` / ``SIMPLE_PINHOLE``.
+    """
+    line = line.strip()
+    parts = line.split()
+    if len(parts) < 5:
+        raise ValueError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', "
+                         f"got {line!r}")
+    try:
+        cam_id, width, height = int(parts[0]), int(parts[2]), int(parts[3])
+        params = [float(v) for v in parts[4:]]
+    except ValueError as err:
+        raise ValueError(f"{where}: not a camera line ({err}): {line!r}") from err
+    model = parts[1]
+    if model == "PINHOLE" and len(params) == 4:
+        fx, fy, cx, cy = params
+    elif model == "SIMPLE_PINHOLE" and len(params) == 3:
+        fx, cx, cy = params
+        fy = fx
+    elif model in ("PINHOLE", "SIMPLE_PINHOLE"):
+        raise ValueError(f"{where}: {model} needs {4 if model == 'PINHOLE' else 3} "
+                         f"parameters, got {len(params)}")
+    else:
+        raise ValueError(f"{where}: camera model {model} is not supported for queries; "
+                         "undistort the images first (PINHOLE or SIMPLE_PINHOLE)")
+    try:
+        return cam_id, Camera.from_params(fx, fy, cx, cy, width, height)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from err
 
 
 def _parse(path: Path) -> dict[int, Camera]:
     cameras: dict[int, Camera] = {}
     for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
+        if not line.strip() or line.strip().startswith("#"):
             continue
-        parts = line.split()
-        where = f"{path}:{lineno}"
-        if len(parts) < 5:
-            raise ValueError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', "
-                             f"got {line!r}")
-        try:
-            cam_id, width, height = int(parts[0]), int(parts[2]), int(parts[3])
-            params = [float(v) for v in parts[4:]]
-        except ValueError as err:
-            raise ValueError(f"{where}: not a camera line ({err}): {line!r}") from err
-        model = parts[1]
-        if model == "PINHOLE" and len(params) == 4:
-            fx, fy, cx, cy = params
-        elif model == "SIMPLE_PINHOLE" and len(params) == 3:
-            fx, cx, cy = params
-            fy = fx
-        elif model in ("PINHOLE", "SIMPLE_PINHOLE"):
-            raise ValueError(f"{where}: {model} needs {4 if model == 'PINHOLE' else 3} "
-                             f"parameters, got {len(params)}")
-        else:
-            raise ValueError(f"{where}: camera model {model} is not supported for queries; "
-                             "undistort the images first (PINHOLE or SIMPLE_PINHOLE)")
-        cameras[cam_id] = Camera.from_params(fx, fy, cx, cy, width, height)
+        cam_id, camera = parse_camera_line(line, f"{path}:{lineno}")
+        cameras[cam_id] = camera
     return cameras
 
 

@@ -18,6 +18,11 @@ when they differed gave kilometre errors).
 A failure is a result with ``success=False`` and a ``reason``; ``w2c`` is then None, never an
 identity or a stale pose. If the sparse stage succeeds and a dense iteration fails, the result
 keeps the last good pose and says so in ``dense_reason``.
+
+**Tracking mode** (``localize(..., prior_w2c=...)``): a pose prior (the previous frame's pose,
+an odometry prediction) replaces the sparse stage; the dense stage refines it and the result
+is verified as usual. The prior itself is never returned: if no dense iteration succeeds the
+result is a failure (``mode == "tracking"``, ``sparse`` is None).
 """
 
 from __future__ import annotations
@@ -77,6 +82,11 @@ class LocalizerConfig:
             max_fine_factor x map side)``.
         verify: acceptance of the final pose (:mod:`stdloc.localize.verify`): the map
             rendered there must agree with the query's features beyond chance.
+        tracking_iterations: dense iterations in tracking mode (a pose prior given; None:
+            ``dense.iterations``). Default 1: on the demo room from priors 5 cm / 3 deg off,
+            one iteration reached the full pipeline's accuracy (median 1.16 vs 1.11 cm,
+            0.320 vs 0.328 deg; 2 iterations 1.13 cm / 0.333 deg) at 430 instead of 1,559 ms
+            (``benchmarks/tracking.py``).
     """
 
     sparse_longest_edge: int | None = None
@@ -85,6 +95,12 @@ class LocalizerConfig:
     upsample_fine: bool = False
     max_fine_factor: float | None = 1.0
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    tracking_iterations: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.tracking_iterations is not None and self.tracking_iterations < 1:
+            raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "
+                             f"{self.tracking_iterations}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,15 +116,18 @@ class LocalizationResult:
         timing_ms: :data:`TIMING_KEYS` -> milliseconds.
         verification: the check of the final pose (None if the sparse stage failed or
             verification is disabled).
+        mode: ``"full"`` (sparse then dense) or ``"tracking"`` (dense from a prior;
+            ``sparse`` is None).
     """
 
     success: bool
     reason: str
     w2c: np.ndarray | None
-    sparse: SparseResult
+    sparse: SparseResult | None
     dense: DenseResult | None
     timing_ms: dict[str, float]
     verification: Verification | None = None
+    mode: str = "full"
 
     @property
     def confidence(self) -> float:
@@ -119,26 +138,34 @@ class LocalizationResult:
 
     @property
     def sparse_w2c(self) -> np.ndarray | None:
-        return self.sparse.pose.w2c
+        """The sparse stage's pose (None in tracking mode or if it failed)."""
+        return None if self.sparse is None else self.sparse.pose.w2c
+
+    @property
+    def num_inliers(self) -> int:
+        """PnP inliers of the stage that gave the pose (dense if it refined, else sparse)."""
+        if self.dense is not None and self.dense.refined:
+            return self.dense.num_inliers
+        return 0 if self.sparse is None else self.sparse.pose.num_inliers
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: pose (4x4, wxyz quaternion + translation), inliers, timings."""
         out: dict[str, Any] = {"success": self.success, "reason": self.reason,
-                               "confidence": self.confidence,
-                               **_pose_dict(self.w2c),
-                               "sparse": {"success": self.sparse.pose.success,
-                                          "reason": self.sparse.pose.reason,
-                                          "num_keypoints": len(self.sparse.keypoints),
-                                          "num_matches": int(len(self.sparse.match_landmarks)),
-                                          "num_inliers": self.sparse.pose.num_inliers,
-                                          **_pose_dict(self.sparse.pose.w2c)},
+                               "mode": self.mode, "confidence": self.confidence,
+                               **_pose_dict(self.w2c), "sparse": None,
                                "timing_ms": dict(self.timing_ms)}
+        if self.sparse is not None:
+            out["sparse"] = {"success": self.sparse.pose.success,
+                             "reason": self.sparse.pose.reason,
+                             "num_keypoints": len(self.sparse.keypoints),
+                             "num_matches": int(len(self.sparse.match_landmarks)),
+                             "num_inliers": self.sparse.pose.num_inliers,
+                             **_pose_dict(self.sparse.pose.w2c)}
         if self.dense is not None:
             out["dense"] = self.dense.to_dict()
         if self.verification is not None:
             out["verification"] = self.verification.to_dict()
-        out["num_inliers"] = (self.dense.num_inliers if self.dense is not None
-                              and self.dense.refined else self.sparse.pose.num_inliers)
+        out["num_inliers"] = self.num_inliers
         return out
 
 
@@ -250,20 +277,63 @@ class Localizer:
         desc, scores = self._extract(_resize(img, cam.width, cam.height))
         return desc, scores, cam
 
+    def _dense_camera(self, camera: Camera) -> Camera:
+        """The query camera at the dense stage's fine resolution (rule: class docstring)."""
+        dcfg = self.config.dense
+        assert dcfg is not None
+        fine = dcfg.fine_longest_edge
+        if not self.config.upsample_fine:
+            fine = min(fine, max(camera.width, camera.height))
+        if self.config.max_fine_factor is not None and self.map_longest_edge:
+            fine = min(fine, round(self.config.max_fine_factor * self.map_longest_edge))
+        return camera.with_longest_edge(fine)
+
+    def _refine(self, img: torch.Tensor, camera: Camera, cam_s: Camera, desc: torch.Tensor,
+                w2c: np.ndarray, timing: dict[str, float], tracking: bool) -> DenseResult:
+        """The dense stage from ``w2c``; reuses the sparse-resolution features ``desc`` when
+        the fine resolution equals it. Adds its times to ``timing``."""
+        dcfg = self.config.dense
+        assert dcfg is not None
+        if tracking and self.config.tracking_iterations is not None:
+            dcfg = dataclasses.replace(dcfg, iterations=self.config.tracking_iterations)
+        cam_f = self._dense_camera(camera)
+        if (cam_f.width, cam_f.height) == (cam_s.width, cam_s.height):
+            desc_f = desc
+        else:
+            t0 = time.perf_counter()
+            desc_f, _ = self._extract(_resize(img, cam_f.width, cam_f.height))
+            timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
+        dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg)
+        for key in ("rasterization", "dense_matching", "dense_pnp"):
+            timing[key] = dense.timing_ms.get(key, 0.0)
+        return dense
+
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
-                 camera: Camera) -> LocalizationResult:
+                 camera: Camera, prior_w2c: np.ndarray | None = None) -> LocalizationResult:
         """Estimate the pose of one query image.
 
         Args:
             image: RGB image (path, uint8 or float in [0, 1]). # [H, W, 3]
             camera: its intrinsics at the image's resolution (its pose is ignored).
+            prior_w2c: a pose prior for tracking mode: the dense stage starts there and the
+                sparse stage is skipped (module docstring). # [4, 4]
 
         Raises:
-            ValueError: the image size differs from the camera's.
+            ValueError: the image size differs from the camera's, or ``prior_w2c`` is given
+                without a dense stage or is not a finite rigid 4x4 pose.
         """
         t_start = time.perf_counter()
         img = _as_image(image)
         camera.check_image_size(img.shape[1], img.shape[0], what="query image")
+        tracking = prior_w2c is not None
+        if tracking:
+            if self.config.dense is None or self.config.dense.iterations == 0:
+                raise ValueError("tracking mode (prior_w2c) needs the dense stage; "
+                                 "LocalizerConfig.dense is disabled")
+            prior_w2c = np.asarray(prior_w2c, dtype=np.float64)
+            if prior_w2c.shape != (4, 4):
+                raise ValueError(f"prior_w2c must have shape (4, 4), got {prior_w2c.shape}")
+            camera.with_pose(prior_w2c)  # raises on a non-finite or non-rigid pose
         timing = dict.fromkeys(TIMING_KEYS, 0.0)
         longest = self.config.sparse_longest_edge or self.map_longest_edge
         cam_s = camera.with_longest_edge(longest) if longest else camera
@@ -274,51 +344,49 @@ class Localizer:
         vcfg = self.config.verify
         textured = (texture_mask(img_s, tuple(desc.shape[1:]), vcfg.min_texture)
                     if vcfg.min_texture > 0 else None)
-        sparse = localize_sparse(desc, self.extractor.stride, cam_s, self._landmark_features,
-                                 self.landmarks.positions, self.config.sparse,
-                                 detector=self.detector, score_map=scores,
-                                 keypoint_mask=textured)
-        timing.update(sparse.timing_ms)
-        if not sparse.success:
+        mode = "tracking" if tracking else "full"
+
+        def result(success: bool, reason: str, w2c: np.ndarray | None,
+                   verification: Verification | None = None) -> LocalizationResult:
             timing["total"] = 1e3 * (time.perf_counter() - t_start)
-            return LocalizationResult(False, f"sparse stage: {sparse.pose.reason}", None,
-                                      sparse, None, timing)
-        dense = None
-        w2c = sparse.pose.w2c
+            return LocalizationResult(success, reason, w2c, sparse, dense, timing,
+                                      verification, mode)
+
+        sparse: SparseResult | None = None
+        dense: DenseResult | None = None
+        if tracking:
+            start = prior_w2c
+        else:
+            sparse = localize_sparse(desc, self.extractor.stride, cam_s,
+                                     self._landmark_features, self.landmarks.positions,
+                                     self.config.sparse, detector=self.detector,
+                                     score_map=scores, keypoint_mask=textured)
+            timing.update(sparse.timing_ms)
+            if not sparse.success:
+                return result(False, f"sparse stage: {sparse.pose.reason}", None)
+            start = sparse.pose.w2c
+        w2c = start
         if self.config.dense is not None and self.config.dense.iterations > 0:
-            dcfg = self.config.dense
-            fine = dcfg.fine_longest_edge
-            if not self.config.upsample_fine:
-                fine = min(fine, max(camera.width, camera.height))
-            if self.config.max_fine_factor is not None and self.map_longest_edge:
-                fine = min(fine, round(self.config.max_fine_factor * self.map_longest_edge))
-            cam_f = camera.with_longest_edge(fine)
-            if (cam_f.width, cam_f.height) == (cam_s.width, cam_s.height):
-                desc_f = desc
-            else:
-                t0 = time.perf_counter()
-                desc_f, _ = self._extract(_resize(img, cam_f.width, cam_f.height))
-                timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
-            dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg)
-            for key in ("rasterization", "dense_matching", "dense_pnp"):
-                timing[key] = dense.timing_ms.get(key, 0.0)
+            dense = self._refine(img, camera, cam_s, desc, start, timing, tracking)
             w2c = dense.w2c
+            if tracking and not dense.refined:
+                return result(False, f"tracking: the dense stage did not refine the prior "
+                                     f"({dense.reason})", None)
         verification = None
         if self.config.verify.enabled:
             verification = self._verify(desc, img_s, cam_s, w2c, textured)
-            if not verification.accepted and dense is not None and dense.refined:
+            if (not verification.accepted and not tracking and dense is not None
+                    and dense.refined):
                 # the dense stage may have walked away from a good sparse pose: keep the
                 # sparse pose when it passes where the refined one does not
-                fallback = self._verify(desc, img_s, cam_s, sparse.pose.w2c, textured)
+                fallback = self._verify(desc, img_s, cam_s, start, textured)
                 fallback = dataclasses.replace(fallback, ms=fallback.ms + verification.ms)
                 if fallback.accepted:
                     logger.debug("dense pose rejected (%s); keeping the sparse pose",
                                  verification.reason)
-                    w2c, verification = sparse.pose.w2c, fallback
+                    w2c, verification = start, fallback
                     dense = dataclasses.replace(dense, w2c=w2c.copy(), refined=False)
             timing["verification"] = verification.ms
-        timing["total"] = 1e3 * (time.perf_counter() - t_start)
         if verification is not None and not verification.accepted:
-            return LocalizationResult(False, f"verification: {verification.reason}", None,
-                                      sparse, dense, timing, verification)
-        return LocalizationResult(True, "", w2c, sparse, dense, timing, verification)
+            return result(False, f"verification: {verification.reason}", None, verification)
+        return result(True, "", w2c, verification)

@@ -1,0 +1,103 @@
+"""Running the service: map loading, the API key rule, uvicorn (``stdloc serve``)."""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import os
+import socket
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from stdloc.localize import Localizer, LocalizerConfig
+
+__all__ = ["API_KEY_ENV", "is_loopback", "load_maps", "read_api_key", "serve"]
+
+logger = logging.getLogger(__name__)
+
+#: Environment variable holding the API key when no ``--api-key-file`` is given.
+API_KEY_ENV = "STDLOC_API_KEY"
+
+
+def parse_map_spec(spec: str) -> tuple[str, Path]:
+    """``NAME=PATH`` or ``PATH`` (named after the folder) -> ``(name, path)``."""
+    name, sep, path = spec.partition("=")
+    if not sep:
+        path = spec
+        name = Path(spec.rstrip("/\\")).name
+    if not name or not path:
+        raise ValueError(f"map {spec!r}: expected NAME=PATH or PATH")
+    return name, Path(path)
+
+
+def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None
+              ) -> dict[str, Localizer]:
+    """Load every map once (``NAME=PATH`` or ``PATH``); duplicate names are an error."""
+    config = LocalizerConfig() if config is None else config
+    maps: dict[str, Localizer] = {}
+    for spec in specs:
+        name, path = parse_map_spec(spec)
+        if name in maps:
+            raise ValueError(f"two maps are named {name!r}; name them with NAME=PATH")
+        if not path.is_dir():
+            raise FileNotFoundError(f"{path}: map folder not found (for map {name!r})")
+        maps[name] = Localizer.from_map(path, config)
+        logger.info("map %r loaded from %s (%d Gaussians)", name, path,
+                    len(maps[name].gaussians))
+    return maps
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or a name) binds to the loopback interface only."""
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+
+
+def read_api_key(path: Path | None, no_auth: bool, host: str,
+                 environ: Mapping[str, str] = os.environ) -> str | None:
+    """The API key from ``path`` or ``$STDLOC_API_KEY``; None only with ``no_auth`` on a
+    loopback ``host``.
+
+    Raises:
+        ValueError: no key and authentication not disabled, ``no_auth`` on a non-loopback
+            address, or an empty key file.
+        FileNotFoundError: ``path`` does not exist.
+    """
+    if no_auth:
+        if not is_loopback(host):
+            raise ValueError(f"--no-auth is allowed only on a loopback address, not {host!r}; "
+                             "give --api-key-file or set $" + API_KEY_ENV)
+        return None
+    if path is not None:
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: API key file not found")
+        key = path.read_text(encoding="utf-8").strip()
+        if not key:
+            raise ValueError(f"{path}: the API key file is empty")
+        return key
+    key = environ.get(API_KEY_ENV, "").strip()
+    if not key:
+        raise ValueError(f"no API key: give --api-key-file PATH or set ${API_KEY_ENV} "
+                         "(or --no-auth on a loopback address)")
+    return key
+
+
+def serve(maps: Mapping[str, Localizer], *, host: str = "127.0.0.1", port: int = 8000,
+          api_key: str | None = None, **limits: object) -> None:
+    """Run the service with uvicorn until interrupted (``limits``: :class:`ServiceConfig`
+    fields)."""
+    import uvicorn
+
+    from stdloc.service.app import ServiceConfig, create_app
+
+    app = create_app(maps, ServiceConfig(api_key=api_key, **limits))  # type: ignore[arg-type]
+    logger.info("serving %d map(s) on http://%s:%d (%s)", len(maps), host, port,
+                "API key required" if api_key else "no authentication")
+    uvicorn.run(app, host=host, port=port, log_level="warning")

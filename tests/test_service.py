@@ -1,0 +1,334 @@
+"""The localization service: input validation, and the real server (uvicorn in a subprocess
+on a free loopback port) answering good and bad requests."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("fastapi", reason="the service needs the stdloc[serve] extra")
+httpx = pytest.importorskip("httpx", reason="the service tests need httpx")
+
+from stdloc.cameras import Camera  # noqa: E402
+from stdloc.client import Client, ServiceError  # noqa: E402
+from stdloc.service.inputs import InputError, decode_image, parse_camera, parse_prior  # noqa: E402
+from stdloc.service.serve import is_loopback, parse_map_spec, read_api_key  # noqa: E402
+
+API_KEY = "test-key-0123456789"
+MAX_BODY_MB = 2
+
+
+def _png(arr: np.ndarray, **kwargs) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(arr, **kwargs).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _jpeg(arr: np.ndarray, exif: bytes | None = None) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="JPEG", quality=95, **({"exif": exif} if exif else {}))
+    return buf.getvalue()
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    body = kind + data
+    return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A small PNG whose header claims ``width`` x ``height`` (a decompression bomb's)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
+            + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 1024)) + _png_chunk(b"IEND", b""))
+
+
+def _exif_rotated(arr: np.ndarray) -> bytes:
+    """``arr`` rotated 90 deg in storage, with EXIF orientation 6 so it displays as ``arr``."""
+    stored = np.ascontiguousarray(np.rot90(arr, k=1))  # viewers rotate 270 (=-90) back
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90 CW to display
+    return _jpeg(stored, exif.tobytes())
+
+
+# -- input validation, no server -------------------------------------------------------------
+
+def test_decode_image_modes_and_exif() -> None:
+    rgb = (np.random.default_rng(0).random((40, 60, 3)) * 255).astype(np.uint8)
+    assert np.allclose(decode_image(_png(rgb), max_pixels=10**6), rgb / 255.0)
+    gray = decode_image(_png(rgb[..., 0]), max_pixels=10**6)
+    assert gray.shape == (40, 60, 3) and np.allclose(gray[..., 1], rgb[..., 0] / 255.0)
+    rgba = np.concatenate([rgb, np.full((40, 60, 1), 7, np.uint8)], axis=2)
+    assert np.allclose(decode_image(_png(rgba), max_pixels=10**6), rgb / 255.0)
+    sixteen = (rgb[..., 0].astype(np.uint16) * 257)
+    out16 = decode_image(_png(sixteen), max_pixels=10**6)
+    assert np.allclose(out16[..., 0], rgb[..., 0] / 255.0, atol=1e-6)
+    yy, xx = np.mgrid[0:40, 0:60]
+    smooth = np.stack([xx * 4, yy * 6, 255 - xx * 4], -1).astype(np.uint8)
+    shown = decode_image(_exif_rotated(smooth), max_pixels=10**6)
+    assert shown.shape == (40, 60, 3)  # the displayed orientation, not the stored one
+    assert np.abs(shown - smooth / 255.0).mean() < 0.02
+
+
+@pytest.mark.parametrize("data, status, code", [
+    (b"", 400, "invalid_image"),
+    (b"not an image at all", 400, "invalid_image"),
+    (_png_header(50000, 50000), 413, "image_too_large"),
+    (_png(np.zeros((1, 1, 3), np.uint8)), 422, "image_too_small"),
+])
+def test_decode_image_errors(data: bytes, status: int, code: str) -> None:
+    with pytest.raises(InputError) as err:
+        decode_image(data, max_pixels=40_000_000)
+    assert (err.value.status, err.value.code) == (status, code)
+
+
+def test_parse_camera_rules() -> None:
+    cam = parse_camera(64, 48, json.dumps({"fx": 50, "fy": 50, "cx": 32, "cy": 24}))
+    assert (cam.width, cam.height, cam.fx) == (64, 48, 50.0)
+    line = parse_camera(64, 48, camera="1 SIMPLE_PINHOLE 64 48 50 32 24")
+    assert np.allclose(line.K, cam.K)
+    bad = {
+        "nan": ('{"fx": NaN, "fy": 50, "cx": 32, "cy": 24}', "finite"),
+        "neg": ('{"fx": -5, "fy": 50, "cx": 32, "cy": 24}', "positive"),
+        "pp": ('{"fx": 50, "fy": 50, "cx": 300, "cy": 24}', "outside"),
+        "ratio": ('{"fx": 500, "fy": 50, "cx": 32, "cy": 24}', "implausible"),
+        "type": ('{"fx": "50", "fy": 50, "cx": 32, "cy": 24}', "must be a number"),
+        "missing": ('{"fx": 50, "fy": 50, "cx": 32}', "misses 'cy'"),
+    }
+    for name, (text, words) in bad.items():
+        with pytest.raises(InputError, match=words) as err:
+            parse_camera(64, 48, text)
+        assert err.value.code == "invalid_intrinsics", name
+    with pytest.raises(InputError) as err:
+        parse_camera(64, 48, camera="1 PINHOLE 640 480 500 500 320 240")
+    assert err.value.code == "camera_size_mismatch"
+    with pytest.raises(InputError, match="not supported"):
+        parse_camera(64, 48, camera="1 OPENCV 64 48 50 50 32 24 0 0 0 0")
+
+
+def test_parse_prior_and_api_key_rules(tmp_path: Path) -> None:
+    w2c = np.eye(4)
+    w2c[:3, 3] = [1, 2, 3]
+    assert np.allclose(parse_prior(json.dumps(w2c.tolist())), w2c)
+    q = parse_prior(json.dumps({"quaternion_wxyz": [1, 0, 0, 0], "translation": [1, 2, 3]}))
+    assert np.allclose(q, w2c)
+    with pytest.raises(InputError, match="rigid"):
+        parse_prior(json.dumps((2 * np.eye(4)).tolist()))
+    assert parse_map_spec("office=/maps/a") == ("office", Path("/maps/a"))
+    assert parse_map_spec("/maps/kitchen/") == ("kitchen", Path("/maps/kitchen/"))
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and not is_loopback("0.0.0.0")
+    with pytest.raises(ValueError, match="loopback"):
+        read_api_key(None, True, "0.0.0.0")
+    assert read_api_key(None, True, "127.0.0.1") is None
+    with pytest.raises(ValueError, match="no API key"):
+        read_api_key(None, False, "127.0.0.1", environ={})
+    assert read_api_key(None, False, "::1", environ={"STDLOC_API_KEY": " k "}) == "k"
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError, match="empty"):
+        read_api_key(tmp_path / "empty", False, "127.0.0.1")
+
+
+# -- the real server -------------------------------------------------------------------------
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``stdloc serve`` on the demo map in a subprocess; yields its base URL."""
+    key_file = tmp_path_factory.mktemp("serve") / "key"
+    key_file.write_text(API_KEY + "\n")
+    port = _free_port()
+    log = tmp_path_factory.mktemp("serve_log") / "server.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "stdloc.cli", "serve", f"room={small_map}", "--host",
+             "127.0.0.1", "--port", str(port), "--api-key-file", str(key_file),
+             "--max-body-mb", str(MAX_BODY_MB), "--timeout", "120"],
+            stdout=out, stderr=subprocess.STDOUT, env=dict(os.environ))
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 240
+    try:
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"stdloc serve exited with {proc.returncode}:\n{log.read_text()}")
+            try:
+                if httpx.get(url + "/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"stdloc serve did not start in 240 s:\n{log.read_text()}")
+            time.sleep(0.5)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    assert "Traceback" not in log.read_text(), log.read_text()
+
+
+@pytest.fixture(scope="module")
+def query(queries) -> tuple[np.ndarray, Camera, Path]:
+    frame = queries[0]
+    with Image.open(frame.image_path) as im:
+        return np.asarray(im.convert("RGB")), frame.camera, Path(frame.image_path)
+
+
+def _intr(cam: Camera, **over) -> str:
+    d = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+    d.update(over)
+    return json.dumps(d)
+
+
+def test_results_equal_the_in_process_localizer(server: str, localizer, queries) -> None:
+    with Client(server, api_key=API_KEY) as client:
+        assert client.health()["status"] == "ok"
+        assert [m["name"] for m in client.maps()] == ["room"]
+        for frame in queries[:3]:
+            remote = client.localize(frame.image_path, frame.camera)
+            local = localizer.localize(frame.image_path, frame.camera)
+            assert remote.success == local.success, (remote.reason, local.reason)
+            if local.success:
+                assert np.allclose(remote.w2c, local.w2c, atol=1e-6)
+            assert remote.raw["num_inliers"] == local.num_inliers
+
+
+def _cases(query: tuple[np.ndarray, Camera, Path]) -> dict[str, tuple[Callable, int, str]]:
+    """name -> (request function(client, url), expected status, expected error code or "")."""
+    rgb, cam, path = query
+    good = path.read_bytes()
+    auth = {"Authorization": f"Bearer {API_KEY}"}
+    loc = "/v1/maps/room/localize"
+
+    def post(files=None, data=None, headers=auth, route=loc, **kw):
+        return lambda c: c.post(route, files=files, data=data, headers=headers, **kw)
+
+    def img(data: bytes, name: str = "q.png", mime: str = "image/png"):
+        return {"image": (name, data, mime)}
+
+    h, w = rgb.shape[:2]
+    rgba = np.concatenate([rgb, np.full((h, w, 1), 255, np.uint8)], axis=2)
+    gif = io.BytesIO()
+    Image.fromarray(rgb).save(gif, format="GIF")
+    return {
+        "corrupt jpeg": (post(img(_jpeg(rgb)[:200] + b"\x00" * 500, "q.jpg", "image/jpeg"),
+                              {"intrinsics": _intr(cam)}), 400, "invalid_image"),
+        "truncated png": (post(img(good[: len(good) // 2]), {"intrinsics": _intr(cam)}), 400,
+                          "invalid_image"),
+        "16-bit png": (post(img(_png(rgb[..., 1].astype(np.uint16) * 257)),
+                            {"intrinsics": _intr(cam)}), 200, ""),
+        "rgba png": (post(img(_png(rgba)), {"intrinsics": _intr(cam)}), 200, ""),
+        "grayscale png": (post(img(_png(rgb[..., 1])), {"intrinsics": _intr(cam)}), 200, ""),
+        "1x1 png": (post(img(_png(np.zeros((1, 1, 3), np.uint8))),
+                         {"intrinsics": _intr(cam, cx=0.5, cy=0.5)}), 422, "image_too_small"),
+        "png claiming 50000x50000": (post(img(_png_header(50000, 50000)),
+                                          {"intrinsics": _intr(cam)}), 413, "image_too_large"),
+        "exif-rotated photo": (post(img(_exif_rotated(rgb), "q.jpg", "image/jpeg"),
+                                    {"intrinsics": _intr(cam)}), 200, ""),
+        "exif-rotated, stored-frame size": (
+            post(img(_exif_rotated(rgb), "q.jpg", "image/jpeg"),
+                 {"intrinsics": _intr(cam, width=h, height=w, cx=h / 2, cy=w / 2)}), 422,
+            "camera_size_mismatch"),
+        "wrong camera size": (post(img(good), {"camera": f"1 PINHOLE {2 * w} {2 * h} "
+                                               f"{cam.fx} {cam.fy} {cam.cx} {cam.cy}"}), 422,
+                              "camera_size_mismatch"),
+        "nan focal": (post(img(good), {"intrinsics": _intr(cam).replace(
+            f'"fx": {cam.fx}', '"fx": NaN')}), 422, "invalid_intrinsics"),
+        "negative focal": (post(img(good), {"intrinsics": _intr(cam, fy=-cam.fy)}), 422,
+                           "invalid_intrinsics"),
+        "principal point outside": (post(img(good), {"intrinsics": _intr(cam, cx=5 * w)}), 422,
+                                    "invalid_intrinsics"),
+        "implausible fx/fy": (post(img(good), {"intrinsics": _intr(cam, fx=10 * cam.fy)}), 422,
+                              "invalid_intrinsics"),
+        "missing image": (post(None, {"intrinsics": _intr(cam)}), 422, "missing_field"),
+        "missing intrinsics": (post(img(good), {"other": "1"}), 422, "unknown_field"),
+        "no camera at all": (post(img(good), None), 422, "missing_field"),
+        "wrong type": (post(img(good), {"intrinsics": _intr(cam, fx="wide")}), 422,
+                       "invalid_intrinsics"),
+        "intrinsics not json": (post(img(good), {"intrinsics": "fx=1"}), 422, "invalid_json"),
+        "image sent as text": (post(None, {"image": "abc", "intrinsics": _intr(cam)}), 422,
+                               "invalid_field"),
+        "distorted camera model": (post(img(good), {"camera": f"1 OPENCV {w} {h} 1 1 1 1 0 0 0 "
+                                                    "0"}), 422, "invalid_intrinsics"),
+        "bad prior": (post(img(good), {"intrinsics": _intr(cam), "prior_w2c": "[[1, 2]]"}), 422,
+                      "invalid_prior"),
+        "unknown map": (post(img(good), {"intrinsics": _intr(cam)},
+                             route="/v1/maps/kitchen/localize"), 404, "unknown_map"),
+        "missing api key": (post(img(good), {"intrinsics": _intr(cam)}, headers={}), 401,
+                            "unauthorized"),
+        "wrong api key": (post(img(good), {"intrinsics": _intr(cam)},
+                               headers={"X-API-Key": API_KEY + "x"}), 401, "unauthorized"),
+        "oversized body": (post(img(b"\x89PNG" + os.urandom(MAX_BODY_MB * 2**20 + 10)),
+                                {"intrinsics": _intr(cam)}), 413, "payload_too_large"),
+        "non-image bytes": (post(img(b"%PDF-1.4 not a picture", "q.pdf", "application/pdf"),
+                                 {"intrinsics": _intr(cam)}), 400, "invalid_image"),
+        "gif image": (post(img(gif.getvalue(), "q.gif", "image/gif"),
+                           {"intrinsics": _intr(cam)}), 415, "unsupported_image_format"),
+        "wrong content type": (lambda c: c.post(loc, json={"image": "x"}, headers=auth), 415,
+                               "unsupported_media_type"),
+        "unknown route": (lambda c: c.get("/v2/whatever", headers=auth), 404, "not_found"),
+        "wrong method": (lambda c: c.get(loc, headers=auth), 405, "method_not_allowed"),
+    }
+
+
+def test_bad_input_table(server: str, query, localizer) -> None:
+    """Every documented bad input gets its 4xx and code; the server keeps serving."""
+    rgb, cam, path = query
+    cases = _cases(query)
+    assert len(cases) >= 20
+    failures = []
+    with httpx.Client(base_url=server, timeout=120) as http:
+        for name, (request, status, code) in cases.items():
+            r = request(http)
+            body = r.json()
+            got_code = body.get("error", {}).get("code", "") if r.status_code >= 400 else ""
+            if (r.status_code, got_code) != (status, code):
+                failures.append(f"{name}: {r.status_code} {body} (expected {status} {code})")
+            if r.status_code == 200:
+                assert "success" in body and body["image_size"] == [cam.width, cam.height]
+            assert http.get("/healthz").status_code == 200, f"server down after {name!r}"
+        assert not failures, "\n".join(failures)
+        metrics = http.get("/metrics", headers={"X-API-Key": API_KEY}).text
+        assert 'stdloc_requests_total{endpoint="localize",status="422"}' in metrics
+        assert "stdloc_stage_seconds_bucket" in metrics and "stdloc_queue_depth" in metrics
+        assert 'status="500"' not in metrics
+    with Client(server, api_key=API_KEY) as client:  # and the next good request still works
+        remote = client.localize(path, cam)
+        local = localizer.localize(path, cam)
+        assert remote.success == local.success
+        with pytest.raises(ServiceError) as err:
+            client.localize(path, cam, map_name="nope")
+        assert err.value.status == 404 and err.value.code == "unknown_map"
+
+
+def test_tracking_mode_through_the_service(server: str, queries) -> None:
+    from stdloc.geometry import perturb_pose, pose_errors
+
+    frame = queries[1]
+    prior = perturb_pose(frame.camera.w2c, 0.05, 3.0, np.random.default_rng(3))
+    with Client(server, api_key=API_KEY) as client:
+        res = client.localize(frame.image_path, frame.camera, prior_w2c=prior)
+    assert res.raw["mode"] == "tracking" and res.raw["sparse"] is None
+    assert res.success, res.reason
+    rot, trans = pose_errors(res.w2c, frame.camera.w2c)
+    assert trans < 0.03 and rot < 1.5
+    assert res.timing_ms["sparse_pnp"] == 0.0
