@@ -99,9 +99,7 @@ def test_unreadable_query_is_a_failed_row(localizer: Localizer, queries, tmp_pat
     assert [r["success"] for r in rows[:2]] == [False, False]
     assert "unreadable query image" in rows[0]["reason"]
     assert "unreadable query image" in rows[1]["reason"]
-    assert rows[2]["success"] and math.isinf(rows[0]["dense_translation_error"]
-                                             if "dense_translation_error" in rows[0]
-                                             else math.inf)
+    assert rows[2]["success"] and math.isinf(rows[0]["sparse_translation_error"])
     assert summary["num_queries"] == 3 and summary["sparse"]["success_rate"] == pytest.approx(
         1 / 3)
     out = write_evaluation(tmp_path / "ev", rows, summary)
