@@ -23,8 +23,6 @@ import itertools
 import json
 import logging
 import os
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -36,16 +34,11 @@ import httpx
 import numpy as np
 
 from stdloc.evaluate import write_json
-from stdloc.localize import Localizer
+from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
 from stdloc.mapping.train import load_scene
+from stdloc.service.serve import launch_local, stop
 
 KEY = "serve-load-benchmark-key"
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rss_mb(pid: int) -> float:
@@ -53,29 +46,6 @@ def _rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def start_server(map_dir: Path, max_queue: int, log: Path) -> tuple[subprocess.Popen, str]:
-    """``stdloc serve`` on a free loopback port; returns the process and its URL once healthy."""
-    port = _free_port()
-    env = dict(os.environ, STDLOC_API_KEY=KEY)
-    with open(log, "w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "stdloc.cli", "serve", str(map_dir),
-                                 "--host", "127.0.0.1", "--port", str(port), "--max-queue",
-                                 str(max_queue)], stdout=out, stderr=subprocess.STDOUT, env=env)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"stdloc serve exited ({proc.returncode}):\n{log.read_text()}")
-        try:
-            if httpx.get(url + "/healthz", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    proc.kill()
-    raise RuntimeError(f"stdloc serve did not start in 300 s:\n{log.read_text()}")
 
 
 def _matches(answer: dict[str, Any], expected: np.ndarray | None) -> bool:
@@ -158,11 +128,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-queue", type=int, default=8)
     p.add_argument("--max-seconds", type=float, default=900.0, help="bound per run")
     p.add_argument("--max-retry-wait", type=float, default=5.0)
+    p.add_argument("--iterations", type=int, default=None,
+                   help="dense iterations of the served localizer (default: stdloc's, 4)")
     p.add_argument("--json", type=Path, default=Path("outputs/serve_load.json"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     frames = load_scene(args.data).split("test")
-    localizer = Localizer.from_map(args.map)
+    config = LocalizerConfig()
+    if args.iterations is not None:
+        config = LocalizerConfig(dense=DenseConfig(iterations=args.iterations))
+    localizer = Localizer.from_map(args.map, config)
     route = f"/v1/maps/{args.map.resolve().name}/localize"
     queries = []
     for f in frames:
@@ -176,7 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     del localizer
     log = args.json.with_suffix(".server.log")
     log.parent.mkdir(parents=True, exist_ok=True)
-    proc, url = start_server(args.map, args.max_queue, log)
+    extra = ["--max-queue", str(args.max_queue)]
+    if args.iterations is not None:
+        extra += ["--iterations", str(args.iterations)]
+    proc, url = launch_local([str(args.map)], extra, log=log,
+                             env=dict(os.environ, STDLOC_API_KEY=KEY))
     records = []
     try:
         for spec in args.runs:
@@ -194,12 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                   + (f" ({100 * growth:+.1f} % from request 100)" if growth is not None
                      else ""), flush=True)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
     write_json(args.json, {"map": str(args.map), "num_queries": len(queries),
+                           "dense_iterations": config.dense.iterations if config.dense else 0,
                            "max_queue": args.max_queue, "runs": records})
     print(f"wrote {args.json}")
     return 0 if all(r["all_matched"] and not r["errors_other_than_503"] for r in records) else 1

@@ -6,11 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
-import socket
 import struct
-import subprocess
-import sys
-import time
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -25,7 +21,13 @@ httpx = pytest.importorskip("httpx", reason="the service tests need httpx")
 from stdloc.cameras import Camera  # noqa: E402
 from stdloc.client import Client, ServiceError  # noqa: E402
 from stdloc.service.inputs import InputError, decode_image, parse_camera, parse_prior  # noqa: E402
-from stdloc.service.serve import is_loopback, parse_map_spec, read_api_key  # noqa: E402
+from stdloc.service.serve import (  # noqa: E402
+    is_loopback,
+    launch_local,
+    parse_map_spec,
+    read_api_key,
+    stop,
+)
 
 API_KEY = "test-key-0123456789"
 MAX_BODY_MB = 2
@@ -142,47 +144,19 @@ def test_parse_prior_and_api_key_rules(tmp_path: Path) -> None:
 
 # -- the real server -------------------------------------------------------------------------
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """``stdloc serve`` on the demo map in a subprocess; yields its base URL."""
     key_file = tmp_path_factory.mktemp("serve") / "key"
     key_file.write_text(API_KEY + "\n")
-    port = _free_port()
     log = tmp_path_factory.mktemp("serve_log") / "server.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "stdloc.cli", "serve", f"room={small_map}", "--host",
-             "127.0.0.1", "--port", str(port), "--api-key-file", str(key_file),
-             "--max-body-mb", str(MAX_BODY_MB), "--timeout", "120"],
-            stdout=out, stderr=subprocess.STDOUT, env=dict(os.environ))
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 240
+    proc, url = launch_local([f"room={small_map}"],
+                             ["--api-key-file", str(key_file), "--max-body-mb",
+                              str(MAX_BODY_MB), "--timeout", "120"], log=log, timeout_s=240)
     try:
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"stdloc serve exited with {proc.returncode}:\n{log.read_text()}")
-            try:
-                if httpx.get(url + "/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"stdloc serve did not start in 240 s:\n{log.read_text()}")
-            time.sleep(0.5)
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
     assert "Traceback" not in log.read_text(), log.read_text()
 
 

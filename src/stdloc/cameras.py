@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Camera", "intrinsics_matrix", "scaled_size"]
+__all__ = ["MAX_FOCAL_RATIO", "Camera", "implausible_intrinsics", "intrinsics_matrix",
+           "scaled_size"]
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -150,3 +151,26 @@ class Camera:
     def __repr__(self) -> str:
         return (f"Camera({self.width}x{self.height}, fx={self.fx:.2f}, fy={self.fy:.2f}, "
                 f"cx={self.cx:.2f}, cy={self.cy:.2f}, center={np.round(self.center, 3).tolist()})")
+
+
+#: ``fx / fy`` outside ``[1 / MAX_FOCAL_RATIO, MAX_FOCAL_RATIO]`` is implausible for a camera.
+MAX_FOCAL_RATIO = 2.0
+
+
+def implausible_intrinsics(camera: Camera) -> dict[str, str]:
+    """What is implausible about a camera's intrinsics, by kind (empty if nothing).
+
+    Kinds: ``"principal_point"`` (outside the image) and ``"focal_ratio"`` (``fx / fy``
+    outside ``[1 / MAX_FOCAL_RATIO, MAX_FOCAL_RATIO]``; legitimate only for anamorphic
+    lenses). The service refuses both; ``stdloc localize`` refuses the first and warns about
+    the second.
+    """
+    issues = {}
+    if not (0.0 <= camera.cx <= camera.width and 0.0 <= camera.cy <= camera.height):
+        issues["principal_point"] = (f"principal point ({camera.cx:g}, {camera.cy:g}) lies "
+                                     f"outside the {camera.width}x{camera.height} image")
+    ratio = camera.fx / camera.fy
+    if not 1.0 / MAX_FOCAL_RATIO <= ratio <= MAX_FOCAL_RATIO:
+        issues["focal_ratio"] = (f"fx / fy = {ratio:.3g} is implausible (expected within "
+                                 f"[{1 / MAX_FOCAL_RATIO:g}, {MAX_FOCAL_RATIO:g}])")
+    return issues

@@ -84,6 +84,9 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    help="training background r,g,b in [0, 1] (default: the dataset's, e.g. "
                         "white for Blender RGBA; else black)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument("--force", action="store_true",
+                   help="rebuild from scratch: remove the map files in MAP_DIR first (needed "
+                        "to reuse the folder of another scene or config)")
     _add_dataset_args(p)
     p.set_defaults(func=_run_map)
 
@@ -109,7 +112,7 @@ def _run_map(args: argparse.Namespace) -> int:
     config = get_map_preset(args.preset, **overrides)
     stages = STAGES if args.stage == "all" else STAGES[:STAGES.index(args.stage) + 1]
     build_map(_scene(args), args.map_dir, config, stages=stages,
-              progress=not args.no_progress)
+              progress=not args.no_progress, force=args.force)
     print(f"map written to {args.map_dir} (stages: {', '.join(stages)})")
     return 0
 
@@ -181,11 +184,10 @@ def _parse_prior(text: str):
 
 
 def _run_localize(args: argparse.Namespace) -> int:
-    from PIL import Image
-
     from stdloc.atomic import atomic_write_text
-    from stdloc.cameras import Camera
+    from stdloc.cameras import Camera, implausible_intrinsics
     from stdloc.data.intrinsics import read_cameras_text
+    from stdloc.data.preprocess import image_size
     from stdloc.evaluate import pose_lines
     from stdloc.localize import Localizer
 
@@ -196,13 +198,18 @@ def _run_localize(args: argparse.Namespace) -> int:
     results = {}
     poses = {}
     for path in args.images:
-        with Image.open(path) as im:
-            width, height = im.size
+        width, height = image_size(path)  # as displayed (EXIF orientation applied)
         if args.intrinsics is not None:
             fx, fy, cx, cy = _parse_floats(args.intrinsics, 4, "--intrinsics (fx,fy,cx,cy)")
             camera = Camera.from_params(fx, fy, cx, cy, width, height)
         else:
             camera = read_cameras_text(args.cameras, args.camera_id)
+        issues = implausible_intrinsics(camera)
+        if "principal_point" in issues:
+            raise ValueError(f"{path}: {issues['principal_point']}; check the intrinsics")
+        if "focal_ratio" in issues:
+            log.warning("%s: %s (fine for an anamorphic lens, else check the intrinsics)",
+                        path, issues["focal_ratio"])
         res = localizer.localize(path, camera, prior_w2c=prior)
         if args.track:
             prior = res.w2c  # None after a failure: the next frame runs the full pipeline
@@ -269,6 +276,9 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from stdloc.evaluate import evaluate_queries, write_evaluation
     from stdloc.localize import Localizer
 
+    if args.clahe and args.method == "stdloc":
+        raise ValueError("--clahe: a map records its preprocessing (map.json 'scene.preprocess')"
+                         " and applies it to every query itself; evaluate without --clahe")
     scene = _scene(args)
     frames = scene.split(args.split)
     if not frames:
@@ -369,6 +379,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    except RuntimeError as exc:
+        from stdloc.features.weights import WeightsChecksumError
+
+        if not isinstance(exc, WeightsChecksumError):
+            raise
         log.error("%s", exc)
         return 2
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,8 +118,9 @@ def load_landmarks(path: str | os.PathLike[str], feature_dim: int | None = None)
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
-        raise LandmarkFormatError(f"{path}: not a readable .npz file ({err})") from err
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise LandmarkFormatError(f"{path}: not a readable .npz file, truncated or corrupt "
+                                  f"({err}); rebuild it with `stdloc map`") from err
     for key in ("format", "version", "indices", "positions", "features", "scores", "config"):
         if key not in data:
             raise LandmarkFormatError(f"{path}: missing key {key!r}")

@@ -334,9 +334,15 @@ def load_map(
             what was found: no / invalid map.json, wrong format version, stage "gaussians"
             missing or incomplete, the PLY missing or disagreeing with map.json.
     """
+    from stdloc import __version__
+
     map_dir = Path(map_dir)
     meta = read_map_json(map_dir)
     json_path = map_dir / MAP_JSON
+    if meta["library_version"] != __version__:
+        logger.warning("%s was written by stdloc %s; this is stdloc %s (the format version "
+                       "matches, but results may differ from that version's)", json_path,
+                       meta["library_version"], __version__)
     stage = _check_gaussians_stage(meta, json_path)
     ply_path = map_dir / stage["file"]
     if not ply_path.is_file():

@@ -32,7 +32,7 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageOps
 from tqdm import tqdm
 
 from stdloc.atomic import atomic_write, atomic_write_json
@@ -64,10 +64,25 @@ _INDEX = "index.json"
 _INDEX_VERSION = 1
 
 
+#: EXIF orientations that swap width and height (rotations by 90 / 270 degrees).
+_SWAPPING_ORIENTATIONS = (5, 6, 7, 8)
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """An image file as RGB uint8 # [H, W, 3] (grey and palette images converted)."""
+    """An image file as displayed, RGB uint8 # [H, W, 3]: EXIF orientation applied (as in
+    mapping, localization and the service alike), grey and palette images converted."""
     with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"))
+        return np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(width, height)`` of an image file as displayed (EXIF orientation applied), read
+    from its header."""
+    with Image.open(path) as im:
+        width, height = im.size
+        if im.getexif().get(0x0112, 1) in _SWAPPING_ORIENTATIONS:
+            width, height = height, width
+    return width, height
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:

@@ -38,9 +38,9 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 
 from stdloc.cameras import Camera
+from stdloc.data.preprocess import read_rgb
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians
@@ -178,9 +178,9 @@ def _pose_dict(w2c: np.ndarray | None) -> dict[str, Any]:
 
 
 def load_image(path: str | os.PathLike[str]) -> torch.Tensor:
-    """An image file as float32 RGB in [0, 1]. -> # [H, W, 3]"""
-    with Image.open(path) as im:
-        return torch.from_numpy(np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0)
+    """An image file as displayed (EXIF orientation applied), float32 RGB in [0, 1].
+    -> # [H, W, 3]"""
+    return torch.from_numpy(read_rgb(path).astype(np.float32) / 255.0)
 
 
 def _as_image(image: torch.Tensor | np.ndarray | str | os.PathLike[str]) -> torch.Tensor:
@@ -191,6 +191,19 @@ def _as_image(image: torch.Tensor | np.ndarray | str | os.PathLike[str]) -> torc
     if t.dim() != 3 or t.shape[2] != 3:
         raise ValueError(f"query image must be [H, W, 3] RGB, got shape {tuple(t.shape)}")
     return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
+
+
+def _clahe(image: torch.Tensor) -> torch.Tensor:
+    """CLAHE as :func:`stdloc.data.preprocess.apply_clahe` applies it to mapping images."""
+    from stdloc.data.preprocess import clahe_rgb
+
+    out = clahe_rgb(image.detach().cpu().numpy())  # uint8
+    return torch.from_numpy(out.astype(np.float32) / 255.0)
+
+
+#: Preprocessing a map records (``map.json`` ``scene.preprocess``) that queries get too
+#: (masks are a mapping-only input).
+QUERY_PREPROCESSING = {"clahe": _clahe}
 
 
 def _resize(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -211,8 +224,15 @@ class Localizer:
     def __init__(self, gaussians: FeatureGaussians, landmarks: Landmarks,
                  detector: SceneDetector, extractor: DenseExtractor,
                  map_longest_edge: int | None, config: LocalizerConfig = LocalizerConfig(),
-                 *, device: torch.device | str = "cpu") -> None:
+                 *, device: torch.device | str = "cpu",
+                 preprocess: tuple[str, ...] = ()) -> None:
+        unknown = sorted(set(preprocess) - set(QUERY_PREPROCESSING))
+        if unknown:
+            raise ValueError(f"unknown query preprocessing {unknown}; known: "
+                             f"{list(QUERY_PREPROCESSING)}")
         self.gaussians = gaussians
+        #: preprocessing the map's images had, applied to every query (e.g. ``("clahe",)``)
+        self.preprocess = tuple(preprocess)
         self.landmarks = landmarks
         self.detector = detector
         self.extractor = extractor
@@ -241,8 +261,19 @@ class Localizer:
         detector = load_detector(map_dir / loaded.stage("detector")["file"], device)
         extractor = create_extractor(loaded.extractor_name, device=device)
         longest = loaded.stage("gaussians")["config"].get("longest_edge")
+        recorded = loaded.meta.get("scene", {}).get("preprocess", [])
+        preprocess = tuple(p for p in recorded if p in QUERY_PREPROCESSING)
+        if preprocess:
+            logger.info("%s: the map's images were preprocessed with %s; queries will be too",
+                        map_dir, ", ".join(preprocess))
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
-                   device=device)
+                   device=device, preprocess=preprocess)
+
+    def _preprocess(self, img: torch.Tensor) -> torch.Tensor:
+        """The map's image preprocessing applied to a query. # [H, W, 3] -> # [H, W, 3]"""
+        for name in self.preprocess:
+            img = QUERY_PREPROCESSING[name](img)
+        return img
 
     def _verify(self, desc: torch.Tensor, image: torch.Tensor, camera: Camera,
                 w2c: np.ndarray, textured: torch.Tensor | None) -> Verification:
@@ -271,14 +302,14 @@ class Localizer:
         Returns:
             ``(descriptors # [D, h, w], scores # [hs, ws] or None, camera at that size)``.
         """
-        img = _as_image(image)
+        img = self._preprocess(_as_image(image))
         camera.check_image_size(img.shape[1], img.shape[0], what="query image")
         cam = camera.with_longest_edge(longest_edge) if longest_edge else camera
         desc, scores = self._extract(_resize(img, cam.width, cam.height))
         return desc, scores, cam
 
-    def _dense_camera(self, camera: Camera) -> Camera:
-        """The query camera at the dense stage's fine resolution (rule: class docstring)."""
+    def dense_camera(self, camera: Camera) -> Camera:
+        """The query camera at the dense stage's fine resolution (:class:`LocalizerConfig`)."""
         dcfg = self.config.dense
         assert dcfg is not None
         fine = dcfg.fine_longest_edge
@@ -296,7 +327,7 @@ class Localizer:
         assert dcfg is not None
         if tracking and self.config.tracking_iterations is not None:
             dcfg = dataclasses.replace(dcfg, iterations=self.config.tracking_iterations)
-        cam_f = self._dense_camera(camera)
+        cam_f = self.dense_camera(camera)
         if (cam_f.width, cam_f.height) == (cam_s.width, cam_s.height):
             desc_f = desc
         else:
@@ -323,7 +354,7 @@ class Localizer:
                 without a dense stage or is not a finite rigid 4x4 pose.
         """
         t_start = time.perf_counter()
-        img = _as_image(image)
+        img = self._preprocess(_as_image(image))
         camera.check_image_size(img.shape[1], img.shape[0], what="query image")
         tracking = prior_w2c is not None
         if tracking:

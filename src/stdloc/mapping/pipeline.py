@@ -33,7 +33,16 @@ from stdloc.data.frames import Scene
 from stdloc.detector import save_detector
 from stdloc.features import create_extractor
 from stdloc.landmarks import save_landmarks
-from stdloc.mapdir import CACHE_DIR, STAGE_COMPLETE, file_sha256, load_map, update_stage
+from stdloc.mapdir import (
+    CACHE_DIR,
+    CHECKPOINTS_DIR,
+    GAUSSIANS_PLY,
+    MAP_JSON,
+    STAGE_COMPLETE,
+    file_sha256,
+    load_map,
+    update_stage,
+)
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
 from stdloc.mapping.detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.landmarks import LandmarkConfig, build_landmarks
@@ -101,9 +110,20 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
+def clear_map(map_dir: str | os.PathLike[str]) -> None:
+    """Remove what the mapping stages write into ``map_dir`` (map.json first, so an
+    interrupted clear never leaves a map.json describing missing files); other files stay."""
+    map_dir = Path(map_dir)
+    (map_dir / MAP_JSON).unlink(missing_ok=True)
+    for name in (GAUSSIANS_PLY, LANDMARKS_NPZ, DETECTOR_PT):
+        (map_dir / name).unlink(missing_ok=True)
+    for name in (CHECKPOINTS_DIR, CACHE_DIR):
+        shutil.rmtree(map_dir / name, ignore_errors=True)
+
+
 def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig | str = "cpu-quick",
               *, stages: tuple[str, ...] = STAGES, progress: bool = True,
-              device: torch.device | str = "cpu") -> Path:
+              device: torch.device | str = "cpu", force: bool = False) -> Path:
     """Run the mapping stages on ``scene`` into ``map_dir`` (resumable per stage).
 
     Args:
@@ -113,9 +133,14 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
         stages: which stages to run, in order (a later stage needs the earlier ones).
         progress: show progress bars.
         device: where to train.
+        force: rebuild from scratch (:func:`clear_map` first) instead of resuming, e.g. a
+            map directory of another scene.
 
     Returns:
         ``map_dir`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        ValueError: ``map_dir`` holds a map of another scene or config (unless ``force``).
     """
     if isinstance(config, str):
         config = get_map_preset(config)
@@ -123,6 +148,8 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
     if unknown:
         raise ValueError(f"unknown mapping stages {unknown}; valid: {', '.join(STAGES)}")
     map_dir = Path(map_dir)
+    if force:
+        clear_map(map_dir)
     if "gaussians" in stages:
         train_gaussians(scene, map_dir, config.gaussians, keep_feature_cache=True,
                         progress=progress, device=device)

@@ -65,6 +65,7 @@ from tqdm import tqdm
 from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame, Scene
+from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians, save_ply
 from stdloc.mapdir import (
@@ -149,12 +150,11 @@ def _working_camera(camera: Camera, longest_edge: int | None) -> Camera:
 
 def _load_image(frame: Frame, camera: Camera) -> torch.Tensor:
     """The frame's image as float32 RGB in [0, 1] at ``camera``'s size. -> # [H, W, 3]"""
-    with Image.open(frame.image_path) as im:
-        im = im.convert("RGB")
-        frame.camera.check_image_size(*im.size, what=f"image {frame.image_path}")
-        if im.size != (camera.width, camera.height):
-            im = im.resize((camera.width, camera.height), Image.Resampling.BICUBIC)
-        arr = np.asarray(im, dtype=np.float32) / 255.0
+    im = Image.fromarray(read_rgb(frame.image_path))  # as displayed: EXIF orientation applied
+    frame.camera.check_image_size(*im.size, what=f"image {frame.image_path}")
+    if im.size != (camera.width, camera.height):
+        im = im.resize((camera.width, camera.height), Image.Resampling.BICUBIC)
+    arr = np.asarray(im, dtype=np.float32) / 255.0
     return torch.from_numpy(arr.copy())
 
 
@@ -460,7 +460,14 @@ def _config_mismatch(saved: dict[str, Any], config: GaussianTrainConfig) -> list
 def _load_checkpoint(path: Path, config: GaussianTrainConfig, scene_key: str,
                      extent: float, device: torch.device) -> _TrainState:
     """Read a checkpoint and check it belongs to this config and scene."""
-    payload = torch.load(path, map_location=device, weights_only=True)
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds on corrupt files
+        raise ValueError(f"{path}: corrupt or truncated checkpoint ({type(err).__name__}); "
+                         "delete it to resume from the previous checkpoint, or delete "
+                         f"{path.parent} to start over") from err
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path}: not a stdloc Gaussian checkpoint; delete it")
     if payload.get("format") != CHECKPOINT_FORMAT or payload.get("version") != \
             _CHECKPOINT_VERSION:
         raise ValueError(f"{path}: not a stdloc Gaussian checkpoint of version "
@@ -581,11 +588,38 @@ def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[
 # -- the stage -----------------------------------------------------------------------------------
 
 
-def _existing_result(map_dir: Path, config: GaussianTrainConfig) -> bool:
-    """True if ``map_dir`` already holds this stage done with ``config``; error if other."""
+def scene_fingerprint(scene: Scene) -> dict[str, Any]:
+    """What a map was built from: SHA-256 over the mapping frames' names, native sizes,
+    intrinsics and poses, their count, and the preprocessing applied (``scene.info``)."""
+    h = hashlib.sha256()
+    frames = scene.split("train")
+    for f in frames:
+        h.update(f.name.encode())
+        h.update(np.asarray([f.camera.width, f.camera.height], np.int64).tobytes())
+        h.update(np.ascontiguousarray(f.camera.K, np.float64).tobytes())
+        h.update(np.ascontiguousarray(f.camera.w2c, np.float64).tobytes())
+    preprocess = list(scene.info.get("preprocess", []))
+    h.update(json.dumps(preprocess).encode())
+    return {"sha256": h.hexdigest(), "num_mapping_frames": len(frames),
+            "preprocess": preprocess, "root": str(scene.root)}
+
+
+def _existing_result(map_dir: Path, config: GaussianTrainConfig,
+                     fingerprint: dict[str, Any]) -> bool:
+    """True if ``map_dir`` already holds this stage done with ``config`` from this scene;
+    error if from another config or scene."""
     if not (map_dir / MAP_JSON).is_file():
         return False
     meta = read_map_json(map_dir)
+    built = meta.get("scene", {})
+    if built.get("sha256") not in (None, fingerprint["sha256"]):
+        raise ValueError(
+            f"{map_dir} holds a map of another scene (built from {built.get('root')!r}, "
+            f"{built.get('num_mapping_frames')} mapping frames, preprocessing "
+            f"{built.get('preprocess')}; now {fingerprint['root']!r}, "
+            f"{fingerprint['num_mapping_frames']} frames, {fingerprint['preprocess']}: names, "
+            "sizes, intrinsics, poses or preprocessing differ); use another map directory, or "
+            "`stdloc map --force` to rebuild it")
     stage = meta["stages"].get(_STAGE)
     if stage is None or stage.get("status") != STAGE_COMPLETE:
         return False
@@ -610,7 +644,7 @@ def _scene_bounds(gaussians: FeatureGaussians, center: np.ndarray,
 
 def _write_map(map_dir: Path, gaussians: FeatureGaussians, extractor: DenseExtractor,
                config: GaussianTrainConfig, views: Sequence[TrainView], center: np.ndarray,
-               extent: float, metrics: dict[str, Any]) -> None:
+               extent: float, metrics: dict[str, Any], fingerprint: dict[str, Any]) -> None:
     """gaussians.ply, then map.json (the completion marker), then drop the checkpoints."""
     json_path = map_dir / MAP_JSON
     json_path.unlink(missing_ok=True)  # never let an old map.json describe a new PLY
@@ -619,6 +653,7 @@ def _write_map(map_dir: Path, gaussians: FeatureGaussians, extractor: DenseExtra
     meta = new_map_meta(extractor_name=extractor.name, feature_dim=extractor.descriptor_dim,
                         extractor_stride=extractor.stride, longest_edge=config.longest_edge,
                         sizes=sizes, scene_bounds=_scene_bounds(gaussians, center, extent))
+    meta["scene"] = fingerprint
     meta["stages"][_STAGE] = {
         "status": STAGE_COMPLETE,
         "file": GAUSSIANS_PLY,
@@ -689,7 +724,8 @@ def train_gaussians(
     """
     map_dir = Path(map_dir)
     config = config.with_scene_background(scene.info.get("background"))
-    if _existing_result(map_dir, config):
+    fingerprint = scene_fingerprint(scene)
+    if _existing_result(map_dir, config, fingerprint):
         logger.info("%s already holds Feature Gaussians trained with this config; skipping",
                     map_dir)
         return map_dir
@@ -748,7 +784,8 @@ def train_gaussians(
         "total_seconds": time.perf_counter() - t_start,
         "init": state.init,
     }
-    _write_map(map_dir, gaussians, extractor, config, views, center, extent, metrics)
+    _write_map(map_dir, gaussians, extractor, config, views, center, extent, metrics,
+               fingerprint)
     if cache_dir is not None and not keep_feature_cache:
         shutil.rmtree(cache_dir, ignore_errors=True)
     logger.info("Feature Gaussians done: %s", json.dumps(metrics))

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from stdloc.cameras import Camera
+from stdloc.cameras import Camera, implausible_intrinsics
 from stdloc.data.intrinsics import parse_camera_line
 from stdloc.geometry import quat_to_rotmat
 
@@ -31,8 +31,6 @@ __all__ = ["ACCEPTED_FORMATS", "InputError", "decode_image", "parse_camera", "pa
 
 #: Image container formats the service decodes (PIL's names).
 ACCEPTED_FORMATS = ("JPEG", "PNG")
-#: ``fx / fy`` outside ``[1 / MAX_ASPECT, MAX_ASPECT]`` is refused as implausible.
-MAX_ASPECT = 2.0
 _SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
 
 
@@ -134,15 +132,8 @@ def _number(obj: Mapping[str, Any], key: str, field: str) -> float:
 
 def _check_plausible(camera: Camera, field: str) -> Camera:
     """Refuse principal points outside the image and aspect ratios far from 1."""
-    if not (0.0 <= camera.cx <= camera.width and 0.0 <= camera.cy <= camera.height):
-        raise InputError(422, "invalid_intrinsics",
-                         f"field {field!r}: principal point ({camera.cx:g}, {camera.cy:g}) lies "
-                         f"outside the {camera.width}x{camera.height} image")
-    ratio = camera.fx / camera.fy
-    if not 1.0 / MAX_ASPECT <= ratio <= MAX_ASPECT:
-        raise InputError(422, "invalid_intrinsics",
-                         f"field {field!r}: fx / fy = {ratio:.3g} is implausible (expected "
-                         f"within [{1 / MAX_ASPECT:g}, {MAX_ASPECT:g}])")
+    for message in implausible_intrinsics(camera).values():
+        raise InputError(422, "invalid_intrinsics", f"field {field!r}: {message}")
     return camera
 
 

@@ -6,12 +6,16 @@ import ipaddress
 import logging
 import os
 import socket
+import subprocess
+import sys
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from stdloc.localize import Localizer, LocalizerConfig
 
-__all__ = ["API_KEY_ENV", "is_loopback", "load_maps", "read_api_key", "serve"]
+__all__ = ["API_KEY_ENV", "free_loopback_port", "is_loopback", "launch_local", "load_maps",
+           "read_api_key", "serve", "stop"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,3 +105,53 @@ def serve(maps: Mapping[str, Localizer], *, host: str = "127.0.0.1", port: int =
     logger.info("serving %d map(s) on http://%s:%d (%s)", len(maps), host, port,
                 "API key required" if api_key else "no authentication")
     uvicorn.run(app, host=host, port=port, log_level="warning")
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def launch_local(maps: Sequence[str], args: Sequence[str] = (), *, log: Path,
+                 env: Mapping[str, str] | None = None, timeout_s: float = 300.0
+                 ) -> tuple[subprocess.Popen, str]:
+    """Start ``stdloc serve MAPS --host 127.0.0.1`` on a free port in a subprocess (for tests
+    and benchmarks); return it and its URL once ``/healthz`` answers.
+
+    Raises:
+        RuntimeError: the server exited or did not answer within ``timeout_s`` (the log's
+            content is in the message).
+    """
+    import httpx
+
+    port = free_loopback_port()
+    cmd = [sys.executable, "-m", "stdloc.cli", "serve", *maps, "--host", "127.0.0.1",
+           "--port", str(port), *args]
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
+                                env=dict(os.environ if env is None else env))
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"stdloc serve exited with {proc.returncode}:\n{log.read_text()}")
+        try:
+            if httpx.get(url + "/healthz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    stop(proc)
+    raise RuntimeError(f"stdloc serve did not answer in {timeout_s:g} s:\n{log.read_text()}")
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    """Terminate a server process, killing it if it does not exit in ``timeout_s``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

@@ -1,0 +1,138 @@
+"""A map directory never silently mixes scenes, and its damaged files give one-line errors."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import small_map_config  # noqa: I001
+from stdloc.cli import main
+from stdloc.data.frames import Scene
+from stdloc.mapping.pipeline import clear_map
+from stdloc.mapping.train import _load_checkpoint, load_scene, scene_fingerprint, train_gaussians
+
+
+@pytest.fixture()
+def map_copy(small_map: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "map"
+    shutil.copytree(small_map, out)
+    return out
+
+
+def test_map_json_records_the_scene_fingerprint(small_map: Path, small_room: Path) -> None:
+    meta = json.loads((small_map / "map.json").read_text())
+    fp = scene_fingerprint(load_scene(small_room))
+    assert meta["scene"]["sha256"] == fp["sha256"] and meta["scene"]["num_mapping_frames"] == 60
+    assert meta["scene"]["preprocess"] == []
+    # preprocessing changes the fingerprint: a CLAHE map is another map
+    scene = load_scene(small_room)
+    clahe = Scene(scene.root, scene.frames, scene.points, {**scene.info, "preprocess": ["clahe"]})
+    assert scene_fingerprint(clahe)["sha256"] != fp["sha256"]
+
+
+def test_building_into_a_map_of_another_scene_is_refused(map_copy: Path, small_room: Path
+                                                         ) -> None:
+    meta = json.loads((map_copy / "map.json").read_text())
+    meta["scene"]["sha256"] = "0" * 64
+    meta["scene"]["root"] = "/data/kitchen"
+    (map_copy / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="another scene.*kitchen.*--force"):
+        train_gaussians(load_scene(small_room), map_copy, small_map_config().gaussians)
+    clear_map(map_copy)
+    assert sorted(p.name for p in map_copy.iterdir()) == []
+
+
+def test_damaged_map_files_are_one_line_errors(map_copy: Path, queries,
+                                               caplog: pytest.LogCaptureFixture) -> None:
+    c = queries[0].camera
+    args = ["localize", str(map_copy), str(queries[0].image_path), "--intrinsics",
+            f"{c.fx},{c.fy},{c.cx},{c.cy}"]
+    data = (map_copy / "landmarks.npz").read_bytes()
+    (map_copy / "landmarks.npz").write_bytes(data[: len(data) // 2])
+    with caplog.at_level(logging.ERROR, logger="stdloc"):
+        assert main(args) == 2
+    assert "landmarks.npz: not a readable .npz file, truncated or corrupt" in caplog.text
+    caplog.clear()
+    (map_copy / "landmarks.npz").write_bytes(data)
+    (map_copy / "detector.pt").unlink()
+    with caplog.at_level(logging.ERROR, logger="stdloc"):
+        assert main(args) == 2
+    assert "detector.pt: not found" in caplog.text
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    ckpt = tmp_path / "checkpoints" / "step_0000250.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ValueError, match="corrupt or truncated checkpoint.*delete it"):
+        _load_checkpoint(ckpt, small_map_config().gaussians, "key", 1.0, "cpu")
+
+
+def test_map_of_another_version_says_so(map_copy: Path, caplog: pytest.LogCaptureFixture
+                                        ) -> None:
+    from stdloc.mapdir import load_map
+
+    meta = json.loads((map_copy / "map.json").read_text())
+    meta["library_version"] = "0.0.1"
+    (map_copy / "map.json").write_text(json.dumps(meta))
+    with caplog.at_level(logging.WARNING):
+        load_map(map_copy, load_gaussians=False)
+    assert "written by stdloc 0.0.1" in caplog.text
+
+
+def test_queries_get_the_preprocessing_the_map_recorded(map_copy: Path, queries,
+                                                        tmp_path: Path) -> None:
+    import numpy as np
+
+    from stdloc.data.preprocess import apply_clahe
+    from stdloc.localize import Localizer
+    from stdloc.localize.localizer import load_image
+
+    meta = json.loads((map_copy / "map.json").read_text())
+    meta["scene"]["preprocess"] = ["clahe", "masks"]
+    (map_copy / "map.json").write_text(json.dumps(meta))
+    loc = Localizer.from_map(map_copy)
+    assert loc.preprocess == ("clahe",)  # masks are a mapping-only input
+    raw = queries[0].image_path
+    as_mapped = load_image(apply_clahe(queries[:1], tmp_path / "clahe")[0].image_path)
+    got = loc._preprocess(load_image(raw))
+    assert np.abs(got.numpy() - as_mapped.numpy()).max() <= 1.0 / 255 + 1e-6
+    assert np.abs(got.numpy() - load_image(raw).numpy()).mean() > 0.01  # it did change
+
+
+def test_exif_orientation_is_applied_everywhere(tmp_path: Path) -> None:
+    """Mapping (read_rgb), localization (load_image) and the CLI's image size agree with
+    the service: an EXIF-rotated photo is used as displayed."""
+    import numpy as np
+    from PIL import Image
+
+    from stdloc.data.preprocess import image_size, read_rgb
+    from stdloc.localize.localizer import load_image
+    from stdloc.service.inputs import decode_image
+
+    yy, xx = np.mgrid[0:40, 0:60]
+    shown = np.stack([xx * 4, yy * 6, 255 - xx * 4], -1).astype(np.uint8)  # 60x40 displayed
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    path = tmp_path / "rotated.jpg"
+    Image.fromarray(np.ascontiguousarray(np.rot90(shown, k=1))).save(path, quality=95,
+                                                                      exif=exif.tobytes())
+    assert image_size(path) == (60, 40)
+    assert read_rgb(path).shape == (40, 60, 3)
+    assert np.abs(read_rgb(path).astype(float) - shown).mean() < 5
+    assert np.allclose(load_image(path).numpy(), read_rgb(path) / 255.0)
+    assert np.allclose(decode_image(path.read_bytes(), max_pixels=10**6), read_rgb(path) / 255.0)
+
+
+def test_cli_refuses_a_principal_point_outside_the_image(small_map: Path, queries,
+                                                         caplog: pytest.LogCaptureFixture
+                                                         ) -> None:
+    c = queries[0].camera
+    with caplog.at_level(logging.ERROR, logger="stdloc"):
+        rc = main(["localize", str(small_map), str(queries[0].image_path), "--intrinsics",
+                   f"{c.fx},{c.fy},{10 * c.width},{c.cy}"])
+    assert rc == 2 and "principal point" in caplog.text and "outside" in caplog.text
