@@ -261,7 +261,6 @@ def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bo
         radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
     if dense is None:
         dense = localizer.config.dense is not None
-    rows = []
     done = {} if journal is None else journal.rows
     todo = [f for f in frames if f.name not in done]
     if journal is not None and len(todo) < len(frames):
