@@ -63,9 +63,14 @@ def triangulated(room, tmp_path_factory: pytest.TempPathFactory) -> Triangulatio
 
 
 @pytest.fixture(scope="module")
-def baseline(room, tmp_path_factory: pytest.TempPathFactory) -> SiftPnPLocalizer:
-    return SiftPnPLocalizer.build(room.split("train"), tmp_path_factory.mktemp("sift_pnp"),
-                                  SiftPnPConfig(), progress=False)
+def baseline_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("sift_pnp")
+
+
+@pytest.fixture(scope="module")
+def baseline(room, baseline_dir: Path) -> SiftPnPLocalizer:
+    return SiftPnPLocalizer.build(room.split("train"), baseline_dir, SiftPnPConfig(),
+                                  progress=False)
 
 
 # -- configs and building blocks ----------------------------------------------------------------
@@ -238,6 +243,30 @@ def test_localize_returns_the_localizer_result_shape(baseline: SiftPnPLocalizer,
     assert d["success"] and d["sparse"]["num_inliers"] == sparse.pose.num_inliers
     again = baseline.localize(query.image_path, query.camera)  # seeded RANSAC
     assert np.array_equal(again.w2c, result.w2c)
+
+
+def test_baseline_reloads_from_its_folder(baseline: SiftPnPLocalizer, baseline_dir: Path,
+                                          room) -> None:
+    train = room.split("train")
+    loaded = SiftPnPLocalizer.load(train, baseline_dir, SiftPnPConfig())
+    assert loaded.num_points == baseline.num_points
+    assert np.array_equal(np.sort(loaded.triangulation.points.xyz, axis=0),
+                          np.sort(baseline.triangulation.points.xyz, axis=0))
+    assert loaded.triangulation.stats == baseline.triangulation.stats
+    for query in room.split("test")[:2]:
+        a = baseline.localize(query.image_path, query.camera)
+        b = loaded.localize(query.image_path, query.camera)
+        assert a.success and np.array_equal(a.w2c, b.w2c)
+    stamp = (baseline_dir / "baseline.json").stat().st_mtime_ns
+    opened = SiftPnPLocalizer.open(train, baseline_dir, SiftPnPConfig(), progress=False)
+    assert opened.num_points == baseline.num_points  # reused, not rebuilt
+    assert (baseline_dir / "baseline.json").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="built with another config"):
+        SiftPnPLocalizer.load(train, baseline_dir, SiftPnPConfig(min_inliers=30))
+    with pytest.raises(ValueError, match="other mapping frames"):
+        SiftPnPLocalizer.load(train[1:], baseline_dir, SiftPnPConfig())
+    with pytest.raises(FileNotFoundError, match="no complete SIFT"):
+        SiftPnPLocalizer.load(train, baseline_dir / "missing", SiftPnPConfig())
 
 
 def test_blank_and_noise_images_fail_with_a_reason(baseline: SiftPnPLocalizer, room) -> None:

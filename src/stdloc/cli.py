@@ -128,18 +128,12 @@ def _add_localizer_args(p: argparse.ArgumentParser) -> None:
 
 
 def _localizer_config(args: argparse.Namespace):
-    import dataclasses
+    from stdloc.localize import LocalizerConfig
 
-    from stdloc.localize import DenseConfig, LocalizerConfig
-
-    dense = None
-    if not args.no_dense:
-        dense = DenseConfig()
-        if args.iterations is not None:
-            dense = dataclasses.replace(dense, iterations=args.iterations)
-        if args.fine_longest_edge is not None:
-            dense = dataclasses.replace(dense, fine_longest_edge=args.fine_longest_edge)
-    return LocalizerConfig(sparse_longest_edge=args.sparse_longest_edge, dense=dense)
+    return LocalizerConfig.from_options({
+        "dense": not args.no_dense, "iterations": args.iterations,
+        "fine_longest_edge": args.fine_longest_edge,
+        "sparse_longest_edge": args.sparse_longest_edge})
 
 
 def _add_localize(sub: argparse._SubParsersAction) -> None:
@@ -249,9 +243,29 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--restart", action="store_true",
                    help="discard OUTPUT/queries.jsonl from an earlier run (default: resume "
                         "it and localize only the queries it misses)")
+    _add_ray_args(p)
     _add_localizer_args(p)
     _add_dataset_args(p)
     p.set_defaults(func=_run_evaluate)
+
+
+def _add_ray_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run on Ray (needs stdloc[ray]): a local instance, or the cluster at "
+                        "ADDRESS (auto, ray://host:10001)")
+    p.add_argument("--ray-cpus", type=int, default=None,
+                   help="CPUs of a local Ray instance (default: all)")
+    p.add_argument("--ray-batch", type=int, default=4, help="queries per actor call")
+
+
+def _ray_options(args: argparse.Namespace, threads: int | None = None):
+    from stdloc.parallel import RayOptions, default_threads
+
+    if args.ray is None:
+        return None
+    return RayOptions(address=None if args.ray == "local" else args.ray,
+                      num_cpus=args.ray_cpus, threads=threads or default_threads(),
+                      batch_size=args.ray_batch)
 
 
 def _journal(args: argparse.Namespace, localizer_config):
@@ -272,8 +286,22 @@ def _journal(args: argparse.Namespace, localizer_config):
     return Journal(path, key)
 
 
+def _evaluate_on_ray(args: argparse.Namespace, ray, make_localizer, frames, radius: float,
+                     dense: bool, config):
+    """Rows and summary of ``frames`` localized on a Ray actor pool (same journal)."""
+    from stdloc.evaluate import evaluate_rows
+    from stdloc.parallel import RayEngine
+
+    with RayEngine(ray) as engine:
+        return evaluate_rows(frames, lambda todo: engine.query_rows(make_localizer, todo),
+                             radius, dense, journal=_journal(args, config),
+                             progress=not args.no_progress)
+
+
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from stdloc.evaluate import evaluate_queries, write_evaluation
+    import functools
+
+    from stdloc.evaluate import evaluate_queries, scene_radius, write_evaluation
     from stdloc.localize import Localizer
 
     if args.clahe and args.method == "stdloc":
@@ -283,19 +311,34 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     frames = scene.split(args.split)
     if not frames:
         raise ValueError(f"{args.data_dir}: no frames in split {args.split!r}")
+    ray = _ray_options(args)
     if args.method == "sift-pnp":
         from stdloc.baselines import SiftPnPLocalizer, evaluate_sift_pnp
 
-        baseline = SiftPnPLocalizer.build(scene.split("train"), args.map_dir,
-                                          progress=not args.no_progress)
-        rows, summary = evaluate_sift_pnp(baseline, frames, progress=not args.no_progress,
-                                          journal=_journal(args, baseline.config))
+        baseline = SiftPnPLocalizer.open(scene.split("train"), args.map_dir,
+                                         progress=not args.no_progress)
+        if ray is None:
+            rows, summary = evaluate_sift_pnp(baseline, frames, progress=not args.no_progress,
+                                              journal=_journal(args, baseline.config))
+        else:
+            rows, summary = _evaluate_on_ray(
+                args, ray, functools.partial(SiftPnPLocalizer.load, scene.split("train"),
+                                             args.map_dir, baseline.config),
+                frames, scene_radius(baseline.triangulation.points.xyz), False,
+                baseline.config)
     else:
         config = _localizer_config(args)
         localizer = Localizer.from_map(args.map_dir, config)
-        rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
-                                         radius=args.scene_radius,
-                                         journal=_journal(args, config))
+        if ray is None:
+            rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
+                                             radius=args.scene_radius,
+                                             journal=_journal(args, config))
+        else:
+            means = localizer.gaussians.means.detach().cpu().numpy()
+            radius = args.scene_radius or scene_radius(means)
+            rows, summary = _evaluate_on_ray(
+                args, ray, functools.partial(Localizer.from_map, args.map_dir, config),
+                frames, radius, config.dense is not None, config)
     summary["method"] = args.method
     write_evaluation(args.output, rows, summary)
     print(json.dumps(summary, indent=2))
@@ -352,6 +395,31 @@ def _run_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="a table over many scenes and methods from a recipe "
+                                     "(TOML; see recipes/)")
+    p.add_argument("recipe", type=Path, help="the recipe file")
+    p.add_argument("--output", type=Path, default=Path("bench"),
+                   help="output folder (default ./bench); finished cells are reused")
+    p.add_argument("--restart", action="store_true",
+                   help="evaluate every cell again (maps and baselines are still reused)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_ray_args(p)
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from stdloc.bench import BenchOptions, load_recipe, run_bench
+
+    recipe = load_recipe(args.recipe)
+    summary = run_bench(recipe, BenchOptions(output=args.output, ray=_ray_options(args),
+                                             progress=not args.no_progress,
+                                             restart=args.restart))
+    print((args.output / "summary.md").read_text(encoding="utf-8"))
+    print(f"summary: {args.output / 'summary.json'} ({len(summary['rows'])} rows)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``stdloc`` command."""
     from stdloc import __version__
@@ -367,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub)
     _add_demo(sub)
     _add_serve(sub)
+    _add_bench(sub)
     return parser
 
 
@@ -378,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         datefmt="%H:%M:%S")
     try:
         return int(args.func(args))
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError, ImportError) as exc:
         log.error("%s", exc)
         return 2
     except RuntimeError as exc:

@@ -37,7 +37,7 @@ import json
 import logging
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +50,8 @@ from stdloc.geometry import pose_errors, rotmat_to_quat
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 
 __all__ = ["Journal", "RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries",
-           "jsonable", "pose_lines", "recall_curve", "scene_radius", "stage_summary",
-           "summarize", "write_evaluation", "write_json"]
+           "evaluate_rows", "jsonable", "localize_row", "pose_lines", "recall_curve",
+           "scene_radius", "stage_summary", "summarize", "write_evaluation", "write_json"]
 
 logger = logging.getLogger(__name__)
 
@@ -166,7 +166,7 @@ def _failed_row(frame: Frame, reason: str) -> dict[str, Any]:
     return row
 
 
-def _localize_row(localizer: Localizer, frame: Frame) -> dict[str, Any]:
+def localize_row(localizer: Localizer, frame: Frame) -> dict[str, Any]:
     """Localize one query; an unreadable or undecodable image is a failed row."""
     try:
         result = localizer.localize(frame.image_path, frame.camera)
@@ -261,16 +261,36 @@ def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bo
         radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
     if dense is None:
         dense = localizer.config.dense is not None
+    return evaluate_rows(frames, lambda todo: (localize_row(localizer, f) for f in todo),
+                         radius, dense, journal=journal, progress=progress)
+
+
+def evaluate_rows(frames: Sequence[Frame],
+                  localize_rows: Callable[[list[Frame]], Iterable[dict[str, Any]]],
+                  radius: float | None, dense: bool, *, journal: Journal | None = None,
+                  progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The rows and summary of ``frames``, made by ``localize_rows(frames_to_do)``.
+
+    ``localize_rows`` yields one row (:func:`localize_row`) per frame it is given, in any
+    order (rows are matched by name): a loop in this process, or batches on workers
+    (:mod:`stdloc.parallel`). Rows already in ``journal`` are reused and each new row is
+    recorded there as it arrives.
+    """
     done = {} if journal is None else journal.rows
     todo = [f for f in frames if f.name not in done]
     if journal is not None and len(todo) < len(frames):
         logger.info("%d of %d queries reused from %s", len(frames) - len(todo), len(frames),
                     journal.path)
-    fresh = {}
-    for frame in tqdm(todo, desc="localize", unit="query", disable=not progress):
-        fresh[frame.name] = _localize_row(localizer, frame)
+    fresh: dict[str, dict[str, Any]] = {}
+    rows_in = localize_rows(todo) if todo else ()
+    for row in tqdm(rows_in, total=len(todo), desc="localize", unit="query",
+                    disable=not progress):
+        fresh[row["name"]] = row
         if journal is not None:
-            journal.add(fresh[frame.name])
+            journal.add(row)
+    missing = [f.name for f in todo if f.name not in fresh]
+    if missing:
+        raise RuntimeError(f"no result for {len(missing)} queries: {missing[:5]}")
     rows = [done[f.name] if f.name in done else fresh[f.name] for f in frames]
     return rows, summarize(rows, dense=dense, radius=radius)
 

@@ -34,6 +34,7 @@ The baseline writes only into its own ``work_dir`` (no map directory).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 import time
@@ -46,9 +47,10 @@ import numpy as np
 import pycolmap
 import torch
 
+from stdloc.atomic import atomic_write_json
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict
-from stdloc.data.frames import Frame
+from stdloc.data.frames import Frame, PointCloud, frames_sha256
 from stdloc.detector import Keypoints
 from stdloc.evaluate import Journal, evaluate_queries, scene_radius
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult
@@ -69,6 +71,9 @@ from stdloc.mapping.triangulate import (
 __all__ = ["SiftPnPConfig", "SiftPnPLocalizer", "evaluate_sift_pnp"]
 
 logger = logging.getLogger(__name__)
+
+#: The record of a complete baseline in its ``work_dir`` (config, frames hash, stats).
+BASELINE_JSON = "baseline.json"
 
 
 @dataclass(frozen=True)
@@ -124,6 +129,20 @@ class SiftPnPConfig(ConfigDict):
         return cls(**data)
 
 
+def _map_images(tri: TriangulationResult) -> list[_MapImage]:
+    """Every mapping image's descriptors and keypoint -> point3D ids, from the database."""
+    rec = tri.reconstruction
+    images = []
+    with pycolmap.Database.open(tri.database_path) as db:
+        for image_id in sorted(rec.images):
+            kps = np.asarray(db.read_keypoints(image_id), dtype=np.float32)
+            desc = np.asarray(db.read_descriptors(image_id).data, dtype=np.uint8)
+            order = _scale_order(SiftFeatures(kps, desc, 0, 0))
+            images.append(_MapImage(rec.images[image_id].name, descriptor_tensor(desc),
+                                    point3d_ids_per_keypoint(rec, image_id), order))
+    return images
+
+
 def _scale_order(features: SiftFeatures) -> np.ndarray:
     """Keypoint indices by descending SIFT scale (stable). -> # [N] int64"""
     k = features.keypoints
@@ -177,7 +196,8 @@ class SiftPnPLocalizer:
 
         Args:
             frames_train: posed mapping frames.
-            work_dir: the baseline's folder (``database.db``, ``sparse/``), replaced.
+            work_dir: the baseline's folder (``database.db``, ``sparse/``, and
+                ``baseline.json`` once complete), replaced.
             config: settings.
             progress: show progress bars.
 
@@ -186,17 +206,56 @@ class SiftPnPLocalizer:
                 :func:`stdloc.mapping.triangulate.triangulate_frames`.
         """
         logger.info("building the SIFT + PnP baseline: %s", config.to_dict())
-        tri = triangulate_frames(frames_train, Path(work_dir), config.triangulation, progress)
-        rec = tri.reconstruction
-        images = []
-        with pycolmap.Database.open(tri.database_path) as db:
-            for image_id in sorted(rec.images):
-                kps = np.asarray(db.read_keypoints(image_id), dtype=np.float32)
-                desc = np.asarray(db.read_descriptors(image_id).data, dtype=np.uint8)
-                order = _scale_order(SiftFeatures(kps, desc, 0, 0))
-                images.append(_MapImage(rec.images[image_id].name, descriptor_tensor(desc),
-                                        point3d_ids_per_keypoint(rec, image_id), order))
-        return cls(config, tri, images)
+        work_dir = Path(work_dir)
+        (work_dir / BASELINE_JSON).unlink(missing_ok=True)
+        tri = triangulate_frames(frames_train, work_dir, config.triangulation, progress)
+        record = {"status": "complete", "config": config.to_dict(),
+                  "frames_sha256": frames_sha256(frames_train), "pairs": tri.pairs,
+                  "stats": tri.stats}
+        atomic_write_json(work_dir / BASELINE_JSON, record)
+        return cls(config, tri, _map_images(tri))
+
+    @classmethod
+    def load(cls, frames_train: Sequence[Frame], work_dir: str | os.PathLike[str],
+             config: SiftPnPConfig = SiftPnPConfig()) -> SiftPnPLocalizer:
+        """The baseline :meth:`build` wrote into ``work_dir`` from these frames and config.
+
+        Raises:
+            FileNotFoundError: ``work_dir`` holds no complete baseline.
+            ValueError: it was built from other frames or another config.
+        """
+        work_dir = Path(work_dir)
+        path = work_dir / BASELINE_JSON
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no complete SIFT + PnP baseline (build it first)")
+        record = json.loads(path.read_text(encoding="utf-8"))
+        if record.get("config") != config.to_dict():
+            raise ValueError(f"{path}: built with another config ({record.get('config')})")
+        if record.get("frames_sha256") != frames_sha256(frames_train):
+            raise ValueError(f"{path}: built from other mapping frames (names, sizes, "
+                             "intrinsics or poses differ)")
+        rec = pycolmap.Reconstruction(str(work_dir / "sparse"))
+        ids = sorted(rec.points3D)
+        xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
+        rgb = np.array([rec.points3D[i].color for i in ids], np.float64).reshape(-1, 3) / 255.0
+        tri = TriangulationResult(PointCloud(xyz, rgb), rec, work_dir / "database.db",
+                                  [tuple(p) for p in record["pairs"]], record["stats"])
+        return cls(config, tri, _map_images(tri))
+
+    @classmethod
+    def open(cls, frames_train: Sequence[Frame], work_dir: str | os.PathLike[str],
+             config: SiftPnPConfig = SiftPnPConfig(), progress: bool = True
+             ) -> SiftPnPLocalizer:
+        """:meth:`load` the baseline in ``work_dir`` if it was built from these frames with
+        this config, else :meth:`build` it there (resumable benchmarks reuse the SIFT map)."""
+        try:
+            localizer = cls.load(frames_train, work_dir, config)
+        except (FileNotFoundError, ValueError) as err:
+            logger.info("%s; building it", err)
+            return cls.build(frames_train, work_dir, config, progress)
+        logger.info("SIFT + PnP baseline reused from %s (%d points)", work_dir,
+                    localizer.num_points)
+        return localizer
 
     def _fail(self, reason: str, keypoints: Keypoints, timing: dict[str, float],
               t_start: float, num: int = 0, info: dict | None = None) -> LocalizationResult:

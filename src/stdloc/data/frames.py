@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from stdloc.cameras import Camera
 
-__all__ = ["Frame", "PointCloud", "Scene", "SPLITS"]
+__all__ = ["Frame", "PointCloud", "Scene", "SPLITS", "frames_sha256"]
 
 #: Split names: ``train`` frames build the map, ``test`` frames are queries with ground truth.
 SPLITS = ("train", "test")
@@ -83,3 +87,16 @@ class Scene:
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}; expected one of {SPLITS}")
         return [f for f in self.frames if f.split == name]
+
+
+def frames_sha256(frames: Sequence[Frame], preprocess: Sequence[Any] = ()) -> str:
+    """SHA-256 over the frames' names, native sizes, intrinsics and poses, then the
+    preprocessing records (JSON): what a map built from ``frames`` depends on."""
+    h = hashlib.sha256()
+    for f in frames:
+        h.update(f.name.encode())
+        h.update(np.asarray([f.camera.width, f.camera.height], np.int64).tobytes())
+        h.update(np.ascontiguousarray(f.camera.K, np.float64).tobytes())
+        h.update(np.ascontiguousarray(f.camera.w2c, np.float64).tobytes())
+    h.update(json.dumps(list(preprocess)).encode())
+    return h.hexdigest()

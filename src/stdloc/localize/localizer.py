@@ -97,6 +97,29 @@ class LocalizerConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     tracking_iterations: int | None = 1
 
+    #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
+    OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
+               "upsample_fine", "max_fine_factor", "tracking_iterations")
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any] | None = None) -> LocalizerConfig:
+        """The default config with the flat overrides of :attr:`OPTIONS`: ``dense`` (False:
+        sparse only), ``iterations`` and ``fine_longest_edge`` of the dense stage, and the
+        fields of the same names. Unknown keys are a ``ValueError`` naming the valid ones."""
+        opts = dict(options or {})
+        unknown = sorted(set(opts) - set(cls.OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown localizer options {unknown}; valid: {list(cls.OPTIONS)}")
+        dense: DenseConfig | None = None
+        if opts.pop("dense", True):
+            dense = DenseConfig()
+            for key in ("iterations", "fine_longest_edge"):
+                if opts.get(key) is not None:
+                    dense = dataclasses.replace(dense, **{key: opts[key]})
+        opts.pop("iterations", None)
+        opts.pop("fine_longest_edge", None)
+        return cls(dense=dense, **{k: v for k, v in opts.items() if v is not None})
+
     def __post_init__(self) -> None:
         if self.tracking_iterations is not None and self.tracking_iterations < 1:
             raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "

@@ -64,7 +64,7 @@ from tqdm import tqdm
 
 from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
-from stdloc.data.frames import Frame, Scene
+from stdloc.data.frames import Frame, Scene, frames_sha256
 from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians, save_ply
@@ -591,16 +591,9 @@ def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[
 def scene_fingerprint(scene: Scene) -> dict[str, Any]:
     """What a map was built from: SHA-256 over the mapping frames' names, native sizes,
     intrinsics and poses, their count, and the preprocessing applied (``scene.info``)."""
-    h = hashlib.sha256()
     frames = scene.split("train")
-    for f in frames:
-        h.update(f.name.encode())
-        h.update(np.asarray([f.camera.width, f.camera.height], np.int64).tobytes())
-        h.update(np.ascontiguousarray(f.camera.K, np.float64).tobytes())
-        h.update(np.ascontiguousarray(f.camera.w2c, np.float64).tobytes())
     preprocess = list(scene.info.get("preprocess", []))
-    h.update(json.dumps(preprocess).encode())
-    return {"sha256": h.hexdigest(), "num_mapping_frames": len(frames),
+    return {"sha256": frames_sha256(frames, preprocess), "num_mapping_frames": len(frames),
             "preprocess": preprocess, "root": str(scene.root)}
 
 

@@ -61,6 +61,7 @@ from tqdm import tqdm
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict
 from stdloc.data.frames import Frame, PointCloud
+from stdloc.parallel import torch_threads
 
 __all__ = [
     "SiftFeatures",
@@ -187,17 +188,6 @@ class TriangulationResult:
     stats: dict[str, Any]
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads, then restore the previous number."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def sift_extractor(max_num_features: int, num_threads: int) -> pycolmap.FeatureExtractor:
     """COLMAP's CPU SIFT extractor with default settings except the feature count."""
     options = pycolmap.FeatureExtractionOptions()
@@ -297,7 +287,7 @@ def match_descriptors(desc1: np.ndarray | torch.Tensor, desc2: np.ndarray | torc
     # two products (a b^T and b a^T) instead of one: top-k along a strided dimension is
     # several times slower than the second product. One thread: at these sizes OpenMP's
     # synchronisation cost more than it gained on two busy cores (2-3x slower with two).
-    with _torch_threads(1):
+    with torch_threads(1):
         row_top, row_arg = _best_two(a, b, chunk)
         col_top, col_arg = _best_two(b, a, chunk)
     row_ok = _ratio_ok(row_top.numpy(), max_ratio, max_distance)  # [N]

@@ -1,0 +1,20 @@
+"""``stdloc bench``: tables over many scenes and methods from one recipe (TOML).
+
+* :mod:`stdloc.bench.recipe`: the recipe format and its validation.
+* :mod:`stdloc.bench.run`: mapping each scene once, evaluating every method on the same
+  queries, resumable, serially or on Ray (:mod:`stdloc.parallel`).
+* :mod:`stdloc.bench.table`: the Markdown table and the recall-curve plot.
+"""
+
+from stdloc.bench.recipe import (
+           MethodSpec,
+           Recipe,
+           RecipeError,
+           SceneSpec,
+           load_recipe,
+           parse_recipe,
+)
+from stdloc.bench.run import BenchOptions, run_bench
+
+__all__ = ["BenchOptions", "MethodSpec", "Recipe", "RecipeError", "SceneSpec", "load_recipe",
+           "parse_recipe", "run_bench"]

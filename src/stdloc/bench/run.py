@@ -1,0 +1,488 @@
+"""``stdloc bench RECIPE.toml``: map each scene once, evaluate every method on the same queries.
+
+Layout of ``--output`` (default ``bench/``)::
+
+    data/SCENE/                  synthetic scenes, generated
+    maps/SCENE/                  the scene's stdloc map (maps/SCENE@METHOD: a method's own
+                                 mapping settings); none for a scene with ``map_dir``
+    baselines/SCENE/METHOD/      a sift-pnp method's SIFT database and triangulated model
+    cells/SCENE/METHOD/          the evaluation (queries.jsonl journal, queries.csv/json,
+                                 summary.json, poses.txt) and cell.json (its key and row)
+    summary.json, summary.md, recall.png
+
+**Resumable**: maps resume per stage (:func:`stdloc.mapping.pipeline.build_map`), baselines
+are reused when built from the same frames and config, a cell whose ``cell.json`` has the
+same key (recipe entries, map file hash, threads) is reused as it is, and a cell cut short
+resumes from its journal. **Same queries**: every method of a scene localizes the same
+frames, and its relative recalls use one scene radius (the recipe's, else that of the scene's
+stdloc map, else of the first baseline's points).
+
+With a :class:`~stdloc.parallel.RayOptions`, mapping jobs run as Ray tasks (all scenes at
+once, each requesting the scene's ``gpus``) and each cell's queries as batches on an actor
+pool (:class:`~stdloc.parallel.RayEngine`); the rows are those of the serial run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stdloc.atomic import atomic_write_text
+from stdloc.bench.recipe import MethodSpec, Recipe, RecipeError, SceneSpec
+from stdloc.bench.table import summary_markdown, write_recall_plot
+from stdloc.data.frames import Frame, Scene
+from stdloc.evaluate import (
+    Journal,
+    evaluate_rows,
+    jsonable,
+    localize_row,
+    scene_radius,
+    write_evaluation,
+    write_json,
+)
+from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, MAP_JSON, file_sha256
+from stdloc.parallel import RayEngine, RayOptions, default_threads, torch_threads
+
+__all__ = ["BenchOptions", "map_config", "run_bench"]
+
+logger = logging.getLogger(__name__)
+
+CELL_JSON = "cell.json"
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """How to run a recipe.
+
+    Attributes:
+        output: output folder (module docstring).
+        ray: run on Ray (None: serially in this process).
+        progress: show progress bars.
+        restart: discard finished cells and journals (maps and baselines are still reused).
+    """
+
+    output: Path = Path("bench")
+    ray: RayOptions | None = None
+    progress: bool = True
+    restart: bool = False
+
+
+@dataclass(frozen=True)
+class _Cell:
+    """One (scene, method) of a recipe and where its inputs live."""
+
+    scene: SceneSpec
+    method: MethodSpec
+    map_dir: Path  # stdloc: the map; sift-pnp: the baseline's folder
+
+    @property
+    def name(self) -> str:
+        return f"{self.scene.name}/{self.method.name}"
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``; the per-stage tables are merged key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
+    return out
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    """TOML arrays as tuples (the configs' sequence fields are tuples)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def map_config(table: dict[str, Any]):
+    """The :class:`~stdloc.mapping.pipeline.MapConfig` of a recipe's mapping table."""
+    from stdloc.mapping.pipeline import MapConfig, get_map_preset
+
+    g = _tuples(dict(table.get("gaussians", {})))
+    for key in ("longest_edge", "init", "background"):
+        if key in table:
+            g[key] = tuple(table[key]) if key == "background" else table[key]
+    base = get_map_preset(table.get("preset", "cpu-quick"), **g)
+    return MapConfig(base.gaussians,
+                     dataclasses.replace(base.landmarks, **_tuples(table.get("landmarks", {}))),
+                     dataclasses.replace(base.detector, **_tuples(table.get("detector", {}))))
+
+
+def _check_map_config(recipe: Recipe, scene: SceneSpec, method: MethodSpec,
+                      table: dict[str, Any]) -> None:
+    try:
+        map_config(table)
+    except (TypeError, ValueError) as err:
+        raise RecipeError(f"{recipe.source or recipe.name}: scene {scene.name!r}, method "
+                          f"{method.name!r}: mapping settings {table}: {err}") from None
+
+
+def _prepare_scene(spec: SceneSpec, output: Path, progress: bool,
+                   clahe: bool | None = None) -> Scene:
+    """Generate a synthetic scene if needed, then read it with its preprocessing (``clahe``:
+    None for the recipe's; False for the raw images a stdloc map's queries need, since the
+    map applies its recorded CLAHE itself)."""
+    from stdloc.mapping.train import load_scene
+
+    path = spec.path
+    if spec.synthetic is not None:
+        opts = _tuples({k: v for k, v in spec.synthetic.items() if k != "kind"})
+        path = output / "data" / spec.name
+        if spec.synthetic["kind"] == "room":
+            from stdloc.data.synthetic import SyntheticConfig, generate
+
+            generate(path, SyntheticConfig(**opts))
+        else:
+            from stdloc.data.synthetic_object import ObjectSceneConfig, generate_object_scene
+
+            generate_object_scene(path, ObjectSceneConfig(**opts), progress=progress)
+    assert path is not None
+    if not path.is_dir():
+        raise FileNotFoundError(f"scene {spec.name!r}: dataset folder {path} does not exist")
+    options: dict[str, Any] = {"clahe": spec.clahe if clahe is None else clahe}
+    if spec.masks_dir is not None:
+        options["masks_dir"] = spec.masks_dir
+    if spec.undistort_dir is not None:
+        options["undistort_dir"] = spec.undistort_dir
+    return load_scene(path, spec.format, **options)
+
+
+def _check_prebuilt(spec: SceneSpec, scene: Scene) -> None:
+    """A scene's ``map_dir`` must hold a complete map built from this scene."""
+    from stdloc.mapdir import read_map_json
+    from stdloc.mapping.train import scene_fingerprint
+
+    meta = read_map_json(spec.map_dir)
+    built = meta.get("scene", {}).get("sha256")
+    if built is not None and built != scene_fingerprint(scene)["sha256"]:
+        raise ValueError(f"scene {spec.name!r}: map_dir {spec.map_dir} holds a map of another "
+                         f"scene (built from {meta['scene'].get('root')!r})")
+    missing = [s for s in ("gaussians", "landmarks", "detector")
+               if meta.get("stages", {}).get(s, {}).get("status") != "complete"]
+    if missing:
+        raise ValueError(f"scene {spec.name!r}: map_dir {spec.map_dir} is not a complete map "
+                         f"(stages {missing} missing); build it with stdloc map")
+
+
+def _queries(scene: Scene, spec: SceneSpec) -> list[Frame]:
+    frames = scene.split(spec.split)
+    if not frames:
+        raise ValueError(f"scene {spec.name!r}: no frames in split {spec.split!r}")
+    return frames[:spec.max_queries] if spec.max_queries else frames
+
+
+# -- jobs (module-level, so Ray can ship them) ------------------------------------------------
+
+
+def _map_job(scene: Scene, map_dir: Path, table: dict[str, Any], device: str,
+             progress: bool) -> str:
+    from stdloc.mapping.pipeline import build_map
+
+    build_map(scene, map_dir, map_config(table), progress=progress, device=device)
+    return str(map_dir)
+
+
+def _baseline_config(method: MethodSpec):
+    from stdloc.baselines import SiftPnPConfig
+
+    return SiftPnPConfig.from_dict(method.baseline)
+
+
+def _baseline_job(frames: list[Frame], work_dir: Path, method: MethodSpec,
+                  progress: bool) -> str:
+    from stdloc.baselines import SiftPnPLocalizer
+
+    SiftPnPLocalizer.open(frames, work_dir, _baseline_config(method), progress)
+    return str(work_dir)
+
+
+def _open_localizer(cell: _Cell, frames_train: list[Frame]) -> Any:
+    """The cell's localizer (built where it runs: this process or a Ray actor)."""
+    if cell.method.kind == "stdloc":
+        from stdloc.localize import Localizer, LocalizerConfig
+
+        return Localizer.from_map(cell.map_dir, LocalizerConfig.from_options(
+            cell.method.localizer))
+    from stdloc.baselines import SiftPnPLocalizer
+
+    return SiftPnPLocalizer.load(frames_train, cell.map_dir, _baseline_config(cell.method))
+
+
+# -- the plan ---------------------------------------------------------------------------------
+
+
+def _cells(recipe: Recipe, output: Path) -> list[_Cell]:
+    cells = []
+    for scene in recipe.scenes:
+        for method in recipe.methods:
+            if method.kind == "stdloc" and scene.map_dir is not None and not method.map:
+                map_dir = scene.map_dir  # built before: used as it is
+            elif method.kind == "stdloc":
+                table = _merge(scene.map, method.map)
+                _check_map_config(recipe, scene, method, table)
+                sub = scene.name if not method.map else f"{scene.name}@{method.name}"
+                map_dir = output / "maps" / sub
+            else:
+                map_dir = output / "baselines" / scene.name / method.name
+            cells.append(_Cell(scene, method, map_dir))
+    return cells
+
+
+def _jobs(cells: list[_Cell], scenes: dict[str, Scene], progress: bool
+          ) -> tuple[list[Callable[[], str]], list[float]]:
+    """One mapping job per distinct map folder, with the GPUs it asks for."""
+    jobs, gpus, seen = [], [], set()
+    for cell in cells:
+        if cell.map_dir in seen or cell.map_dir == cell.scene.map_dir:
+            continue
+        seen.add(cell.map_dir)
+        scene = scenes[cell.scene.name]
+        if cell.method.kind == "stdloc":
+            table = _merge(cell.scene.map, cell.method.map)
+            device = "cuda" if cell.scene.gpus > 0 else "cpu"
+            jobs.append(functools.partial(_map_job, scene, cell.map_dir, table, device,
+                                          progress))
+            gpus.append(cell.scene.gpus)
+        else:
+            jobs.append(functools.partial(_baseline_job, scene.split("train"), cell.map_dir,
+                                          cell.method, progress))
+            gpus.append(0.0)
+    return jobs, gpus
+
+
+# -- records ----------------------------------------------------------------------------------
+
+
+def _folder_mb(path: Path, skip: tuple[str, ...] = (CACHE_DIR, CHECKPOINTS_DIR)) -> float:
+    """MB of the map's data files: the JSON records (which hold timings) and the caches
+    excluded, so a rebuilt map has the same size."""
+    total = 0
+    for p in path.rglob("*"):
+        if (p.is_file() and p.suffix != ".json"
+                and not any(part in skip for part in p.relative_to(path).parts)):
+            total += p.stat().st_size
+    return total / 2**20
+
+
+def _mapping_record(cell: _Cell) -> dict[str, Any]:
+    """``mapping_s`` (from the stage records, so a reused map keeps its time), ``map_mb``,
+    ``map_sha256`` (what the cell's results depend on) and the scene radius it implies."""
+    from stdloc.baselines.sift_pnp import BASELINE_JSON
+
+    if cell.method.kind == "stdloc":
+        meta = json.loads((cell.map_dir / MAP_JSON).read_text(encoding="utf-8"))
+        st = meta["stages"]
+        seconds = (st["gaussians"]["metrics"]["total_seconds"]
+                   + st["landmarks"]["metrics"]["seconds"] + st["detector"]["metrics"]["seconds"])
+        sha = file_sha256(cell.map_dir / MAP_JSON)
+    else:
+        record = json.loads((cell.map_dir / BASELINE_JSON).read_text(encoding="utf-8"))
+        seconds = record["stats"]["seconds"]
+        sha = file_sha256(cell.map_dir / BASELINE_JSON)
+    return {"mapping_s": float(seconds), "map_mb": _folder_mb(cell.map_dir), "map_sha256": sha}
+
+
+def _radius_of(cell: _Cell, scene: Scene) -> float:
+    """The scene radius a cell's map implies (Gaussian centres or triangulated points)."""
+    if cell.method.kind == "stdloc":
+        from stdloc.gaussians import load_ply
+
+        return scene_radius(load_ply(cell.map_dir / "gaussians.ply").means.detach().cpu().numpy())
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(cell.map_dir / "sparse"))
+    return scene_radius(np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3))
+
+
+def _scene_radii(cells: list[_Cell], scenes: dict[str, Scene]) -> dict[str, float]:
+    radii: dict[str, float] = {}
+    order = sorted(cells, key=lambda c: (c.method.kind != "stdloc", bool(c.method.map)))
+    for cell in order:
+        name = cell.scene.name
+        if name not in radii:
+            radii[name] = (cell.scene.scene_radius if cell.scene.scene_radius is not None
+                           else _radius_of(cell, scenes[name]))
+    return radii
+
+
+def _row(cell: _Cell, summary: dict[str, Any], rows: list[dict[str, Any]],
+         mapping: dict[str, Any]) -> dict[str, Any]:
+    """The ``summary.json`` row of a cell."""
+    stage = "dense" if "dense" in summary else "sparse"
+    s = summary[stage]
+    inl_key = "dense_inliers" if stage == "dense" else "sparse_inliers"
+    inliers = [r.get(inl_key, 0) for r in rows if r["success"]]
+    return {"scene": cell.scene.name, "method": cell.method.name, "kind": cell.method.kind,
+            "stage": stage, "num_queries": summary["num_queries"],
+            "median_translation_error": s["median_translation_error"],
+            "median_rotation_error_deg": s["median_rotation_error_deg"],
+            "recall": s["recall"], "recall_relative": s.get("recall_relative", {}),
+            "success_rate": s["success_rate"], "ms_per_query": summary["timing_ms"]["total"],
+            "median_inliers": float(np.median(inliers)) if inliers else 0.0,
+            "scene_radius": summary["scene_radius"], "mapping_s": mapping["mapping_s"],
+            "map_mb": mapping["map_mb"]}
+
+
+def _errors(rows: list[dict[str, Any]], stage: str) -> dict[str, list[float]]:
+    """Per-query translation and rotation errors of a stage (inf: failed)."""
+    def val(r: dict[str, Any], key: str) -> float:
+        v = r.get(f"{stage}_{key}")
+        return math.inf if v is None else float(v)
+
+    return {"translation": [val(r, "translation_error") for r in rows],
+            "rotation_deg": [val(r, "rotation_error_deg") for r in rows]}
+
+
+# -- running ----------------------------------------------------------------------------------
+
+
+def _cell_key(cell: _Cell, mapping: dict[str, Any], threads: int, radius: float,
+              queries: list[Frame]) -> dict[str, Any]:
+    return jsonable({"scene": dataclasses.asdict(cell.scene) | {
+        "path": str(cell.scene.path), "masks_dir": str(cell.scene.masks_dir),
+        "undistort_dir": str(cell.scene.undistort_dir), "map_dir": str(cell.scene.map_dir)},
+        "method": dataclasses.asdict(cell.method), "map_sha256": mapping["map_sha256"],
+        "threads": threads, "scene_radius": radius, "queries": [f.name for f in queries]})
+
+
+def _journal(cell_dir: Path, key: dict[str, Any], restart: bool) -> Journal:
+    path = cell_dir / "queries.jsonl"
+    if restart:
+        path.unlink(missing_ok=True)
+    try:
+        return Journal(path, key)
+    except ValueError as err:
+        logger.info("%s; starting the cell over", err)
+        path.unlink()
+        return Journal(path, key)
+
+
+def _run_cell(cell: _Cell, scene: Scene, radius: float, output: Path, threads: int,
+              engine: RayEngine | None, options: BenchOptions) -> dict[str, Any]:
+    """Evaluate one cell (or reuse it); returns ``{"row", "errors"}``."""
+    cell_dir = output / "cells" / cell.scene.name / cell.method.name
+    raw = cell.method.kind == "stdloc" and cell.scene.clahe
+    queries = _queries(_prepare_scene(cell.scene, output, False, clahe=False) if raw else scene,
+                       cell.scene)
+    mapping = _mapping_record(cell)
+    key = _cell_key(cell, mapping, threads, radius, queries)
+    done_path = cell_dir / CELL_JSON
+    if options.restart:
+        done_path.unlink(missing_ok=True)
+    if done_path.is_file():
+        done = json.loads(done_path.read_text(encoding="utf-8"))
+        if done.get("key") == key:
+            logger.info("%s: reused (%s)", cell.name, done_path)
+            return {"row": done["row"], "errors": done["errors"]}
+    logger.info("%s: localizing %d queries", cell.name, len(queries))
+    train = scene.split("train")
+    make = functools.partial(_open_localizer, cell, train)
+    dense = cell.method.kind == "stdloc" and cell.method.localizer.get("dense", True)
+    if engine is None:
+        with torch_threads(threads):
+            localizer = make()
+
+            def rows_fn(todo: list[Frame]) -> Iterable[dict[str, Any]]:
+                with torch_threads(threads):
+                    for f in todo:
+                        yield localize_row(localizer, f)
+    else:
+        def rows_fn(todo: list[Frame]) -> Iterable[dict[str, Any]]:
+            return engine.query_rows(make, todo)
+
+    rows, summary = evaluate_rows(queries, rows_fn, radius, bool(dense),
+                                  journal=_journal(cell_dir, key, options.restart),
+                                  progress=options.progress)
+    summary["method"] = cell.method.name
+    write_evaluation(cell_dir, rows, summary)
+    row = _row(cell, summary, rows, mapping)
+    errors = _errors(rows, row["stage"])
+    write_json(done_path, {"key": key, "row": row, "errors": errors})
+    return {"row": row, "errors": errors}
+
+
+def _ratios(rows: list[dict[str, Any]], baseline: str | None) -> list[dict[str, Any]]:
+    """Per scene and method: its value / the baseline's (medians, recalls, ms per query)."""
+    if baseline is None:
+        return []
+    base = {r["scene"]: r for r in rows if r["method"] == baseline}
+
+    def ratio(a: Any, b: Any) -> float | None:
+        if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or b == 0:
+            return None
+        return a / b
+
+    out = []
+    for r in rows:
+        b = base.get(r["scene"])
+        if b is None or r["method"] == baseline:
+            continue
+        out.append({"scene": r["scene"], "method": r["method"], "baseline": baseline,
+                    "median_translation_error": ratio(r["median_translation_error"],
+                                                      b["median_translation_error"]),
+                    "median_rotation_error_deg": ratio(r["median_rotation_error_deg"],
+                                                       b["median_rotation_error_deg"]),
+                    "recall_5cm_5deg": ratio(r["recall"]["5cm_5deg"], b["recall"]["5cm_5deg"]),
+                    "recall_2pct_2deg": ratio(r["recall_relative"].get("2pct_2deg"),
+                                              b["recall_relative"].get("2pct_2deg")),
+                    "ms_per_query": ratio(r["ms_per_query"], b["ms_per_query"])})
+    return out
+
+
+def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[str, Any]:
+    """Run ``recipe`` (module docstring); returns the ``summary.json`` dict.
+
+    ``summary.json``: ``recipe``, ``threads``, ``engine`` (``serial`` or ``ray``), ``rows``
+    (one per (scene, method): ``scene``, ``method``, ``kind``, ``stage``, ``num_queries``,
+    ``median_translation_error``, ``median_rotation_error_deg``, ``recall``,
+    ``recall_relative``, ``success_rate``, ``ms_per_query``, ``median_inliers``,
+    ``scene_radius``, ``mapping_s``, ``map_mb``), ``ratios`` (against the recipe's
+    ``baseline``) and ``errors`` (per cell, per query, for the recall curves).
+    """
+    output = Path(options.output)
+    output.mkdir(parents=True, exist_ok=True)
+    threads = recipe.threads or default_threads()
+    if options.ray is not None:
+        options = dataclasses.replace(options, ray=dataclasses.replace(options.ray,
+                                                                       threads=threads))
+    cells = _cells(recipe, output)
+    scenes = {s.name: _prepare_scene(s, output, options.progress) for s in recipe.scenes}
+    for spec in recipe.scenes:
+        if spec.map_dir is not None:
+            _check_prebuilt(spec, scenes[spec.name])
+    jobs, gpus = _jobs(cells, scenes, options.progress)
+    engine = RayEngine(options.ray) if options.ray is not None else None
+    try:
+        if engine is None:
+            with torch_threads(threads):
+                for job in jobs:
+                    job()
+        else:
+            engine.run_jobs(jobs, gpus)
+        radii = _scene_radii(cells, scenes)
+        results = [_run_cell(c, scenes[c.scene.name], radii[c.scene.name], output, threads,
+                             engine, options) for c in cells]
+    finally:
+        if engine is not None:
+            engine.shutdown()
+    rows = [r["row"] for r in results]
+    summary = {"recipe": recipe.to_dict(), "threads": threads,
+               "engine": "serial" if engine is None else "ray",
+               "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+               "rows": rows, "ratios": _ratios(rows, recipe.baseline),
+               "errors": {f"{r['row']['scene']}/{r['row']['method']}": r["errors"]
+                          for r in results}}
+    write_json(output / "summary.json", summary)
+    atomic_write_text(output / "summary.md", summary_markdown(summary))
+    write_recall_plot(summary, output / "recall.png")
+    logger.info("bench %s: %d cells -> %s", recipe.name, len(rows), output)
+    return summary

@@ -1,0 +1,233 @@
+"""``stdloc bench``: recipe validation, the serial table, resuming, and Ray reproducing it."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stdloc.bench import RecipeError, load_recipe, parse_recipe
+from stdloc.bench.table import CURVE_PERCENT, recall_curves
+from stdloc.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: What varies between two runs of the same recipe: wall-clock times.
+TIMES = ("ms_per_query", "mapping_s")
+
+
+def _recipe(small_room: Path, small_map: Path, tiny: Path) -> str:
+    """Two scenes (the session's room map, used as it is, and the tiny room mapped here in a
+    few steps) and both methods."""
+    return f"""
+[bench]
+name = "test"
+baseline = "sift-pnp"
+threads = 1
+
+[[scenes]]
+name = "room"
+path = "{small_room}"
+map_dir = "{small_map}"
+max_queries = 6
+
+[[scenes]]
+name = "tiny"
+path = "{tiny}"
+[scenes.map]
+gaussians = {{steps = 30, checkpoint_every = 0}}
+detector = {{steps = 20}}
+
+[[methods]]
+name = "stdloc"
+localizer = {{iterations = 1, fine_longest_edge = 320}}
+
+[[methods]]
+name = "sift-pnp"
+"""
+
+
+@pytest.fixture(scope="module")
+def recipe_file(small_room: Path, small_map: Path, tiny_synthetic_dataset: Path,
+                tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("recipe") / "test.toml"
+    path.write_text(_recipe(small_room, small_map, tiny_synthetic_dataset))
+    return path
+
+
+@pytest.fixture(scope="module")
+def serial(recipe_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bench_serial")
+    assert main(["bench", str(recipe_file), "--output", str(out), "--no-progress"]) == 0
+    return out
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def _without_times(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMES} for r in rows]
+
+
+def test_table_has_every_scene_and_method(serial: Path) -> None:
+    summary = _summary(serial)
+    rows = {(r["scene"], r["method"]): r for r in summary["rows"]}
+    assert set(rows) == {(s, m) for s in ("room", "tiny") for m in ("stdloc", "sift-pnp")}
+    room_stdloc, room_sift = rows["room", "stdloc"], rows["room", "sift-pnp"]
+    # same queries, one scene radius for both methods
+    assert room_stdloc["num_queries"] == room_sift["num_queries"] == 6
+    assert room_stdloc["scene_radius"] == room_sift["scene_radius"] > 1.0
+    assert room_stdloc["stage"] == "dense" and room_sift["stage"] == "sparse"
+    # the room map localizes: the demo room's accuracy, not just "ran"
+    assert room_stdloc["success_rate"] == 1.0 and room_stdloc["median_translation_error"] < 0.03
+    assert room_sift["success_rate"] >= 0.5 and room_sift["median_inliers"] >= 20
+    for r in summary["rows"]:
+        assert r["map_mb"] > 0 and r["mapping_s"] > 0 and r["ms_per_query"] > 0
+    ratio = summary["ratios"][0]
+    assert ratio["baseline"] == "sift-pnp" and ratio["scene"] == "room"
+    assert ratio["median_translation_error"] == pytest.approx(
+        room_stdloc["median_translation_error"] / room_sift["median_translation_error"])
+    # the cells' own evaluation files are those of `stdloc evaluate`
+    cell = json.loads((serial / "cells/room/stdloc/summary.json").read_text())
+    assert cell["dense"]["median_translation_error"] == room_stdloc["median_translation_error"]
+    assert len((serial / "cells/room/stdloc/poses.txt").read_text().splitlines()) == 6
+    assert not (serial / "maps" / "room").exists()  # map_dir is used as it is
+    assert (serial / "maps/tiny/gaussians.ply").is_file()
+
+
+def test_markdown_and_recall_curves_hold_the_rows(serial: Path) -> None:
+    summary = _summary(serial)
+    text = (serial / "summary.md").read_text()
+    assert "## room" in text and "## tiny" in text and "## averaged over the scenes" in text
+    assert "ratios against sift-pnp" in text
+    stdloc = next(r for r in summary["rows"] if (r["scene"], r["method"]) == ("room", "stdloc"))
+    cm = 100 * stdloc["median_translation_error"]
+    assert f"{cm:.3g} / {stdloc['median_rotation_error_deg']:.3g}" in text
+    curves = recall_curves(summary)
+    i2 = int(np.flatnonzero(CURVE_PERCENT == 2.0)[0])
+    for r in summary["rows"]:
+        curve = curves[r["scene"]][r["method"]]
+        assert np.all(np.diff(curve) >= 0)  # a recall curve never falls
+        assert curve[i2] == pytest.approx(r["recall_relative"]["2pct_2deg"])
+    png = (serial / "recall.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rerun_reuses_every_cell(serial: Path, recipe_file: Path) -> None:
+    stamps = {p: p.stat().st_mtime_ns for p in serial.glob("cells/*/*/cell.json")}
+    before = _summary(serial)
+    assert main(["bench", str(recipe_file), "--output", str(serial), "--no-progress"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert _summary(serial)["rows"] == before["rows"]  # times included: nothing was redone
+
+
+def test_ray_reproduces_the_serial_table(serial: Path, recipe_file: Path,
+                                         tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert main(["bench", str(recipe_file), "--output", str(out), "--no-progress", "--ray",
+                 "--ray-cpus", "2", "--ray-batch", "2"]) == 0
+    a, b = _summary(serial), _summary(out)
+    assert b["engine"] == "ray" and a["engine"] == "serial"
+    assert _without_times(b["rows"]) == _without_times(a["rows"])
+    assert b["errors"] == a["errors"]
+    for cell in ("room/stdloc", "room/sift-pnp", "tiny/stdloc", "tiny/sift-pnp"):
+        qa = json.loads((serial / "cells" / cell / "queries.json").read_text())
+        qb = json.loads((out / "cells" / cell / "queries.json").read_text())
+        assert [q["pose"] for q in qb] == [q["pose"] for q in qa]
+        assert [q["reason"] for q in qb] == [q["reason"] for q in qa]
+    # the tiny room was mapped in a Ray task: the same map files
+    ma = json.loads((serial / "maps/tiny/map.json").read_text())["stages"]
+    mb = json.loads((out / "maps/tiny/map.json").read_text())["stages"]
+    assert {s: ma[s]["sha256"] for s in ma} == {s: mb[s]["sha256"] for s in mb}
+
+
+def test_evaluate_on_ray_equals_serial(small_map: Path, small_room: Path,
+                                       tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    common = [str(small_map), str(small_room), "--iterations", "1", "--fine-longest-edge",
+              "320", "--no-progress"]
+    import torch
+
+    threads = torch.get_num_threads()
+    assert main(["evaluate", *common, "--output", str(tmp_path / "serial")]) == 0
+    assert main(["evaluate", *common, "--output", str(tmp_path / "ray"), "--ray",
+                 "--ray-cpus", str(threads), "--ray-batch", "7"]) == 0
+    qa = json.loads((tmp_path / "serial/queries.json").read_text())
+    qb = json.loads((tmp_path / "ray/queries.json").read_text())
+    assert len(qa) == 20 and [q["name"] for q in qb] == [q["name"] for q in qa]
+    assert [q["pose"] for q in qb] == [q["pose"] for q in qa]
+    sa = json.loads((tmp_path / "serial/summary.json").read_text())
+    sb = json.loads((tmp_path / "ray/summary.json").read_text())
+    assert sb["dense"] == sa["dense"] and sb["sparse"] == sa["sparse"]
+
+
+# -- recipe validation ---------------------------------------------------------------------------
+
+_SCENE = '[[scenes]]\nname = "a"\npath = "data"\n'
+_METHOD = '[[methods]]\nname = "stdloc"\n'
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("scenes = [", "not valid TOML"),
+    (_METHOD, "missing field 'scenes'"),
+    (_SCENE, "missing field 'methods'"),
+    (_SCENE + _METHOD + "[extra]\n", "unknown fields ['extra']"),
+    ('[[scenes]]\npath = "x"\n' + _METHOD, "scenes[0]: missing field 'name'"),
+    ('[[scenes]]\nname = "a/b"\npath = "x"\n' + _METHOD, "scenes[0].name: expected letters"),
+    (_SCENE + _SCENE + _METHOD, "scenes[1].name: expected a name not used before"),
+    ('[[scenes]]\nname = "a"\n' + _METHOD, "give exactly one of 'path' and 'synthetic'"),
+    ('[[scenes]]\nname = "a"\nsynthetic = {kind = "cube"}\n' + _METHOD,
+     "scenes[0].synthetic.kind: expected room or object, got 'cube'"),
+    (_SCENE + 'format = "nerf"\n' + _METHOD, "scenes[0].format: expected auto | colmap"),
+    (_SCENE + "max_queries = 0\n" + _METHOD, "scenes[0].max_queries: expected a positive"),
+    (_SCENE + "clahe = 1\n" + _METHOD, "scenes[0].clahe: expected true or false, got 1"),
+    (_SCENE + 'map_dir = "m"\n[scenes.map]\npreset = "paper"\n' + _METHOD,
+     "give 'map_dir' (a map built before) or [scenes.map]"),
+    (_SCENE + "[scenes.map]\nsteps = 5\n" + _METHOD, "scenes[0].map: unknown fields ['steps']"),
+    (_SCENE + '[[methods]]\nname = "x"\nkind = "orb"\n',
+     "methods[0].kind: expected stdloc | sift-pnp, got 'orb'"),
+    (_SCENE + _METHOD + "localizer = {iteration = 2}\n",
+     "methods[0]: unknown localizer options ['iteration']"),
+    (_SCENE + '[[methods]]\nname = "sift-pnp"\nbaseline = {top_k = 3}\n',
+     "methods[0]: SiftPnPConfig: unknown keys ['top_k']"),
+    (_SCENE + '[[methods]]\nname = "sift-pnp"\nlocalizer = {iterations = 1}\n',
+     "'localizer' and 'map' apply to kind 'stdloc' only"),
+    ('[bench]\nbaseline = "orb"\n' + _SCENE + _METHOD,
+     "bench.baseline: expected one of the methods ['stdloc'], got 'orb'"),
+    ("[bench]\nthreads = -1\n" + _SCENE + _METHOD, "bench.threads: expected an integer >= 0"),
+])
+def test_bad_recipes_name_the_entry_and_field(text: str, message: str) -> None:
+    with pytest.raises(RecipeError) as info:
+        parse_recipe(text, "my.toml")
+    assert str(info.value).startswith("my.toml: ") and message in str(info.value)
+
+
+def test_recipe_paths_resolve_against_the_recipe_folder(tmp_path: Path) -> None:
+    (tmp_path / "r").mkdir()
+    path = tmp_path / "r" / "x.toml"
+    path.write_text(_SCENE + 'map_dir = "../maps/a"\n' + _METHOD)
+    recipe = load_recipe(path)
+    assert recipe.name == "x" and recipe.threads == 0 and recipe.baseline is None
+    assert recipe.scenes[0].path == (tmp_path / "r" / "data").resolve()
+    assert recipe.scenes[0].map_dir == (tmp_path / "maps" / "a").resolve()
+    assert recipe.methods[0].kind == "stdloc"  # the kind defaults to the name
+
+
+def test_bad_mapping_override_fails_before_any_work(tmp_path: Path) -> None:
+    path = tmp_path / "x.toml"
+    path.write_text(_SCENE + "[scenes.map]\ngaussians = {stepz = 3}\n" + _METHOD)
+    assert main(["bench", str(path), "--output", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out" / "maps").exists()
+
+
+@pytest.mark.parametrize("name", ["demo", "realdata", "7scenes", "cambridge"])
+def test_shipped_recipes_parse(name: str) -> None:
+    recipe = load_recipe(REPO / "recipes" / f"{name}.toml")
+    kinds = {m.kind for m in recipe.methods}
+    assert kinds == {"stdloc", "sift-pnp"} and recipe.baseline == "sift-pnp"
+    assert all(math.isfinite(s.gpus) for s in recipe.scenes)
