@@ -5,8 +5,21 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from stdloc.data.synthetic import SyntheticConfig, generate
+
+
+def _devices() -> list[str]:
+    """The devices here: the CPU, and CUDA where there is one."""
+    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=_devices())
+def device(request: pytest.FixtureRequest) -> torch.device:
+    """Each available device in turn (kornia's way): the same assertions run on CUDA
+    wherever there is one."""
+    return torch.device(request.param)
 
 
 @pytest.fixture(scope="session")

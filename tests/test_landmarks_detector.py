@@ -512,17 +512,20 @@ def wall_scene(seed: int = 0):
     return g, np.arange(nw), np.arange(nw, nw + nh), np.arange(nw + nh, nw + nh + 2)
 
 
-def test_matching_scores_occluded_gaussians_get_no_score():
+def test_matching_scores_occluded_gaussians_get_no_score(device: torch.device):
     g, wall, hidden, beside = wall_scene()
+    g = g.to(device)
     camera = cam()
     target = render(g, camera).features
+    assert target.device.type == device.type
     scores, counts, observed = matching_scores(g, [camera], [target], 1, LandmarkConfig())
     assert counts[hidden].tolist() == [0] * len(hidden)
     assert torch.isnan(scores[hidden]).all()
     assert torch.equal(observed[hidden], torch.zeros(len(hidden), 8))
     assert counts[beside].tolist() == [1, 1]
     assert scores[beside].min() > 0.9
-    inner = [i for i in wall if abs(g.means[i, 0]) < 0.4 and abs(g.means[i, 1]) < 0.4]
+    means = g.means.cpu()
+    inner = [i for i in wall if abs(means[i, 0]) < 0.4 and abs(means[i, 1]) < 0.4]
     assert counts[inner].min() == 1 and scores[inner].min() > 0.9
 
 
@@ -813,7 +816,7 @@ def test_train_detector_and_config_errors():
 # -- detector_targets ----------------------------------------------------------------------------
 
 
-def test_detector_targets_visible_occluded_and_masked():
+def test_detector_targets_visible_occluded_and_masked(device: torch.device):
     g, wall, hidden, beside = wall_scene()
     camera = cam()
     # landmark 0 is the visible Gaussian at (1.75, 0.15, 4): u = 41.5, v = 19.5 -> feature
@@ -825,6 +828,7 @@ def test_detector_targets_visible_occluded_and_masked():
                    features=np.eye(3, 8, dtype=np.float32), scores=np.ones(3, np.float32))
     cfg = DetectorTrainConfig()
     sizes = [(9, 12)]
+    g = g.to(device)  # targets come back on the CPU, where training batches them
     (t,) = detector_targets(g, lm, [camera], sizes, 4, cfg)
     assert t.shape == (9, 12) and t.dtype == torch.float32
     expected = torch.zeros(9, 12)
@@ -853,23 +857,24 @@ def test_detector_targets_visible_occluded_and_masked():
 # -- match_landmarks -----------------------------------------------------------------------------
 
 
-def test_match_landmarks_top1_mnn_and_min_similarity():
-    e = torch.eye(6)
+def test_match_landmarks_top1_mnn_and_min_similarity(device: torch.device):
+    e = torch.eye(6, device=device)
     lms = e[:4]  # L0..L3 = e0..e3
     q = torch.stack([e[0], 0.8 * e[0] + 0.6 * e[1], 0.5 * e[2] + math.sqrt(0.75) * e[4]])
     qi, li, sim = match_landmarks(q, lms, "top1")
+    assert qi.device == li.device == sim.device == lms.device
     assert qi.tolist() == [0, 1, 2] and li.tolist() == [0, 0, 2]
-    assert torch.allclose(sim, torch.tensor([1.0, 0.8, 0.5]))
+    assert torch.allclose(sim.cpu(), torch.tensor([1.0, 0.8, 0.5]))
     # q1's best landmark (L0) prefers q0: not mutual
     qi, li, sim = match_landmarks(q, lms, "mnn")
     assert qi.tolist() == [0, 2] and li.tolist() == [0, 2]
-    assert torch.allclose(sim, torch.tensor([1.0, 0.5]))
+    assert torch.allclose(sim.cpu(), torch.tensor([1.0, 0.5]))
     qi, li, sim = match_landmarks(q, lms, "top1", min_similarity=0.7)
     assert qi.tolist() == [0, 1] and li.tolist() == [0, 0]
     qi, li, _ = match_landmarks(q, lms, "mnn", min_similarity=0.7)
     assert qi.tolist() == [0] and li.tolist() == [0]
-    qi, li, sim = match_landmarks(torch.zeros(0, 6), lms)
-    assert qi.numel() == li.numel() == sim.numel() == 0
+    qi, li, sim = match_landmarks(torch.zeros(0, 6, device=device), lms)
+    assert qi.numel() == li.numel() == sim.numel() == 0 and qi.device == lms.device
 
 
 # -- localize_sparse -----------------------------------------------------------------------------

@@ -211,6 +211,21 @@ def test_render_without_features():
     assert out.features is None and out.rgb.shape == (48, 64, 3)
 
 
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_features_and_depth_only_equal_the_full_render(backend):
+    """What localization renders (no SH, no colour) is the full render's features, depth and
+    alpha, to the bit, on a non-black background."""
+    gs, cam = random_gaussians(300, 16, sh_k=16), camera()
+    full = render(gs, cam, backend=backend, background=(0.2, 0.5, 0.9))
+    lean = render(gs, cam, backend=backend, render_rgb=False, background=(0.2, 0.5, 0.9))
+    assert lean.rgb is None and full.rgb is not None
+    assert lean.features.shape == full.features.shape == (48, 64, 16)
+    for name in ("features", "depth", "alpha", "radii", "visible"):
+        a, b = getattr(full, name), getattr(lean, name)
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12) if a.is_floating_point() \
+            else torch.equal(a, b), name
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_gsplat_matches_torch_on_cuda():
@@ -219,6 +234,9 @@ def test_gsplat_matches_torch_on_cuda():
     gs = random_gaussians(2000, 16, dtype=torch.float32).to("cuda")
     ref = render(gs, cam, backend="torch")
     got = render(gs, cam, backend="gsplat")
+    lean = render(gs, cam, backend="gsplat", render_rgb=False)
+    assert lean.rgb is None and torch.allclose(lean.features, got.features, atol=1e-5)
+    assert torch.allclose(lean.depth, got.depth, atol=1e-5)
     for name in ("rgb", "features", "alpha"):
         diff = (getattr(ref, name) - getattr(got, name)).abs()
         # gsplat caps alpha at 0.999 (3DGS 0.99) and bins with its own radius: compare robustly

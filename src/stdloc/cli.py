@@ -47,6 +47,20 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_device_arg(p: argparse.ArgumentParser) -> None:
+    from stdloc.device import DEVICE_HELP
+
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+
+
+def _device(args: argparse.Namespace):
+    from stdloc.device import resolve_device
+
+    device = resolve_device(args.device)
+    log.info("device: %s", device)
+    return device
+
+
 def _add_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default="auto",
                    choices=["auto", "colmap", "7scenes", "cambridge", "blender", "synthetic"],
@@ -87,6 +101,7 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true",
                    help="rebuild from scratch: remove the map files in MAP_DIR first (needed "
                         "to reuse the folder of another scene or config)")
+    _add_device_arg(p)
     _add_dataset_args(p)
     p.set_defaults(func=_run_map)
 
@@ -112,7 +127,7 @@ def _run_map(args: argparse.Namespace) -> int:
     config = get_map_preset(args.preset, **overrides)
     stages = STAGES if args.stage == "all" else STAGES[:STAGES.index(args.stage) + 1]
     build_map(_scene(args), args.map_dir, config, stages=stages,
-              progress=not args.no_progress, force=args.force)
+              progress=not args.no_progress, force=args.force, device=_device(args))
     print(f"map written to {args.map_dir} (stages: {', '.join(stages)})")
     return 0
 
@@ -159,6 +174,7 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
                    help="with --prior: use each image's result as the next image's prior "
                         "(a sequence); a failed frame falls back to the full pipeline")
     _add_localizer_args(p)
+    _add_device_arg(p)
     p.set_defaults(func=_run_localize)
 
 
@@ -188,7 +204,7 @@ def _run_localize(args: argparse.Namespace) -> int:
     if args.track and args.prior is None:
         raise ValueError("--track needs --prior (the first image's pose prior)")
     prior = None if args.prior is None else _parse_prior(args.prior)
-    localizer = Localizer.from_map(args.map_dir, _localizer_config(args))
+    localizer = Localizer.from_map(args.map_dir, _localizer_config(args), device=_device(args))
     results = {}
     poses = {}
     for path in args.images:
@@ -245,6 +261,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                         "it and localize only the queries it misses)")
     _add_ray_args(p)
     _add_localizer_args(p)
+    _add_device_arg(p)
     _add_dataset_args(p)
     p.set_defaults(func=_run_evaluate)
 
@@ -328,7 +345,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                 baseline.config)
     else:
         config = _localizer_config(args)
-        localizer = Localizer.from_map(args.map_dir, config)
+        device = _device(args)
+        localizer = Localizer.from_map(args.map_dir, config, device=device)
         if ray is None:
             rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
                                              radius=args.scene_radius,
@@ -337,7 +355,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             means = localizer.gaussians.means.detach().cpu().numpy()
             radius = args.scene_radius or scene_radius(means)
             rows, summary = _evaluate_on_ray(
-                args, ray, functools.partial(Localizer.from_map, args.map_dir, config),
+                args, ray, functools.partial(Localizer.from_map, args.map_dir, config,
+                                             device=device),
                 frames, radius, config.dense is not None, config)
     summary["method"] = args.method
     write_evaluation(args.output, rows, summary)
@@ -351,13 +370,15 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
                    help="output folder (default: ./stdloc_demo)")
     p.add_argument("--force", action="store_true", help="rebuild everything")
     p.add_argument("--backend", default="auto", help="render backend (auto, cpu, torch, gsplat)")
+    _add_device_arg(p)
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from stdloc.demo import DemoConfig, format_table, run_demo
 
-    summary = run_demo(DemoConfig(output=args.output, force=args.force, backend=args.backend))
+    summary = run_demo(DemoConfig(output=args.output, force=args.force, backend=args.backend,
+                                  device=str(_device(args))))
     print(format_table(summary))
     print(f"summary: {Path(args.output) / 'summary.json'}")
     return 0
@@ -380,13 +401,14 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-body-mb", type=float, default=32.0)
     p.add_argument("--max-megapixels", type=float, default=40.0)
     _add_localizer_args(p)
+    _add_device_arg(p)
     p.set_defaults(func=_run_serve)
 
 
 def _run_serve(args: argparse.Namespace) -> int:
     from stdloc.service.serve import load_maps, read_api_key, serve
 
-    maps = load_maps(args.maps, _localizer_config(args))
+    maps = load_maps(args.maps, _localizer_config(args), device=_device(args))
     key = read_api_key(args.api_key_file, args.no_auth, args.host)
     serve(maps, host=args.host, port=args.port, api_key=key, workers=args.workers,
           max_queue=args.max_queue, request_timeout_s=args.timeout,

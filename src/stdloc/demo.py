@@ -35,6 +35,7 @@ from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Scene
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
 from stdloc.demo_report import write_demo_report
+from stdloc.device import resolve_device
 from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, write_evaluation
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
@@ -66,6 +67,8 @@ class DemoConfig:
             upsampled to it).
         seed: seed for everything random in the demo itself.
         progress: show progress bars.
+        device: ``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``
+            (:func:`stdloc.device.resolve_device`).
     """
 
     output: Path = Path("stdloc_demo")
@@ -77,6 +80,7 @@ class DemoConfig:
     fine_longest_edge: int = 320
     seed: int = 0
     progress: bool = True
+    device: str = "auto"
 
 
 def load_rgb(path: str | Path) -> torch.Tensor:
@@ -115,8 +119,10 @@ def check_dataset(scene: Scene, max_frames: int = 10) -> dict:
 def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
     """Render the queries from Gaussians initialised on the COLMAP points; time the backends."""
     gen = torch.Generator().manual_seed(config.seed)
+    device = resolve_device(config.device)
     gaussians = FeatureGaussians.from_point_cloud(scene.points, feature_dim=64,
-                                                  init_opacity=0.8, seed=config.seed)
+                                                  init_opacity=0.8, seed=config.seed
+                                                  ).to(device)
     queries = scene.split("test")
     times, psnrs, previews = [], [], []
     for i, frame in enumerate(tqdm(queries, desc="render queries", unit="view")):
@@ -124,7 +130,7 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
         with torch.no_grad():
             out = render(gaussians, frame.camera, backend=config.backend)
         times.append(time.perf_counter() - t0)
-        image = load_rgb(frame.image_path)
+        image = load_rgb(frame.image_path).to(device)
         psnrs.append(float(psnr(out.rgb.clamp(0, 1), image)))
         if i < 3:
             depth = out.depth / max(float(out.depth.max()), 1e-6)
@@ -136,7 +142,7 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
         ref = render(gaussians, probe.camera, backend="torch")
         got = render(gaussians, probe.camera, backend=config.backend)
     preview_path = out_dir / "render_preview.png"
-    grid = (torch.cat(previews, 0).numpy() * 255).round().astype(np.uint8)
+    grid = (torch.cat(previews, 0).cpu().numpy() * 255).round().astype(np.uint8)
     Image.fromarray(grid).save(preview_path)
     return {
         "backend": got.backend,
@@ -152,7 +158,8 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
 def _mapping_stage(scene: Scene, config: DemoConfig, map_dir: Path) -> dict:
     """Build (or reuse) the map; its quality metrics from map.json."""
     t0 = time.perf_counter()
-    build_map(scene, map_dir, config.preset, progress=config.progress)
+    build_map(scene, map_dir, config.preset, progress=config.progress,
+              device=resolve_device(config.device))
     loaded = load_map(map_dir, load_gaussians=False)
     gs = loaded.stage("gaussians")["metrics"]
     lm, det = loaded.stage("landmarks"), loaded.stage("detector")
@@ -174,7 +181,8 @@ def _localizer(config: DemoConfig, map_dir: Path) -> Localizer:
     dense = dataclasses.replace(DENSE_INDOOR, iterations=config.dense_iterations,
                                 fine_longest_edge=config.fine_longest_edge)
     return Localizer.from_map(map_dir, LocalizerConfig(dense=dense, upsample_fine=True,
-                                                       max_fine_factor=None))
+                                                       max_fine_factor=None),
+                              device=resolve_device(config.device))
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> dict:

@@ -140,11 +140,11 @@ class RayEngine:
             n = min(n, self.options.max_actors)
         return max(1, min(n, num_batches))
 
-    def query_rows(self, make_localizer: Callable[[], Any],
-                   frames: Sequence[Frame]) -> Iterator[dict[str, Any]]:
+    def query_rows(self, make_localizer: Callable[[], Any], frames: Sequence[Frame],
+                   num_gpus: float = 0.0) -> Iterator[dict[str, Any]]:
         """Evaluation rows of ``frames`` (:func:`stdloc.evaluate.localize_row`), localized
-        in batches on an actor pool, each actor holding ``make_localizer()``; rows arrive as
-        batches finish (any order)."""
+        in batches on an actor pool, each actor holding ``make_localizer()`` and requesting
+        ``num_gpus``; rows arrive as batches finish (any order)."""
         from ray.util import ActorPool
 
         frames = list(frames)
@@ -152,7 +152,7 @@ class RayEngine:
         batches = [frames[i:i + size] for i in range(0, len(frames), size)]
         if not batches:
             return
-        worker = self.ray.remote(num_cpus=self.options.threads)(_QueryWorker)
+        worker = self.ray.remote(num_cpus=self.options.threads, num_gpus=num_gpus)(_QueryWorker)
         actors = [worker.remote(make_localizer, self.options.threads)
                   for _ in range(self._num_actors(len(batches)))]
         logger.info("localizing %d queries in %d batches on %d actors", len(frames),

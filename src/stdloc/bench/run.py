@@ -89,6 +89,11 @@ class _Cell:
     def name(self) -> str:
         return f"{self.scene.name}/{self.method.name}"
 
+    @property
+    def device(self) -> str:
+        """Where the cell maps and localizes: CUDA for a scene that asks for GPUs."""
+        return "cuda" if self.scene.gpus > 0 else "cpu"
+
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     """``over`` on top of ``base``; the per-stage tables are merged key by key."""
@@ -211,7 +216,7 @@ def _open_localizer(cell: _Cell, frames_train: list[Frame]) -> Any:
         from stdloc.localize import Localizer, LocalizerConfig
 
         return Localizer.from_map(cell.map_dir, LocalizerConfig.from_options(
-            cell.method.localizer))
+            cell.method.localizer), device=cell.device)
     from stdloc.baselines import SiftPnPLocalizer
 
     return SiftPnPLocalizer.load(frames_train, cell.map_dir, _baseline_config(cell.method))
@@ -248,8 +253,7 @@ def _jobs(cells: list[_Cell], scenes: dict[str, Scene], progress: bool
         scene = scenes[cell.scene.name]
         if cell.method.kind == "stdloc":
             table = _merge(cell.scene.map, cell.method.map)
-            device = "cuda" if cell.scene.gpus > 0 else "cpu"
-            jobs.append(functools.partial(_map_job, scene, cell.map_dir, table, device,
+            jobs.append(functools.partial(_map_job, scene, cell.map_dir, table, cell.device,
                                           progress))
             gpus.append(cell.scene.gpus)
         else:
@@ -397,7 +401,8 @@ def _run_cell(cell: _Cell, scene: Scene, radius: float, output: Path, threads: i
                         yield localize_row(localizer, f)
     else:
         def rows_fn(todo: list[Frame]) -> Iterable[dict[str, Any]]:
-            return engine.query_rows(make, todo)
+            gpus = cell.scene.gpus if cell.method.kind == "stdloc" else 0.0
+            return engine.query_rows(make, todo, num_gpus=gpus)
 
     rows, summary = evaluate_rows(queries, rows_fn, radius, bool(dense),
                                   journal=_journal(cell_dir, key, options.restart),

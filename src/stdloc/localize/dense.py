@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from stdloc.cameras import Camera
+from stdloc.device import synchronize
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import lift_pixels
 from stdloc.localize.matching import (
@@ -428,12 +429,6 @@ def valid_depth_mask(
     return valid
 
 
-def _sync(device: torch.device) -> None:
-    """Wait for queued kernels so timings are real (CUDA is asynchronous)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _window_pixels(cells: torch.Tensor, Wc: int, factor: int, window: int, H: int, W: int
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Fine pixels of the window centred on each coarse cell.
@@ -679,8 +674,8 @@ def _iterate(gaussians: FeatureGaussians, query: torch.Tensor, camera: Camera,
     t0 = time.perf_counter()
     with torch.no_grad():
         out = render(gaussians, camera.with_pose(w2c), backend=config.backend,
-                     render_features=True, normalize_features=True)
-        _sync(device)
+                     render_features=True, normalize_features=True, render_rgb=False)
+        synchronize(device)
         t1 = time.perf_counter()
         timing["rasterization"] = (t1 - t0) * 1e3
         valid = valid_depth_mask(out.depth, out.alpha, config.min_alpha, config.min_depth,
@@ -704,7 +699,7 @@ def _iterate(gaussians: FeatureGaussians, query: torch.Tensor, camera: Camera,
                 off = 0.5 * (off - subpixel_offsets(rendered, _rows(query_flat, lin_q), mr,
                                                     flat=r_flat))
             q_uv = q_uv + off
-        _sync(device)
+        synchronize(device)
     t2 = time.perf_counter()
     timing["dense_matching"] = (t2 - t1) * 1e3
     k = int(mq.shape[0])

@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from stdloc.cameras import Camera
 from stdloc.data.preprocess import read_rgb
 from stdloc.detector import SceneDetector, load_detector
+from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import rotmat_to_quat
@@ -356,6 +357,7 @@ class Localizer:
         else:
             t0 = time.perf_counter()
             desc_f, _ = self._extract(_resize(img, cam_f.width, cam_f.height))
+            synchronize(self.device)
             timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
         dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg)
         for key in ("rasterization", "dense_matching", "dense_pnp"):
@@ -394,6 +396,7 @@ class Localizer:
         t0 = time.perf_counter()
         img_s = _resize(img, cam_s.width, cam_s.height)
         desc, scores = self._extract(img_s)
+        synchronize(self.device)
         timing["feature_extraction"] = 1e3 * (time.perf_counter() - t0)
         vcfg = self.config.verify
         textured = (texture_mask(img_s, tuple(desc.shape[1:]), vcfg.min_texture)

@@ -33,6 +33,7 @@ import torch
 
 from stdloc.cameras import Camera
 from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descriptors
+from stdloc.device import synchronize
 from stdloc.localize.matching import mutual_nearest_neighbours
 from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
 
@@ -137,12 +138,12 @@ def match_landmarks(query: torch.Tensor, landmarks: torch.Tensor, method: str = 
         ``(query_idx, landmark_idx, similarity)``, each # [M].
     """
     if len(query) == 0 or len(landmarks) == 0:
-        empty = torch.zeros(0, dtype=torch.long)
-        return empty, empty, torch.zeros(0)
+        empty = torch.zeros(0, dtype=torch.long, device=query.device)
+        return empty, empty, torch.zeros(0, device=query.device)
     sim = query @ landmarks.T  # [K, L]
     if method == "top1":
         best, lm = sim.max(dim=1)
-        qi = torch.arange(len(query))
+        qi = torch.arange(len(query), device=query.device)
     else:
         qi, lm = mutual_nearest_neighbours(sim)
         best = sim[qi, lm]
@@ -271,10 +272,12 @@ def localize_sparse(descriptors: torch.Tensor, stride: int, camera: Camera,
     scale, threshold = config.scaled(max(camera.width, camera.height))
     t0 = time.perf_counter()
     kp = _keypoints(descriptors, stride, detector, score_map, config, scale, keypoint_mask)
+    synchronize(descriptors.device)
     t1 = time.perf_counter()
     qdesc = sample_descriptors(descriptors, kp.ij)
     qi, li, sim = match_landmarks(qdesc, landmark_features.to(qdesc.device), config.matching,
                                   config.min_similarity)
+    synchronize(descriptors.device)
     t2 = time.perf_counter()
     if config.refine_radius > 0:
         xy = refine_keypoints(descriptors, kp.ij[qi], landmark_features.to(qdesc.device)[li],

@@ -167,7 +167,7 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
     D, h, w = descriptors.shape
     out = render(gaussians, camera.with_pose(np.asarray(w2c, np.float64)),
                  backend=config.backend, render_features=True, normalize_features=True,
-                 sh_degree=0)
+                 render_rgb=False)
     feats = match_feature_resolution(out.features, stride, (h, w))  # [h, w, D]
     alpha = out.alpha
     if stride != 1:

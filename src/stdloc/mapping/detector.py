@@ -109,7 +109,8 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
     Returns:
         One map per view. # [h, w] float32
     """
-    points = torch.from_numpy(landmarks.positions).float()
+    device = gaussians.means.device
+    points = torch.from_numpy(landmarks.positions).float().to(device)
     out = []
     for i, (cam, (h, w)) in enumerate(zip(cameras, feature_sizes, strict=True)):
         r = render(gaussians, cam, backend=config.backend, render_features=False)
@@ -119,14 +120,14 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
         mask = masks[i] if masks is not None else None
         if mask is not None:
             px = uv[visible].floor().long()
-            keep = mask[px[:, 1], px[:, 0]]
+            keep = mask.to(device)[px[:, 1], px[:, 0]]
             visible[visible.clone()] = keep
         ij = (uv[visible] / stride).floor().long()
         ij[:, 0].clamp_(0, w - 1)
         ij[:, 1].clamp_(0, h - 1)
-        target = torch.zeros(h, w)
+        target = torch.zeros(h, w, device=device)
         target[ij[:, 1], ij[:, 0]] = 1.0
-        out.append(target)
+        out.append(target.cpu())  # the training loop moves each batch to its device
     return out
 
 

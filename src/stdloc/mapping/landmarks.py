@@ -173,8 +173,8 @@ def matching_scores(gaussians: FeatureGaussians, cameras: Sequence[Camera],
     """
     means = gaussians.means.detach().float()
     feats = F.normalize(gaussians.features.detach().float(), dim=1)
-    total = torch.zeros(len(gaussians), dtype=torch.float64)
-    counts = torch.zeros(len(gaussians), dtype=torch.int64)
+    total = torch.zeros(len(gaussians), dtype=torch.float64, device=feats.device)
+    counts = torch.zeros(len(gaussians), dtype=torch.int64, device=feats.device)
     observed = torch.zeros_like(feats)
     for cam, target in tqdm(list(zip(cameras, targets, strict=True)), desc="landmark scores",
                             disable=not progress, leave=False):
@@ -186,13 +186,14 @@ def matching_scores(gaussians: FeatureGaussians, cameras: Sequence[Camera],
         if len(idx) == 0:
             continue
         sampled = _sample_features(target, uv[idx], stride)
-        total[idx] += (sampled * feats[idx]).sum(dim=1).double().cpu()
+        total[idx] += (sampled * feats[idx]).sum(dim=1).double()
         observed[idx] += sampled
         counts[idx] += 1
+    total, counts = total.cpu(), counts.cpu()  # the sampling runs on the CPU (numpy, seeds)
     scores = torch.full((len(gaussians),), float("nan"), dtype=torch.float32)
     ok = counts >= config.min_views
     scores[ok] = (total[ok] / counts[ok]).float()
-    return scores, counts, F.normalize(observed, dim=1)
+    return scores, counts, F.normalize(observed, dim=1).cpu()
 
 
 def farthest_point_sampling(points: np.ndarray, num: int, rng: np.random.Generator) -> np.ndarray:

@@ -16,6 +16,7 @@ RGB, the (L2-normalised) feature vectors and camera depth are composited in a si
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +40,7 @@ class RenderOutput:
     """What :func:`render` returns (H, W = the camera's resolution).
 
     Attributes:
-        rgb: colour. # [H, W, 3]
+        rgb: colour, or None when rendered without (``render_rgb=False``). # [H, W, 3]
         features: rendered features (normalised per pixel if requested), or None. # [H, W, D]
         depth: expected camera depth ``sum(w z) / alpha`` (0 where alpha < 1e-6). # [H, W]
         alpha: accumulated opacity. # [H, W]
@@ -49,7 +50,7 @@ class RenderOutput:
         backend: the backend that rendered.
     """
 
-    rgb: torch.Tensor
+    rgb: torch.Tensor | None
     features: torch.Tensor | None
     depth: torch.Tensor
     alpha: torch.Tensor
@@ -85,7 +86,13 @@ def resolve_backend(backend: str, device: torch.device) -> str:
             raise ValueError(f"backend='gsplat' needs CUDA tensors, got {device}")
         return backend
     if device.type == "cuda":
-        return "gsplat" if _gsplat_installed() else "torch"
+        if _gsplat_installed():
+            return "gsplat"
+        # Python's default warning filter shows this once per process
+        warnings.warn("CUDA tensors without gsplat: rendering falls back to the pure-torch "
+                      "rasterizer, which is much slower; install it with "
+                      "pip install 'stdloc[cuda]'", RuntimeWarning, stacklevel=3)
+        return "torch"
     if device.type == "cpu":
         from stdloc.render.cpu_backend import native_available
 
@@ -100,6 +107,7 @@ def render(
     backend: str = "auto",
     render_features: bool = True,
     normalize_features: bool = True,
+    render_rgb: bool = True,
     background: torch.Tensor | np.ndarray | tuple[float, float, float] | None = None,
     sh_degree: int | None = None,
     near: float = 0.01,
@@ -116,6 +124,8 @@ def render(
         render_features: also composite the feature vectors.
         normalize_features: the paper's two-step normalisation: L2-normalise each Gaussian's
             feature before compositing and each rendered pixel after.
+        render_rgb: also evaluate SH and composite colour (False: features and depth only,
+            as localization needs; ``rgb`` is then None and ``background`` unused).
         background: RGB behind the Gaussians (default black); features and depth get 0.
         sh_degree: highest SH degree to evaluate (default: all the Gaussians hold).
         near: near clipping plane (camera z).
@@ -138,8 +148,9 @@ def render(
 
         out, alpha, means2d, radii, depth = rasterize_gsplat(
             gaussians, _channels(gaussians, None, w2c, sh_degree, render_features,
-                                 normalize_features), K, w2c, camera.width, camera.height,
-            near=near, far=far, eps2d=eps2d, tile_size=tile_size, background=bg)
+                                 normalize_features, render_rgb), K, w2c, camera.width,
+            camera.height, near=near, far=far, eps2d=eps2d, tile_size=tile_size,
+            background=bg if render_rgb else None)
         visible = radii > 0
     else:
         if backend == "cpu":
@@ -152,10 +163,12 @@ def render(
         vis = torch.nonzero(visible).squeeze(1)  # only these are shaded and composited
         sub = Projected(proj.means2d[vis], proj.conics[vis], proj.depths[vis], proj.radii[vis],
                         proj.rects[vis], proj.tiles_x, proj.tiles_y)
-        colors = _channels(gaussians, vis, w2c, sh_degree, render_features, normalize_features)
+        colors = _channels(gaussians, vis, w2c, sh_degree, render_features, normalize_features,
+                           render_rgb)
         out, alpha = _rasterize(sub, torch.cat([colors, sub.depths[:, None]], -1),
-                                torch.sigmoid(gaussians.opacity_logits[vis]), bg, camera.width,
-                                camera.height, tile_size, backend)
+                                torch.sigmoid(gaussians.opacity_logits[vis]),
+                                bg if render_rgb else None, camera.width, camera.height,
+                                tile_size, backend)
         depth_sum = out[..., -1]
         depth = torch.where(alpha > 1e-6, depth_sum / alpha.clamp_min(1e-6),
                             torch.zeros_like(depth_sum))
@@ -164,43 +177,54 @@ def render(
         means2d.retain_grad()
 
     features = None
+    first = 3 if render_rgb else 0
     if render_features:
-        features = out[..., 3:3 + gaussians.feature_dim]
+        features = out[..., first:first + gaussians.feature_dim]
         if normalize_features:
             features = normalize_last_dim(features)
-    return RenderOutput(out[..., :3], features, depth, alpha, means2d, radii, visible, backend)
+    rgb = out[..., :3] if render_rgb else None
+    return RenderOutput(rgb, features, depth, alpha, means2d, radii, visible, backend)
 
 
 def _channels(gaussians: FeatureGaussians, index: torch.Tensor | None, w2c: torch.Tensor,
-              sh_degree: int | None, render_features: bool,
-              normalize_features: bool) -> torch.Tensor:
-    """Per-Gaussian channels to composite: SH colour, then (normalised) features.
+              sh_degree: int | None, render_features: bool, normalize_features: bool,
+              render_rgb: bool = True) -> torch.Tensor:
+    """Per-Gaussian channels to composite: SH colour (if ``render_rgb``), then (normalised)
+    features.
 
     Args:
         index: Gaussians to shade (all if None). # [M]
 
     Returns:
-        # [M, 3 (+ D)]
+        # [M, 3 (if render_rgb) + D (if render_features)]
     """
     def pick(t: torch.Tensor) -> torch.Tensor:
         return t if index is None else t[index]
 
-    means = pick(gaussians.means)
-    center = -w2c[:3, :3].T @ w2c[:3, 3]
-    channels = [eval_sh(pick(gaussians.sh), F.normalize(means - center, dim=-1), sh_degree)]
+    channels = []
+    if render_rgb:
+        means = pick(gaussians.means)
+        center = -w2c[:3, :3].T @ w2c[:3, 3]
+        channels.append(eval_sh(pick(gaussians.sh), F.normalize(means - center, dim=-1),
+                                sh_degree))
     if render_features:
         f = pick(gaussians.features)
         channels.append(F.normalize(f, dim=-1) if normalize_features else f)
+    if not channels:  # depth and alpha only
+        ref = gaussians.means if index is None else gaussians.means[index]
+        return ref.new_zeros(len(ref), 0)
     return torch.cat(channels, -1)
 
 
 def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,
-               rgb_background: torch.Tensor, width: int, height: int, tile_size: int,
+               rgb_background: torch.Tensor | None, width: int, height: int, tile_size: int,
                backend: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bin and composite with the torch or native backend. -> # [H, W, C], # [H, W]"""
+    """Bin and composite with the torch or native backend (``rgb_background``: behind the
+    first three channels; None: no colour channels). -> # [H, W, C], # [H, W]"""
     ranges, tile_gaussians = bin_tiles(proj)
     bg = torch.zeros(colors.shape[1], dtype=colors.dtype, device=colors.device)
-    bg[:3] = rgb_background
+    if rgb_background is not None:
+        bg[:3] = rgb_background
     if backend == "cpu":
         from stdloc.render.cpu_backend import rasterize_cpu as fn
     else:

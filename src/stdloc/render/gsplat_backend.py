@@ -37,7 +37,7 @@ def rasterize_gsplat(
     far: float,
     eps2d: float,
     tile_size: int,
-    background: torch.Tensor,
+    background: torch.Tensor | None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render with gsplat.
 
@@ -52,7 +52,7 @@ def rasterize_gsplat(
         far: far plane.
         eps2d: screen-space low-pass.
         tile_size: tile size.
-        background: RGB background. # [3]
+        background: RGB background behind the first three channels, or None. # [3]
 
     Returns:
         ``(image # [H, W, C], alpha # [H, W], means2d # [N, 2], radii # [N], depth # [H, W])``.
@@ -60,7 +60,8 @@ def rasterize_gsplat(
     gsplat = _import_gsplat()
     C = colors.shape[1]
     bg = torch.zeros(C, dtype=colors.dtype, device=colors.device)
-    bg[:3] = background
+    if background is not None:  # None: no colour channels (features and depth only)
+        bg[:3] = background
     bg = torch.cat([bg, bg.new_zeros(1)])  # the depth channel
     renders, alphas, meta = gsplat.rasterization(
         means=gaussians.means, quats=gaussians.rotations, scales=gaussians.scales,

@@ -12,6 +12,8 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import torch
+
 from stdloc.localize import Localizer, LocalizerConfig
 
 __all__ = ["API_KEY_ENV", "free_loopback_port", "is_loopback", "launch_local", "load_maps",
@@ -34,9 +36,10 @@ def parse_map_spec(spec: str) -> tuple[str, Path]:
     return name, Path(path)
 
 
-def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None
-              ) -> dict[str, Localizer]:
-    """Load every map once (``NAME=PATH`` or ``PATH``); duplicate names are an error."""
+def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None,
+              device: torch.device | str = "cpu") -> dict[str, Localizer]:
+    """Load every map once (``NAME=PATH`` or ``PATH``) onto ``device``; duplicate names are
+    an error."""
     config = LocalizerConfig() if config is None else config
     maps: dict[str, Localizer] = {}
     for spec in specs:
@@ -45,7 +48,7 @@ def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None
             raise ValueError(f"two maps are named {name!r}; name them with NAME=PATH")
         if not path.is_dir():
             raise FileNotFoundError(f"{path}: map folder not found (for map {name!r})")
-        maps[name] = Localizer.from_map(path, config)
+        maps[name] = Localizer.from_map(path, config, device=device)
         logger.info("map %r loaded from %s (%d Gaussians)", name, path,
                     len(maps[name].gaussians))
     return maps
