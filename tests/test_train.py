@@ -57,6 +57,12 @@ from stdloc.mapping.train import (
     train_gaussians,
     train_gaussians_from_dir,
 )
+from stdloc.mapping.views import (
+    FeatureTargets,
+    check_memory,
+    mapping_memory,
+    target_sizes,
+)
 
 # -- fixtures ---------------------------------------------------------------------------------
 
@@ -491,6 +497,48 @@ def test_feature_targets_are_cached_on_disk(reference_map: Path, tiny_synthetic_
     fresh = compute_feature_targets(alike_t, views, None)
     assert all(torch.equal(a, b) for a, b in zip(cached, fresh, strict=True))
     assert cached[0].shape == (60, 80, 64) and cached[0].dtype == torch.float16
+    # the cached targets are read from disk when indexed, not held: the sequence keeps paths
+    assert isinstance(cached, FeatureTargets) and isinstance(fresh, list)
+    assert cached.shapes == [(60, 80, 64)] * 3 and target_sizes(cached) == [(60, 80)] * 3
+    assert all(p.is_file() for p in cached.paths) and len(cached[1:]) == 2
+    assert torch.equal(cached[1:][0], fresh[1])
+    assert cached[0].data_ptr() != cached[0].data_ptr()  # a fresh read each time
+
+
+def test_missing_cache_file_is_a_clear_error(tmp_path: Path, tiny_synthetic_dataset: Path,
+                                            alike_t: DenseExtractor) -> None:
+    views = load_views(load_synthetic(tiny_synthetic_dataset).split("train")[:2], 40)
+    cached = compute_feature_targets(alike_t, views, tmp_path / "cache")
+    cached.paths[1].unlink()
+    assert cached[0].shape == (30, 40, 64)
+    with pytest.raises(RuntimeError, match="cached feature map is missing or damaged"):
+        cached[1]
+
+
+def test_views_hold_uint8_pixels_on_the_host(tiny_synthetic_dataset: Path) -> None:
+    from PIL import Image
+
+    frame = load_synthetic(tiny_synthetic_dataset).split("train")[0]
+    (view,) = load_views([frame], None)
+    assert view.pixels.dtype == torch.uint8 and view.pixels.device.type == "cpu"
+    expected = np.asarray(Image.open(frame.image_path).convert("RGB"), np.float32) / 255.0
+    assert torch.equal(view.image, torch.from_numpy(expected))  # exactly the old float image
+    assert torch.equal(view.image_on("cpu"), view.image)
+
+
+def test_memory_estimate_refuses_what_cannot_fit(tiny_synthetic_dataset: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from stdloc.mapping import views as views_mod
+
+    views = load_views(load_synthetic(tiny_synthetic_dataset).split("train"), None)
+    est = mapping_memory(views, 64, 3000)
+    assert est["images"] == 16 * 80 * 60 * 3 and est["detector_targets"] == 16 * 80 * 60
+    assert est["gaussians"] == 3000 * 5 * (59 + 64) * 16
+    monkeypatch.setattr(views_mod, "_available_host_bytes", lambda: 10**12)
+    check_memory(est, torch.device("cpu"))
+    monkeypatch.setattr(views_mod, "_available_host_bytes", lambda: 1000)
+    with pytest.raises(MemoryError, match=r"host memory.*--longest-edge"):
+        check_memory(est, torch.device("cpu"))
 
 
 def test_same_seed_gives_byte_identical_ply(reference_map: Path, tiny_synthetic_dataset: Path,

@@ -469,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         datefmt="%H:%M:%S")
     try:
         return int(args.func(args))
-    except (FileNotFoundError, FileExistsError, ValueError, ImportError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError, ImportError, MemoryError) as exc:
         log.error("%s", exc)
         return 2
     except RuntimeError as exc:

@@ -35,6 +35,7 @@ from stdloc.detector import DetectorConfig, SceneDetector
 from stdloc.gaussians import FeatureGaussians
 from stdloc.landmarks import Landmarks
 from stdloc.mapping.landmarks import visible_points
+from stdloc.mapping.views import target_sizes
 from stdloc.render import render
 
 __all__ = ["DetectorTrainConfig", "balanced_bce", "detector_targets", "train_detector"]
@@ -174,23 +175,26 @@ def train_detector(features: Sequence[torch.Tensor], targets: Sequence[torch.Ten
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, config.steps) / config.steps)))
-    x_all = [f.permute(2, 0, 1).float() for f in features]
-    y_all = [t[None].float() for t in targets]
-    positive_fraction = float(sum(float(t.sum()) for t in targets)
-                              / sum(t.numel() for t in targets))
+    # one feature map at a time (a FeatureTargets reads its file when indexed); the targets
+    # are held as bool
+    y_all = [t.bool() for t in targets]
+    sizes = target_sizes(features)
+    positive_fraction = float(sum(float(t.sum()) for t in y_all)
+                              / sum(t.numel() for t in y_all))
     t0 = time.perf_counter()
     model.train()
     loss_value = float("nan")
     bar = tqdm(range(config.steps), desc="detector", disable=not progress, leave=False)
     for step in bar:
-        batch = torch.randint(len(x_all), (config.batch_size,), generator=gen).tolist()
+        batch = torch.randint(len(y_all), (config.batch_size,), generator=gen).tolist()
         loss = torch.zeros((), device=device)
         groups: dict[tuple[int, ...], list[int]] = {}
         for b in batch:  # one forward per image size
-            groups.setdefault(tuple(x_all[b].shape), []).append(b)
+            groups.setdefault(sizes[b], []).append(b)
         for members in groups.values():
-            x = torch.stack([x_all[b] for b in members]).to(device)
-            y = torch.stack([y_all[b] for b in members]).to(device)
+            x = torch.stack([features[b].to(device).permute(2, 0, 1).float()
+                             for b in members])
+            y = torch.stack([y_all[b][None] for b in members]).to(device).float()
             loss = loss + balanced_bce(model(x), y, config.pos_weight) * len(members)
         loss = loss / len(batch)
         opt.zero_grad(set_to_none=True)

@@ -185,7 +185,7 @@ def matching_scores(gaussians: FeatureGaussians, cameras: Sequence[Camera],
         idx = visible.nonzero()[:, 0]
         if len(idx) == 0:
             continue
-        sampled = _sample_features(target, uv[idx], stride)
+        sampled = _sample_features(target.to(uv.device), uv[idx], stride)
         total[idx] += (sampled * feats[idx]).sum(dim=1).double()
         observed[idx] += sampled
         counts[idx] += 1

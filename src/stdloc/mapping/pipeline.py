@@ -46,7 +46,8 @@ from stdloc.mapdir import (
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
 from stdloc.mapping.detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.landmarks import LandmarkConfig, build_landmarks
-from stdloc.mapping.train import compute_feature_targets, load_views, train_gaussians
+from stdloc.mapping.train import train_gaussians
+from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
 
 __all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MapConfig", "STAGES", "build_map",
            "get_map_preset"]
@@ -174,7 +175,7 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
     gaussians = loaded.gaussians
     gs_stage = loaded.stage("gaussians")
     extractor = create_extractor(loaded.extractor_name, device=device)
-    views = load_views(scene.split("train"), gs_stage["config"].get("longest_edge"), device)
+    views = load_views(scene.split("train"), gs_stage["config"].get("longest_edge"))
     targets = compute_feature_targets(extractor, views, map_dir / CACHE_DIR, progress)
     cameras = [v.camera for v in views]
     if redo_lm:
@@ -189,7 +190,7 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
 
         t0 = time.perf_counter()
         landmarks = load_landmarks(map_dir / LANDMARKS_NPZ, loaded.feature_dim)
-        sizes = [tuple(t.shape[:2]) for t in targets]
+        sizes = target_sizes(targets)
         det_targets = detector_targets(gaussians, landmarks, cameras, sizes, extractor.stride,
                                        config.detector, masks=[v.mask for v in views])
         model, metrics = train_detector(targets, det_targets, config.detector,

@@ -6,12 +6,16 @@ cloud into a map directory holding ``gaussians.ply`` and ``map.json``
 
 What happens, in order:
 
-1. Train (and test) images are loaded once and resized to the working resolution
-   (:attr:`GaussianTrainConfig.longest_edge`) with their K rescaled
-   (:meth:`Camera.with_longest_edge`).
-2. The extractor's feature map of every image is computed once at that resolution and kept
-   in memory as float16 (and, while training, on disk under ``MAP_DIR/cache/``, where a
-   resumed run finds them; removed with the checkpoints unless ``keep_feature_cache``).
+1. Train images (and at most 50 evenly spaced test images) are loaded once as uint8 on the
+   host and resized to the working resolution (:attr:`GaussianTrainConfig.longest_edge`)
+   with their K rescaled (:meth:`Camera.with_longest_edge`); each step moves only its own
+   view to the training device (:mod:`stdloc.mapping.views`). The estimated peak memory is
+   logged first, and a run that cannot fit is refused with advice.
+2. The extractor's feature map of every image is computed once at that resolution and
+   written as float16 to ``MAP_DIR/cache/`` (where a resumed run finds them; removed with
+   the checkpoints unless ``keep_feature_cache``); training reads one map per step back from
+   there, so memory does not grow with the number of views. With ``cache_features=False``
+   they are kept in memory instead.
 3. Gaussians are initialised from the initial points (:mod:`stdloc.mapping.initialize`:
    the dataset's SfM points, else points triangulated with the known poses, else random;
    :meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
@@ -59,13 +63,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 from tqdm import tqdm
 
 from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame, Scene, frames_sha256
-from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians, save_ply
 from stdloc.mapdir import (
@@ -93,6 +95,14 @@ from stdloc.mapping.losses import (
     match_feature_resolution,
     psnr,
 )
+from stdloc.mapping.views import (
+    TrainView,
+    check_memory,
+    compute_feature_targets,
+    load_views,
+    mapping_memory,
+    masked_prediction,
+)
 from stdloc.render import render
 
 __all__ = [
@@ -116,174 +126,21 @@ _CHECKPOINT_VERSION = 1
 _STAGE = "gaussians"
 #: Train views whose PSNR is reported in the metrics (evenly spaced), to spot overfitting.
 _TRAIN_EVAL_VIEWS = 10
+#: Held-out views the metrics render at most (evenly spaced): bounded time and memory on
+#: scenes with thousands of test images.
+_QUERY_EVAL_VIEWS = 50
 
 StepCallback = Callable[[int, TrainableGaussians], None]
 
 
-# -- views and targets ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class TrainView:
-    """One image at the working resolution.
-
-    Attributes:
-        name: frame name.
-        camera: intrinsics rescaled to the working resolution and the pose.
-        image: RGB in [0, 1]. # [H, W, 3] float32
-        image_path: the source file (the feature-cache key).
-        mask: valid pixels (None: all), from the frame's mask file; excluded pixels do not
-            enter the RGB and feature losses nor the detector targets. # [H, W] bool
-    """
-
-    name: str
-    camera: Camera
-    image: torch.Tensor
-    image_path: Path
-    mask: torch.Tensor | None = None
-
-
-def _working_camera(camera: Camera, longest_edge: int | None) -> Camera:
-    """``camera`` at the working resolution (unchanged if ``longest_edge`` is None)."""
-    return camera if longest_edge is None else camera.with_longest_edge(longest_edge)
-
-
-def _load_image(frame: Frame, camera: Camera) -> torch.Tensor:
-    """The frame's image as float32 RGB in [0, 1] at ``camera``'s size. -> # [H, W, 3]"""
-    im = Image.fromarray(read_rgb(frame.image_path))  # as displayed: EXIF orientation applied
-    frame.camera.check_image_size(*im.size, what=f"image {frame.image_path}")
-    if im.size != (camera.width, camera.height):
-        im = im.resize((camera.width, camera.height), Image.Resampling.BICUBIC)
-    arr = np.asarray(im, dtype=np.float32) / 255.0
-    return torch.from_numpy(arr.copy())
-
-
-def load_views(frames: Sequence[Frame], longest_edge: int | None,
-               device: torch.device | str = "cpu") -> list[TrainView]:
-    """Load and resize every frame's image once, with K rescaled to match.
-
-    Args:
-        frames: the frames (any split).
-        longest_edge: working resolution (None: native).
-        device: where the images are kept.
-
-    Returns:
-        One :class:`TrainView` per frame, in order.
-    """
-    from stdloc.data.preprocess import load_mask
-
-    views = []
-    for f in frames:
-        cam = _working_camera(f.camera, longest_edge)
-        image = _load_image(f, cam).to(device)
-        mask = (load_mask(f, (cam.width, cam.height)).to(device)
-                if getattr(f, "mask_path", None) is not None else None)
-        views.append(TrainView(f.name, cam, image, Path(f.image_path), mask))
-    return views
-
-
-def masked_prediction(pred: torch.Tensor, target: torch.Tensor,
-                      mask: torch.Tensor | None) -> torch.Tensor:
-    """``pred`` with excluded pixels replaced by the (detached) target.
-
-    Excluded pixels then add nothing to L1 and their gradient is zero; losses keep their
-    normalisation by the full pixel count.
-
-    Args:
-        pred: rendered map. # [H, W, C]
-        target: its target. # [H, W, C]
-        mask: valid pixels, at the image resolution # [H', W'] (nearest-resized to H, W).
-    """
-    if mask is None:
-        return pred
-    if tuple(mask.shape) != tuple(pred.shape[:2]):
-        mask = torch.nn.functional.interpolate(mask[None, None].float(), size=pred.shape[:2],
-                                               mode="nearest-exact")[0, 0] > 0.5
-    return torch.where(mask[..., None], pred, target.detach().to(pred.dtype))
-
-
-def _cache_path(cache_dir: Path, view: TrainView, extractor_name: str) -> Path:
-    """Cache file of one view's features: keyed by name, size, extractor and file stamp."""
-    st = view.image_path.stat()
-    key = (f"{view.name}|{view.camera.width}x{view.camera.height}|{extractor_name}|"
-           f"{st.st_size}|{st.st_mtime_ns}")
-    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
-    return cache_dir / f"features-{extractor_name}" / f"{digest}.npy"
-
-
-def _read_cached(path: Path, shape: tuple[int, int, int] | None) -> torch.Tensor | None:
-    """A cached float16 feature map, or None if absent or of the wrong shape."""
-    if not path.is_file():
-        return None
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError):
-        logger.warning("ignoring unreadable feature cache file %s", path)
-        return None
-    if arr.dtype != np.float16 or arr.ndim != 3 or (shape is not None and arr.shape != shape):
-        return None
-    return torch.from_numpy(arr)
-
-
-def _write_npy(path: Path, array: np.ndarray) -> None:
-    """Atomically write ``array`` as a ``.npy`` file."""
-    atomic_write(path, lambda f: np.save(f, array, allow_pickle=False))
-
-
-@torch.inference_mode()
-def _extract(extractor: DenseExtractor, image: torch.Tensor) -> torch.Tensor:
-    """Dense features of one image [H, W, 3] -> # [h, w, D] float16 (L2-normalised)."""
-    param = next(extractor.parameters(), None)
-    x = image.permute(2, 0, 1)[None]
-    if param is not None:
-        x = x.to(param.device)
-    desc = extractor(x).descriptors[0]  # [D, h, w]
-    return desc.permute(1, 2, 0).to("cpu", torch.float16).contiguous()
-
-
-def compute_feature_targets(
-    extractor: DenseExtractor,
-    views: Sequence[TrainView],
-    cache_dir: Path | None = None,
-    progress: bool = False,
-) -> list[torch.Tensor]:
-    """The extractor's feature map of every view, computed once (or read from the cache).
-
-    Args:
-        extractor: the dense extractor (eval mode).
-        views: the views at the working resolution.
-        cache_dir: where to keep ``.npy`` float16 maps (None: memory only).
-        progress: show a progress bar.
-
-    Returns:
-        One L2-normalised float16 map per view. # [h, w, D]
-    """
-    stride, dim = extractor.stride, extractor.descriptor_dim
-    device = views[0].image.device if views else torch.device("cpu")
-    out = []
-    hits = 0
-    for view in tqdm(views, desc="features", disable=not progress, leave=False):
-        shape = (math.ceil(view.camera.height / stride), math.ceil(view.camera.width / stride),
-                 dim)
-        path = _cache_path(cache_dir, view, extractor.name) if cache_dir is not None else None
-        feats = _read_cached(path, shape) if path is not None else None
-        if feats is None:
-            feats = _extract(extractor, view.image)
-            if tuple(feats.shape) != shape:
-                raise RuntimeError(f"{extractor.name} gave a {tuple(feats.shape)} map for a "
-                                   f"{view.camera.width}x{view.camera.height} image, "
-                                   f"expected {shape}")
-            if path is not None:
-                _write_npy(path, feats.cpu().numpy())
-        else:
-            hits += 1
-        out.append(feats.to(device))
-    logger.info("feature targets: %d views (%d from the cache), %s", len(views), hits,
-                "x".join(map(str, out[0].shape)) if out else "-")
-    return out
-
-
 # -- scene-level quantities -----------------------------------------------------------------------
+
+
+def _evenly_spaced(frames: Sequence[Frame], num: int) -> list[Frame]:
+    """At most ``num`` of ``frames``, evenly spaced, in order."""
+    if len(frames) <= num:
+        return list(frames)
+    return [frames[i] for i in np.linspace(0, len(frames) - 1, num).round().astype(int)]
 
 
 def camera_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
@@ -373,7 +230,8 @@ def evaluate_gaussians(
     psnrs, cos_masked, cos_all = [], [], []
     for view, target in zip(views, targets, strict=True):
         out = render(gaussians, view.camera, backend=backend, background=background)
-        psnrs.append(float(psnr(out.rgb.clamp(0.0, 1.0), view.image)))
+        target = target.to(out.rgb.device)
+        psnrs.append(float(psnr(out.rgb.clamp(0.0, 1.0), view.image_on(out.rgb.device))))
         feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
         mask = _coverage(out.alpha, stride) > alpha_threshold
         cos_masked.append(feature_cosine(feats, target, mask))
@@ -529,10 +387,12 @@ def _train_step(state: _TrainState, view: TrainView, target: torch.Tensor, strid
     model.set_lr("means", config.position_lr(step, extent))
     out = render(model.gaussians(), view.camera, backend=config.backend,
                  sh_degree=config.active_sh_degree(step), background=config.background)
+    image = view.image_on(out.rgb.device)  # only this step's view moves to the device
+    target = target.to(out.rgb.device, non_blocking=True)
     feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
-    rgb = masked_prediction(out.rgb, view.image, view.mask)
+    rgb = masked_prediction(out.rgb, image, view.mask)
     feats = masked_prediction(feats, target, view.mask)
-    terms = feature_gs_loss(rgb, view.image, feats, target, lambda_dssim=config.lambda_dssim,
+    terms = feature_gs_loss(rgb, image, feats, target, lambda_dssim=config.lambda_dssim,
                             rgb_weight=config.rgb_weight, feature_weight=config.feature_weight)
     terms.total.backward()
     if config.gathers_densify_stats(step):
@@ -569,7 +429,7 @@ def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[
             loss, rgb = _train_step(state, views[idx], targets[idx], stride, config, extent)
             bar.update(1)
             if state.step % config.log_every == 0 or state.step == config.steps:
-                loss, step_psnr = float(loss), float(psnr(rgb, views[idx].image))
+                loss, step_psnr = float(loss), float(psnr(rgb, views[idx].image_on(rgb.device)))
                 bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{step_psnr:.2f}",
                                 n=len(state.model), refresh=False)
                 logger.debug("step %d: loss %.4f psnr %.2f n %d", state.step, loss, step_psnr,
@@ -705,8 +565,9 @@ def train_gaussians(
         progress: show progress bars.
         callback: called as ``callback(step, model)`` after every step (and after that step's
             checkpoint); an exception raised there aborts training, leaving the checkpoints.
-        device: where training runs (images, targets, Gaussians, optimizer); the random
-            generator stays on the CPU so results do not depend on the device's RNG.
+        device: where training runs (Gaussians, optimizer, each step's image and target);
+            the random generator stays on the CPU so results do not depend on the device's
+            RNG.
 
     Returns:
         ``map_dir`` as a :class:`~pathlib.Path`.
@@ -729,12 +590,15 @@ def train_gaussians(
         raise ValueError(f"scene {scene.root} has no training frames")
     device = torch.device(device)
     extractor = _resolve_extractor(config, extractor, device)
-    views = load_views(train_frames, config.longest_edge, device)
-    test_views = load_views(test_frames, config.longest_edge, device)
+    views = load_views(train_frames, config.longest_edge)
+    test_views = load_views(_evenly_spaced(test_frames, _QUERY_EVAL_VIEWS), config.longest_edge)
     center, extent = camera_extent([v.camera for v in views])
     logger.info("%d train / %d test views at %s, camera extent %.3f, %d SfM points", len(views),
                 len(test_views), sorted({(v.camera.width, v.camera.height) for v in views}),
                 extent, 0 if scene.points is None else len(scene.points))
+    num_points = (len(scene.points) if scene.points is not None and len(scene.points)
+                  else config.num_random_points)
+    check_memory(mapping_memory(views, extractor.descriptor_dim, num_points), device)
     map_dir.mkdir(parents=True, exist_ok=True)
     cache_dir = map_dir / CACHE_DIR if cache_features else None
     t_feat = time.perf_counter()
