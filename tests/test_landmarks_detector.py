@@ -6,6 +6,8 @@ import dataclasses
 import io
 import math
 import re
+import weakref
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -493,6 +495,39 @@ def test_matching_scores_self_consistent_views():
     assert torch.equal(c_noise, counts)
     assert torch.isnan(s_noise[torch.from_numpy(left)]).all()
     assert s_noise[torch.from_numpy(~left)].abs().max() < 0.9
+
+
+class _CountingTargets(Sequence):
+    """Feature maps made when indexed; records how many are alive at once."""
+
+    def __init__(self, maps: list[torch.Tensor]) -> None:
+        self.maps, self.alive, self.peak = maps, 0, 0
+
+    def __len__(self) -> int:
+        return len(self.maps)
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        t = self.maps[i].clone()
+        self.alive += 1
+        self.peak = max(self.peak, self.alive)
+        weakref.finalize(t, self._release)
+        return t
+
+    def _release(self) -> None:
+        self.alive -= 1
+
+
+def test_matching_scores_hold_one_target_at_a_time():
+    """Scoring streams the targets (a FeatureTargets reads each from disk): never all of
+    them in memory at once, whatever the number of views."""
+    g = isolated_grid()
+    cams = [cam(), cam(translated(0.9))] * 4
+    maps = [render(g, c, normalize_features=True).features for c in cams]
+    counting = _CountingTargets(maps)
+    scores, counts, _ = matching_scores(g, cams, counting, 1, LandmarkConfig())
+    ref_scores, ref_counts, _ = matching_scores(g, cams, maps, 1, LandmarkConfig())
+    assert torch.equal(counts, ref_counts) and torch.equal(scores, ref_scores)
+    assert counting.peak <= 2, counting.peak
 
 
 def wall_scene(seed: int = 0):

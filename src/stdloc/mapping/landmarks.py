@@ -176,8 +176,11 @@ def matching_scores(gaussians: FeatureGaussians, cameras: Sequence[Camera],
     total = torch.zeros(len(gaussians), dtype=torch.float64, device=feats.device)
     counts = torch.zeros(len(gaussians), dtype=torch.int64, device=feats.device)
     observed = torch.zeros_like(feats)
-    for cam, target in tqdm(list(zip(cameras, targets, strict=True)), desc="landmark scores",
-                            disable=not progress, leave=False):
+    if len(cameras) != len(targets):
+        raise ValueError(f"matching_scores: {len(cameras)} cameras but {len(targets)} targets")
+    # one target at a time: a FeatureTargets reads each map from disk when indexed
+    for cam, target in tqdm(zip(cameras, targets, strict=True), total=len(cameras),
+                            desc="landmark scores", disable=not progress, leave=False):
         out = render(gaussians, cam, backend=config.backend, render_features=False)
         visible, uv = visible_points(means, cam, out.depth, out.alpha,
                                      alpha_threshold=config.alpha_threshold,
