@@ -865,9 +865,9 @@ def test_detector_targets_visible_occluded_and_masked(device: torch.device):
     sizes = [(9, 12)]
     g = g.to(device)  # targets come back on the CPU, where training batches them
     (t,) = detector_targets(g, lm, [camera], sizes, 4, cfg)
-    assert t.shape == (9, 12) and t.dtype == torch.float32
-    expected = torch.zeros(9, 12)
-    expected[4, 10] = 1.0
+    assert t.shape == (9, 12) and t.dtype == torch.bool and t.device.type == "cpu"
+    expected = torch.zeros(9, 12, dtype=torch.bool)
+    expected[4, 10] = True
     assert torch.equal(t, expected)
     # masks: excluding the landmark's image pixel removes it, excluding elsewhere changes nothing
     mask = torch.ones(H, W, dtype=torch.bool)
@@ -884,8 +884,8 @@ def test_detector_targets_visible_occluded_and_masked(device: torch.device):
     # (its ray crosses z = 2 at x = 0.75, beside the wall; u = 21, v = 18)
     both = detector_targets(g, lm, [camera, cam(translated(0.9))], sizes * 2, 4, cfg)
     assert len(both) == 2 and torch.equal(both[0], expected)
-    expected2 = torch.zeros(9, 12)
-    expected2[4, 8] = expected2[4, 5] = 1.0
+    expected2 = torch.zeros(9, 12, dtype=torch.bool)
+    expected2[4, 8] = expected2[4, 5] = True
     assert torch.equal(both[1], expected2)
 
 

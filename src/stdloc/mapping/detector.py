@@ -108,7 +108,8 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
             landmarks on excluded pixels are not targets.
 
     Returns:
-        One map per view. # [h, w] float32
+        One map per view, on the host (bool: 1/32 of a float32 feature map's memory, so
+        thousands of views fit). # [h, w] bool
     """
     device = gaussians.means.device
     points = torch.from_numpy(landmarks.positions).float().to(device)
@@ -126,8 +127,8 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
         ij = (uv[visible] / stride).floor().long()
         ij[:, 0].clamp_(0, w - 1)
         ij[:, 1].clamp_(0, h - 1)
-        target = torch.zeros(h, w, device=device)
-        target[ij[:, 1], ij[:, 0]] = 1.0
+        target = torch.zeros(h, w, dtype=torch.bool, device=device)
+        target[ij[:, 1], ij[:, 0]] = True
         out.append(target.cpu())  # the training loop moves each batch to its device
     return out
 
