@@ -108,8 +108,8 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
             landmarks on excluded pixels are not targets.
 
     Returns:
-        One map per view, on the host (bool: 1/32 of a float32 feature map's memory, so
-        thousands of views fit). # [h, w] bool
+        One map per view, on the host (bool, one byte per feature pixel, so thousands of
+        views fit). # [h, w] bool
     """
     device = gaussians.means.device
     points = torch.from_numpy(landmarks.positions).float().to(device)
