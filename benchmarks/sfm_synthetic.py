@@ -10,7 +10,7 @@ applied with ``Reconstruction.transform``) and writes a COLMAP dataset folder th
 
     OUT/dataset/images/<name>   copies of the registered training images
     OUT/dataset/sparse/0/       the aligned model (one PINHOLE camera, focal refined by BA)
-    OUT/work/                   database.db and the raw SfM output
+    OUT/sfm/                    database.db and the raw SfM output
     OUT/sfm_report.json         registered images, focal length, pose errors after alignment
 
 Usage::
@@ -132,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for f in train:
         (images / f.name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(f.image_path, images / f.name)
-    rec = run_sfm(images, [f.name for f in train], args.out / "work", seed=args.seed)
+    rec = run_sfm(images, [f.name for f in train], args.out / "sfm", seed=args.seed)
     gt = {f.name: f.camera.w2c for f in train}
     s, R, t, outliers = align_to_ground_truth(rec, gt)
     errors = []

@@ -370,13 +370,13 @@ def _journal(cell_dir: Path, key: dict[str, Any], restart: bool) -> Journal:
         return Journal(path, key)
 
 
-def _run_cell(cell: _Cell, scene: Scene, radius: float, output: Path, threads: int,
-              engine: RayEngine | None, options: BenchOptions) -> dict[str, Any]:
-    """Evaluate one cell (or reuse it); returns ``{"row", "errors"}``."""
+def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output: Path,
+              threads: int, engine: RayEngine | None,
+              options: BenchOptions) -> dict[str, Any]:
+    """Evaluate one cell (or reuse it); returns ``{"row", "errors"}``. ``raw_scene``: the
+    scene without CLAHE (a stdloc map applies its recorded CLAHE to queries itself)."""
     cell_dir = output / "cells" / cell.scene.name / cell.method.name
-    raw = cell.method.kind == "stdloc" and cell.scene.clahe
-    queries = _queries(_prepare_scene(cell.scene, output, False, clahe=False) if raw else scene,
-                       cell.scene)
+    queries = _queries(raw_scene if cell.method.kind == "stdloc" else scene, cell.scene)
     mapping = _mapping_record(cell)
     key = _cell_key(cell, mapping, threads, radius, queries)
     done_path = cell_dir / CELL_JSON
@@ -461,6 +461,8 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
                                                                        threads=threads))
     cells = _cells(recipe, output)
     scenes = {s.name: _prepare_scene(s, output, options.progress) for s in recipe.scenes}
+    raw_scenes = {s.name: _prepare_scene(s, output, False, clahe=False) if s.clahe
+                  else scenes[s.name] for s in recipe.scenes}
     for spec in recipe.scenes:
         if spec.map_dir is not None:
             _check_prebuilt(spec, scenes[spec.name])
@@ -474,8 +476,9 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
         else:
             engine.run_jobs(jobs, gpus)
         radii = _scene_radii(cells, scenes)
-        results = [_run_cell(c, scenes[c.scene.name], radii[c.scene.name], output, threads,
-                             engine, options) for c in cells]
+        results = [_run_cell(c, scenes[c.scene.name], raw_scenes[c.scene.name],
+                             radii[c.scene.name], output, threads, engine, options)
+                   for c in cells]
     finally:
         if engine is not None:
             engine.shutdown()
