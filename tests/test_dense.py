@@ -35,6 +35,7 @@ from stdloc.localize.dense import (
     dense_matches,
     refine_dense,
     subpixel_offsets,
+    triangle_downsample,
     valid_depth_mask,
 )
 from stdloc.localize.pnp import DENSE_RANSAC
@@ -247,7 +248,9 @@ def test_config_validation_and_presets() -> None:
     assert DENSE_PRESETS["indoor"].iterations == 4 and DENSE_PRESETS["outdoor"].iterations == 1
     assert DENSE_INDOOR.fine_longest_edge == 640 and DENSE_INDOOR.coarse_factor == 8
     assert DENSE_INDOOR.temperature == 0.1 and DENSE_INDOOR.ransac == TUNED_DENSE_RANSAC
-    assert dataclasses.replace(DENSE_RANSAC, max_reproj_error=4.0) == TUNED_DENSE_RANSAC
+    assert dataclasses.replace(DENSE_RANSAC, max_reproj_error=4.0,
+                               max_sample_points=2000) == TUNED_DENSE_RANSAC
+    assert DENSE_RANSAC.max_sample_points is None  # the paper's: RANSAC on every match
     # the paper's settings as written
     assert DENSE_PRESETS["paper-indoor"] is DENSE_PAPER_INDOOR
     assert DENSE_PRESETS["paper-outdoor"] is DENSE_PAPER_OUTDOOR
@@ -395,3 +398,20 @@ def test_valid_depth_mask() -> None:
     assert (valid == expected).all()
     no_jump = valid_depth_mask(depth, alpha, max_depth_jump=None)
     assert no_jump[:, 3:5].all() and not no_jump[0, 0] and not no_jump[5, 6]
+
+
+@pytest.mark.parametrize("factor", [1, 2, 3, 8])
+def test_triangle_downsample_equals_antialiased_interpolation(factor: int) -> None:
+    g = torch.Generator().manual_seed(factor)
+    x = torch.randn(2, 5, 6 * factor, 7 * factor, generator=g)
+    ref = F.interpolate(x, size=(6, 7), mode="bilinear", align_corners=False, antialias=True)
+    assert torch.allclose(triangle_downsample(x, factor), ref, atol=1e-6)
+    # a channels-last [D, H, W] view with a batch axis added (as the dense stage passes it)
+    hwd = torch.randn(6 * factor, 7 * factor, 16, generator=g)
+    view = hwd.permute(2, 0, 1)[None]
+    ref = F.interpolate(view.contiguous(), size=(6, 7), mode="bilinear", align_corners=False,
+                        antialias=True)
+    assert torch.allclose(triangle_downsample(view, factor), ref, atol=1e-6)
+    if factor > 1:
+        with pytest.raises(ValueError, match="multiples of the factor"):
+            triangle_downsample(x[..., :-1], factor)

@@ -10,6 +10,7 @@ from stdloc.localize.matching import (
     batched_mutual_nearest_neighbours,
     cosine_similarity,
     dual_softmax,
+    dual_softmax_mutual_nearest_neighbours,
     mutual_nearest_neighbours,
     top1,
 )
@@ -104,3 +105,40 @@ def test_top1() -> None:
     torch.testing.assert_close(score, torch.tensor([[0.5, 0.3]]))
     with pytest.raises(ValueError, match="at least one column"):
         top1(torch.zeros(3, 0))
+
+
+@pytest.mark.parametrize("threshold", [None, 0.05, 0.5])
+def test_fused_dual_softmax_mnn_equals_the_reference(threshold: float | None) -> None:
+    """The one-exp fused version gives exactly the matches of dual_softmax -> batched MNN,
+    with masked rows / columns, fully masked matrices and correlated (matchable) windows."""
+    g = _gen(7)
+    B, N, M, D = 40, 64, 256, 32
+    q = F.normalize(torch.randn(B, N, D, generator=g), dim=-1)
+    r = torch.randn(B, M, D, generator=g)
+    r[:, :N] = q + 0.3 * torch.randn(B, N, D, generator=g)  # true matches for every row
+    logits = (q @ F.normalize(r, dim=-1).transpose(1, 2)) / 0.1  # [B, N, M]
+    mask_a = torch.rand(B, N, generator=g) > 0.1
+    mask_b = torch.rand(B, M, generator=g) > 0.3
+    mask_a[0] = False  # no valid row
+    mask_b[1] = False  # no valid column
+    for ma, mb in ((None, None), (mask_a, None), (None, mask_b), (mask_a, mask_b)):
+        ref = batched_mutual_nearest_neighbours(dual_softmax(logits, 1.0, ma, mb), threshold)
+        out = dual_softmax_mutual_nearest_neighbours(logits, ma, mb, threshold)
+        assert len(ref[0]) > (100 if threshold is None else 20)
+        for a, b in zip(ref, out):
+            assert torch.equal(a, b)
+    assert not (out[0] <= 1).any()  # nothing matches in the fully masked matrices 0 and 1
+
+
+def test_fused_dual_softmax_mnn_overwrite_and_shapes() -> None:
+    logits = torch.randn(3, 8, 9, generator=_gen(2)) * 5
+    kept = logits.clone()
+    dual_softmax_mutual_nearest_neighbours(logits)
+    assert torch.equal(logits, kept)  # not overwritten by default
+    dual_softmax_mutual_nearest_neighbours(logits, overwrite=True)
+    assert not torch.equal(logits, kept)
+    for shape in ((0, 4, 4), (2, 0, 3), (2, 3, 0)):
+        out = dual_softmax_mutual_nearest_neighbours(torch.zeros(shape))
+        assert all(t.numel() == 0 for t in out)
+    with pytest.raises(ValueError, match=r"\[B, N, M\]"):
+        dual_softmax_mutual_nearest_neighbours(torch.zeros(4, 4))

@@ -161,5 +161,45 @@ def test_ransac_config_validation() -> None:
         RansacConfig(min_inliers=3)
     with pytest.raises(ValueError, match="success_prob"):
         RansacConfig(success_prob=1.0)
+    with pytest.raises(ValueError, match="max_sample_points"):
+        RansacConfig(max_sample_points=3)
     with pytest.raises(dataclasses.FrozenInstanceError):
         SPARSE_RANSAC.min_inliers = 10  # type: ignore[misc]
+
+
+def test_subsampled_ransac_matches_full_ransac() -> None:
+    """RANSAC on a 500-point subset, then refinement on the inliers of all 5,000 points: the
+    pose is as accurate as RANSAC on all of them and every point gets an inlier flag."""
+    rng = np.random.default_rng(3)
+    cam, w2c, uv, xyz = _scene(n=5000, seed=3)
+    uv = uv + rng.normal(0.0, 0.5, uv.shape)
+    outlier = rng.random(len(uv)) < 0.6
+    uv[outlier] = rng.uniform([0, 0], [640, 480], (int(outlier.sum()), 2))
+    full = estimate_absolute_pose(uv, xyz, cam, DENSE_RANSAC)
+    sub_cfg = dataclasses.replace(DENSE_RANSAC, max_sample_points=500)
+    sub = estimate_absolute_pose(uv, xyz, cam, sub_cfg)
+    assert full.success and sub.success
+    assert sub.inliers.shape == (5000,) and sub.info["sample_points"] == 500
+    for est in (full, sub):
+        rot, trans = pose_errors(est.w2c, w2c)
+        assert rot < 0.05 and trans < 5e-4 * SCENE_SCALE
+        assert est.inliers[~outlier].mean() > 0.99
+    # the refined subset pose and the full pose agree far better than their errors
+    rot, trans = pose_errors(sub.w2c, full.w2c)
+    assert rot < 0.02 and trans < 2e-4 * SCENE_SCALE
+    assert abs(sub.num_inliers - full.num_inliers) <= 0.01 * full.num_inliers
+    # deterministic for a seed; fewer points than the cap: plain RANSAC
+    again = estimate_absolute_pose(uv, xyz, cam, sub_cfg)
+    assert np.array_equal(again.w2c, sub.w2c)
+    small = estimate_absolute_pose(uv[:400], xyz[:400], cam, sub_cfg)
+    assert "sample_points" not in small.info
+
+
+def test_subsampled_ransac_all_outliers_fail() -> None:
+    rng = np.random.default_rng(40)
+    cam, _, uv, xyz = _scene(n=3000, seed=4)
+    uv = rng.uniform([0, 0], [640, 480], uv.shape)
+    est = estimate_absolute_pose(uv, xyz, cam,
+                                 dataclasses.replace(DENSE_RANSAC, max_sample_points=300,
+                                                     max_reproj_error=0.5, min_inliers=50))
+    assert not est.success and est.w2c is None

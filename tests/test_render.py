@@ -299,3 +299,20 @@ def test_native_backward_is_deterministic():
         grads.append([t.grad.clone() for t in gs.tensors().values()])
     for other in grads[1:]:
         assert all(torch.equal(a, b) for a, b in zip(grads[0], other, strict=True))
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_unit_feature_gaussians_render_the_same(backend):
+    """The localizer's map (features normalised once) renders the normalised features of the
+    original map; whole-set operations give back plain FeatureGaussians."""
+    gs, cam = random_gaussians(300, 16, sh_k=1), camera()
+    gs.features.mul_(torch.linspace(0.1, 5.0, 300, dtype=gs.features.dtype)[:, None])
+    unit = gs.with_unit_features()
+    assert unit.features_normalized and not gs.features_normalized
+    assert torch.allclose(unit.features.norm(dim=-1), torch.ones(300, dtype=unit.features.dtype))
+    ref = render(gs, cam, backend=backend, render_rgb=False)
+    out = render(unit, cam, backend=backend, render_rgb=False)
+    for name in ("features", "depth", "alpha"):
+        assert torch.allclose(getattr(out, name), getattr(ref, name), rtol=1e-12,
+                              atol=1e-12), name
+    assert type(unit.select(torch.arange(10))) is FeatureGaussians

@@ -189,7 +189,7 @@ def sample_descriptors(descriptors: torch.Tensor, ij: torch.Tensor) -> torch.Ten
     Returns:
         The descriptors. # [K, D]
     """
-    d = descriptors[:, ij[:, 0], ij[:, 1]].T.float()
+    d = descriptors.permute(1, 2, 0)[ij[:, 0], ij[:, 1]].float()  # [K, D]
     return F.normalize(d, dim=1)
 
 

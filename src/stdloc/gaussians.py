@@ -27,6 +27,7 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from typing import ClassVar
 from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
@@ -121,6 +122,9 @@ def _nn_log_scales(xyz: np.ndarray, min_dist2: float = 1e-7) -> np.ndarray:
 @dataclass
 class FeatureGaussians:
     """A set of Feature Gaussians (see the module docstring for fields and activations)."""
+
+    #: the features are unit vectors already (:class:`UnitFeatureGaussians`)
+    features_normalized: ClassVar[bool] = False
 
     means: torch.Tensor  # [N, 3]
     quats: torch.Tensor  # [N, 4]
@@ -291,11 +295,32 @@ class FeatureGaussians:
         """Subset by boolean mask # [N] or integer indices # [M]."""
         return self.map(lambda t: t[index])
 
+    def with_unit_features(self) -> UnitFeatureGaussians:
+        """The same Gaussians, detached, with L2-normalised features: for rendering a fixed
+        map many times (:class:`UnitFeatureGaussians`)."""
+        t = self.detach().tensors()
+        t["features"] = torch.nn.functional.normalize(t["features"], dim=-1)
+        return UnitFeatureGaussians(**t)
+
     @staticmethod
     def cat(parts: list[FeatureGaussians]) -> FeatureGaussians:
         """Concatenate several sets with the same SH degree and feature dimension."""
         names = FeatureGaussians.field_names()
         return FeatureGaussians(**{n: torch.cat([getattr(p, n) for p in parts]) for n in names})
+
+
+class UnitFeatureGaussians(FeatureGaussians):
+    """Feature Gaussians whose features are unit vectors (:meth:`FeatureGaussians.
+    with_unit_features`).
+
+    :func:`stdloc.render.render` then skips the first step of the two-step normalisation (the
+    result is the same): the localizer renders its map several times per query and normalised
+    the same ``[N, D]`` features each time. The features' original norms are gone, so renders
+    with ``normalize_features=False`` differ from the original map's. Whole-set operations
+    (:meth:`map`, :meth:`select`, ...) return plain :class:`FeatureGaussians`.
+    """
+
+    features_normalized: ClassVar[bool] = True
 
 
 # -- PLY I/O (standard 3DGS vertex layout + feat_* fields) ------------------------------------

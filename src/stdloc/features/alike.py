@@ -23,6 +23,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from torch import nn
 
 from stdloc.features.base import DenseExtractor, DenseFeatures
+from stdloc.ops import normalize_channels
 
 __all__ = ["ALIKE", "ALIKE_VARIANTS", "ALIKEConfig"]
 
@@ -185,7 +186,13 @@ class ALIKE(DenseExtractor):
         pad_h, pad_w = -h % _PAD_MULTIPLE, -w % _PAD_MULTIPLE
         if pad_h or pad_w:
             image = F.pad(image, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
+        if image.device.type == "cpu":
+            # channels-last: oneDNN's 1x1 convolutions on [B, 64, H, W] are ~5x faster in it
+            # (ALIKE-t at 320x240: 16 instead of 75 ms, 2 threads); same results to 1e-5
+            # (a fresh copy: ``x[None]`` of a channels-last view passes the layout check
+            # with a batch stride oneDNN does not take for channels-last, and is slow)
+            image = torch.empty_like(image, memory_format=torch.channels_last).copy_(image)
         out = self.dense_maps(image)[..., :h, :w]  # [B, dim + 1, h, w]
-        descriptors = F.normalize(out[:, :-1], p=2, dim=1)
+        descriptors = normalize_channels(out[:, :-1])
         scores = torch.sigmoid(out[:, -1:])
         return DenseFeatures(descriptors=descriptors, stride=1, scores=scores)

@@ -50,11 +50,12 @@ from stdloc.device import synchronize
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import lift_pixels
 from stdloc.localize.matching import (
-    batched_mutual_nearest_neighbours,
     dual_softmax,
+    dual_softmax_mutual_nearest_neighbours,
     mutual_nearest_neighbours,
 )
 from stdloc.localize.pnp import DENSE_RANSAC, RansacConfig, estimate_absolute_pose
+from stdloc.ops import normalize_channels
 from stdloc.render import BACKENDS, render
 
 __all__ = [
@@ -71,6 +72,7 @@ __all__ = [
     "dense_matches",
     "refine_dense",
     "subpixel_offsets",
+    "triangle_downsample",
     "valid_depth_mask",
 ]
 
@@ -83,8 +85,13 @@ TIMING_KEYS = ("rasterization", "dense_matching", "dense_pnp")
 #: ``DenseConfig.reference_longest_edge=640``: 1 px at 160, 2 px at 320), 100-1,000
 #: iterations. The paper's 8 px (:data:`~stdloc.localize.pnp.DENSE_RANSAC`) is 2 px at 160; on
 #: the demo room's trained map (160 x 120 queries, ALIKE-t) 4 px gave lower errors at both 160
-#: and 320 (``benchmarks/dense_eval.py``; see :class:`DenseConfig`).
-TUNED_DENSE_RANSAC = dataclasses.replace(DENSE_RANSAC, max_reproj_error=4.0)
+#: and 320 (``benchmarks/dense_eval.py``; see :class:`DenseConfig`). RANSAC runs on a seeded
+#: subset of 2,000 of the matches (``max_sample_points``), the pose is then refined on the
+#: inliers of all of them: on the demo room at fine 320 (8,157 median matches) dense PnP took
+#: 31 instead of 83 ms; over 3 seeds the median error was 0.74 vs 0.735 cm and 0.232 vs
+#: 0.223 deg, within the spread of the seeds (0.715-0.756 cm).
+TUNED_DENSE_RANSAC = dataclasses.replace(DENSE_RANSAC, max_reproj_error=4.0,
+                                         max_sample_points=2000)
 
 
 @dataclass(frozen=True)
@@ -212,7 +219,7 @@ class DenseConfig:
     coarse_antialias: bool = True
     subpixel: bool = True
     symmetric_subpixel: bool = True
-    window_batch: int = 2048
+    window_batch: int = 32
 
     def __post_init__(self) -> None:
         checks = {
@@ -448,6 +455,42 @@ def _window_pixels(cells: torch.Tensor, Wc: int, factor: int, window: int, H: in
     return torch.stack([x, y], -1), inside
 
 
+def triangle_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """``F.interpolate(x, scale_factor=1 / factor, mode="bilinear", antialias=True)`` for
+    sides that are multiples of ``factor``, as one depthwise convolution: the same triangle
+    filter (support ``factor`` pixels each side) and the same renormalisation at the borders,
+    equal to float precision (tested) and several times faster on the CPU, where the
+    antialiased interpolation is slow on channels-last maps (``[1, 64, 240, 320]`` by 8: ~1
+    instead of ~7 ms, 2 threads).
+
+    Args:
+        x: feature maps, ``H`` and ``W`` multiples of ``factor``. # [B, D, H, W]
+        factor: integer downsampling factor.
+
+    Returns:
+        # [B, D, H / factor, W / factor]
+    """
+    B, D, H, W = x.shape
+    if H % factor or W % factor:
+        raise ValueError(f"sides {H}x{W} are not multiples of the factor {factor}")
+    if factor == 1:
+        return x
+    if B == 1:
+        # a size-1 batch's stride is never used, but oneDNN reads it to detect channels-last:
+        # ``x[None]`` of a channels-last [D, H, W] map has batch stride D and would be copied
+        # to another layout first (~9 ms at 320x240)
+        x = x.as_strided(x.shape, (D * H * W, *x.stride()[1:]))
+    t = torch.arange(-factor, 2 * factor, dtype=x.dtype, device=x.device)  # tap offsets
+    w = (1 - (t - (factor - 1) / 2).abs() / factor).clamp_min(0)  # triangle at each centre
+    taps = torch.nonzero(w).squeeze(1)
+    lo, hi = int(taps[0]), int(taps[-1])
+    w2 = torch.outer(w[lo:hi + 1], w[lo:hi + 1])  # [k, k]
+    pad = factor - lo
+    num = F.conv2d(x, w2.expand(D, 1, *w2.shape), stride=factor, padding=pad, groups=D)
+    den = F.conv2d(x.new_ones(1, 1, H, W), w2[None, None], stride=factor, padding=pad)
+    return num / den
+
+
 def dense_matches(
     query: torch.Tensor,
     rendered: torch.Tensor,
@@ -487,8 +530,11 @@ def dense_matches(
 
     # coarse level: bilinear downsampling of the fine maps (cropped to whole cells)
     def coarse(x: torch.Tensor) -> torch.Tensor:
-        x = F.interpolate(x[None, :, :Hc * f, :Wc * f], size=(Hc, Wc), mode="bilinear",
-                          align_corners=False, antialias=config.coarse_antialias)[0]
+        x = x[None, :, :Hc * f, :Wc * f]
+        if config.coarse_antialias:
+            x = triangle_downsample(x, f)[0]
+        else:
+            x = F.interpolate(x, size=(Hc, Wc), mode="bilinear", align_corners=False)[0]
         return F.normalize(x, dim=0).reshape(D, -1).T  # [Hc*Wc, D]
 
     qc, rc = coarse(query), coarse(rendered)
@@ -519,8 +565,8 @@ def dense_matches(
         q_win = _rows(q_flat, lin_q) * (1.0 / config.temperature)  # [k, w^2, D]
         logits = q_win @ _rows(r_flat, lin_r).transpose(1, 2)  # [k, w^2, wr^2]
         mask_q = None if bool(in_q.all()) else in_q  # windows inside the image: no row mask
-        prob = dual_softmax(logits, 1.0, mask_q, in_r & v_flat[lin_r])
-        b, ia, ib = batched_mutual_nearest_neighbours(prob, config.fine_threshold)
+        b, ia, ib = dual_softmax_mutual_nearest_neighbours(
+            logits, mask_q, in_r & v_flat[lin_r], config.fine_threshold, overwrite=True)
         out_q.append(xy_q[b, ia])
         out_r.append(xy_r[b, ib])
     mq, mr = torch.cat(out_q), torch.cat(out_r)
@@ -639,7 +685,7 @@ def refine_dense(
         logger.debug("dense stage at %dx%d, config.fine_longest_edge=%d", camera.width,
                      camera.height, config.fine_longest_edge)
     device, dtype = gaussians.device, gaussians.means.dtype
-    query = F.normalize(query_features.detach().to(device=device, dtype=dtype), dim=0)
+    query = normalize_channels(query_features.detach().to(device=device, dtype=dtype), 0)
     iterations: list[DenseIteration] = []
     matches: DenseMatches | None = None
     refined = False

@@ -254,7 +254,8 @@ class Localizer:
         if unknown:
             raise ValueError(f"unknown query preprocessing {unknown}; known: "
                              f"{list(QUERY_PREPROCESSING)}")
-        self.gaussians = gaussians
+        #: the map, features normalised once (rendered several times per query)
+        self.gaussians = gaussians.with_unit_features()
         #: preprocessing the map's images had, applied to every query (e.g. ``("clahe",)``)
         self.preprocess = tuple(preprocess)
         self.landmarks = landmarks

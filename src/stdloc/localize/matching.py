@@ -14,6 +14,7 @@ __all__ = [
     "batched_mutual_nearest_neighbours",
     "cosine_similarity",
     "dual_softmax",
+    "dual_softmax_mutual_nearest_neighbours",
     "mutual_nearest_neighbours",
     "top1",
 ]
@@ -135,3 +136,58 @@ def mutual_nearest_neighbours(
         raise ValueError(f"scores must be [N, M], got {tuple(scores.shape)}")
     _, idx_a, idx_b = batched_mutual_nearest_neighbours(scores[None], threshold)
     return idx_a, idx_b
+
+
+def dual_softmax_mutual_nearest_neighbours(
+    logits: torch.Tensor,
+    mask_a: torch.Tensor | None = None,
+    mask_b: torch.Tensor | None = None,
+    threshold: float | None = None,
+    *,
+    overwrite: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``batched_mutual_nearest_neighbours(dual_softmax(logits, 1, mask_a, mask_b), threshold)``
+    with one ``exp`` per entry and no full-size temporaries beyond two scaled copies.
+
+    With ``E = exp(logits - max)`` per matrix (masked entries 0), row sums ``r`` and column
+    sums ``c``, the dual softmax is ``E^2 / (r c)``: the best column of row ``i`` maximises
+    ``E_ij / sqrt(c_j)``, the best row of column ``j`` maximises ``E_ij / sqrt(r_i)``, and the
+    probability is computed only at the mutual matches. Entries more than ~87 (float32) below
+    their matrix's maximum underflow to probability 0 (the reference gives them a tiny
+    positive one); logits from cosine similarities at temperature ``t`` span at most ``2 / t``.
+
+    Args:
+        logits: similarities already divided by the temperature. # [B, N, M] float
+        mask_a: rows that may match. # [B, N] bool
+        mask_b: columns that may match. # [B, M] bool
+        threshold: minimum dual-softmax probability of a match (None: any positive).
+        overwrite: ``logits`` may be overwritten (saves a copy).
+
+    Returns:
+        ``(batch, idx_a, idx_b)`` as :func:`batched_mutual_nearest_neighbours`. # [K] int64 each
+    """
+    if logits.dim() != 3:
+        raise ValueError(f"logits must be [B, N, M], got {tuple(logits.shape)}")
+    B, N, M = logits.shape
+    empty = torch.zeros(0, dtype=torch.long, device=logits.device)
+    if B == 0 or N == 0 or M == 0:
+        return empty, empty, empty.clone()
+    e = logits if overwrite else logits.clone()
+    e.sub_(e.amax(dim=(1, 2), keepdim=True)).exp_()  # E, in (0, 1]
+    if mask_a is not None:
+        e.mul_(mask_a[:, :, None])
+    if mask_b is not None:
+        e.mul_(mask_b[:, None, :])
+    tiny = torch.finfo(e.dtype).tiny
+    rows, cols = e.sum(2), e.sum(1)  # [B, N], [B, M]
+    best_b = (e * cols.clamp_min(tiny).rsqrt()[:, None, :]).max(2).indices  # [B, N]
+    by_col = e * rows.clamp_min(tiny).rsqrt()[:, :, None]  # [B, N, M]
+    # row i is its best column's best row iff it reaches that column's maximum (amax is far
+    # faster than max(1).indices on the CPU; an exact tie would keep both rows)
+    mutual = (torch.gather(by_col, 2, best_b[:, :, None])[:, :, 0]
+              == torch.gather(by_col.amax(1), 1, best_b))  # [B, N]
+    e_best = torch.gather(e, 2, best_b[:, :, None])[:, :, 0]  # [B, N]
+    prob = (e_best / rows.clamp_min(tiny)) * (e_best / torch.gather(cols, 1, best_b).clamp_min(tiny))
+    keep = mutual & (prob > (0.0 if threshold is None else threshold))
+    batch, idx_a = torch.nonzero(keep, as_tuple=True)
+    return batch, idx_a, best_b[batch, idx_a]

@@ -45,6 +45,13 @@ class RansacConfig:
         refine_iterations: Levenberg-Marquardt iterations of PoseLib's final refinement
             on the inliers (robust Cauchy loss, scale ``max_reproj_error / 2``).
         seed: RANSAC sampling seed (deterministic results).
+        max_sample_points: run RANSAC (hypotheses, scoring, local optimisation) on at most
+            this many correspondences, a subset drawn with ``seed``; the pose found there is
+            then refined on the inliers of all correspondences (same loss) and the inliers are
+            those of all correspondences under the refined pose. None: RANSAC on all of them.
+            Scoring is linear in the number of points, so the dense stage's 10-30k matches
+            cost 5-10x what a few thousand do for the same pose (see
+            :data:`stdloc.localize.dense.TUNED_DENSE_RANSAC`).
     """
 
     max_reproj_error: float = 12.0
@@ -54,6 +61,7 @@ class RansacConfig:
     min_inliers: int = 6
     refine_iterations: int = 100
     seed: int = 0
+    max_sample_points: int | None = None
 
     def __post_init__(self) -> None:
         if not self.max_reproj_error > 0:
@@ -67,6 +75,9 @@ class RansacConfig:
             raise ValueError(f"min_inliers must be >= {_MIN_POINTS}, got {self.min_inliers}")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
+        if self.max_sample_points is not None and self.max_sample_points < self.min_inliers:
+            raise ValueError(f"max_sample_points must be None or >= min_inliers="
+                             f"{self.min_inliers}, got {self.max_sample_points}")
 
 
 #: Paper, sparse stage: 12 px, success probability 0.99999, 1,000-100,000 iterations.
@@ -163,12 +174,18 @@ def estimate_absolute_pose(
                   "seed": int(config.seed)}
     bundle_opt = {"max_iterations": int(config.refine_iterations),
                   "loss_type": "CAUCHY", "loss_scale": 0.5 * float(config.max_reproj_error)}
-    pose, info = poselib.estimate_absolute_pose(
-        np.ascontiguousarray(p2[finite]), np.ascontiguousarray(p3[finite]), cam, ransac_opt,
-        bundle_opt)
+    p2, p3 = np.ascontiguousarray(p2[finite]), np.ascontiguousarray(p3[finite])
+    sample = _sample(m, config)
+    if sample is None:
+        pose, info = poselib.estimate_absolute_pose(p2, p3, cam, ransac_opt, bundle_opt)
+        found = np.asarray(info.get("inliers", np.zeros(m, bool)), dtype=bool)
+    else:
+        pose, info = poselib.estimate_absolute_pose(p2[sample], p3[sample], cam, ransac_opt,
+                                                    bundle_opt)
+        found = _refine_on_all(p2, p3, pose, cam, bundle_opt, config, info)
     iterations = int(info.get("iterations", 0))
     inliers = np.zeros(n, dtype=bool)
-    inliers[finite] = np.asarray(info.get("inliers", np.zeros(m, bool)), dtype=bool)
+    inliers[finite] = found
     num_inliers = int(inliers.sum())
     if num_inliers == 0:
         return PoseEstimate.failure(f"PoseLib found no pose ({m} correspondences)", n,
@@ -185,3 +202,42 @@ def estimate_absolute_pose(
                             "PoseLib returned a non-finite or non-rigid pose", iterations, info)
     logger.debug("PnP: %d/%d inliers after %d iterations", num_inliers, m, iterations)
     return PoseEstimate(w2c, inliers, num_inliers, True, "", iterations, info)
+
+
+def _sample(m: int, config: RansacConfig) -> np.ndarray | None:
+    """Sorted indices of the ``config.max_sample_points`` of ``m`` correspondences RANSAC
+    runs on (drawn with ``config.seed``), or None for all of them."""
+    k = config.max_sample_points
+    if k is None or m <= k:
+        return None
+    return np.sort(np.random.default_rng(config.seed).choice(m, size=k, replace=False))
+
+
+def _inliers(p2: np.ndarray, p3: np.ndarray, pose: poselib.CameraPose, cam: dict,
+             threshold: float) -> np.ndarray:
+    """Correspondences in front of the camera reprojecting within ``threshold`` px. # [N]"""
+    fx, fy, cx, cy = cam["params"]
+    xc = p3 @ np.asarray(pose.R).T + np.asarray(pose.t)  # [N, 3]
+    z = xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([fx * xc[:, 0] / z + cx, fy * xc[:, 1] / z + cy], 1)
+        err2 = ((uv - p2) ** 2).sum(1)
+    return (z > 0) & (err2 < threshold * threshold)
+
+
+def _refine_on_all(p2: np.ndarray, p3: np.ndarray, pose: poselib.CameraPose, cam: dict,
+                   bundle_opt: dict, config: RansacConfig, info: dict) -> np.ndarray:
+    """Refine a subset's RANSAC ``pose`` in place on the inliers of all correspondences;
+    return their inlier flags under the refined pose. # [N] bool"""
+    thr = float(config.max_reproj_error)
+    if not np.asarray(info.get("inliers", []), dtype=bool).any():
+        return np.zeros(p2.shape[0], dtype=bool)
+    inl = _inliers(p2, p3, pose, cam, thr)
+    if inl.sum() >= _MIN_POINTS and config.refine_iterations > 0:
+        refined, _ = poselib.refine_absolute_pose(np.ascontiguousarray(p2[inl]),
+                                                  np.ascontiguousarray(p3[inl]), pose, cam,
+                                                  bundle_opt)
+        pose.q, pose.t = refined.q, refined.t
+        inl = _inliers(p2, p3, pose, cam, thr)
+    info["sample_points"] = int(config.max_sample_points or 0)
+    return inl

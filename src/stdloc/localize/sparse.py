@@ -220,8 +220,9 @@ def refine_keypoints(descriptors: torch.Tensor, ij: torch.Tensor, targets: torch
     offs = torch.arange(-r, r + 1, device=ij.device)
     rows = (ij[:, :1] + offs[None]).clamp(0, h - 1)  # [M, S]
     cols = (ij[:, 1:] + offs[None]).clamp(0, w - 1)  # [M, S]
-    patch = descriptors[:, rows[:, :, None], cols[:, None, :]]  # [D, M, S, S]
-    sim = torch.einsum("dmyx,md->myx", patch.float(), targets.float())  # [M, S, S]
+    # gathered channels-last: whole descriptors per pixel (fast for channels-last maps)
+    patch = descriptors.permute(1, 2, 0)[rows[:, :, None], cols[:, None, :]]  # [M, S, S, D]
+    sim = torch.einsum("myxd,md->myx", patch.float(), targets.float())  # [M, S, S]
     inner = sim[:, 1:-1, 1:-1]
     best = inner.flatten(1).argmax(dim=1)
     S = inner.shape[-1]

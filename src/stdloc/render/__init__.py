@@ -209,11 +209,12 @@ def _channels(gaussians: FeatureGaussians, index: torch.Tensor | None, w2c: torc
                                 sh_degree))
     if render_features:
         f = pick(gaussians.features)
-        channels.append(F.normalize(f, dim=-1) if normalize_features else f)
+        unit = normalize_features and not gaussians.features_normalized
+        channels.append(F.normalize(f, dim=-1) if unit else f)
     if not channels:  # depth and alpha only
         ref = gaussians.means if index is None else gaussians.means[index]
         return ref.new_zeros(len(ref), 0)
-    return torch.cat(channels, -1)
+    return channels[0] if len(channels) == 1 else torch.cat(channels, -1)
 
 
 def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,

@@ -9,7 +9,10 @@
 //
 // Speed-ups that do not change the result:
 //   * per tile row, only the Gaussians whose alpha >= 1/255 ellipse reaches that row are walked
-//     (the bound is conservative; every candidate is still tested exactly);
+//     (the bound is conservative; every candidate is still tested exactly), and the forward
+//     splats each of them onto the pixels of the row its ellipse's x-extent reaches, instead
+//     of testing every candidate at every pixel (each pixel composites the same Gaussians
+//     in the same order);
 //   * tiles are interleaved over threads (at::parallel_for), a fixed assignment so that the
 //     backward's per-thread gradient sums are deterministic;
 //   * the backward replays compositing front to back with running sums in double, so no
@@ -130,38 +133,63 @@ void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colo
   const int64_t n_slots = std::max<int64_t>(1, at::get_num_threads());
   for_each_tile(n_tiles, n_slots, [&](int64_t tile, int64_t) {
     thread_local std::vector<int64_t> cand;
-    std::vector<scalar_t> acc(C);
     const int64_t x_lo = (tile % grid.tiles_x) * grid.tile;
     const int64_t y_lo = (tile / grid.tiles_x) * grid.tile;
     const int64_t x_hi = std::min(x_lo + grid.tile, grid.width);
     const int64_t y_hi = std::min(y_lo + grid.tile, grid.height);
+    const int64_t n_px = x_hi - x_lo;
+    std::vector<scalar_t> acc(n_px * C), T(n_px);
+    std::vector<int32_t> last(n_px);
+    std::vector<char> done(n_px);
     for (int64_t y = y_lo; y < y_hi; ++y) {
       const scalar_t py = scalar_t(y) + scalar_t(0.5);
       row_candidates(prims, list, ranges[tile], ranges[tile + 1], double(py), double(x_lo),
                      double(x_hi), cand);
-      for (int64_t x = x_lo; x < x_hi; ++x) {
-        const scalar_t px = scalar_t(x) + scalar_t(0.5);
-        std::fill(acc.begin(), acc.end(), scalar_t(0));
-        scalar_t T = 1;
-        int32_t last = 0;
-        for (const int64_t j : cand) {
-          const int64_t gi = list[j];
-          scalar_t dx, dy, g, alpha;
-          if (!eval_alpha(prims[gi], px, py, dx, dy, g, alpha)) continue;
-          const scalar_t test_T = T * (scalar_t(1) - alpha);
-          if (test_T < scalar_t(kTMin)) break;
-          const scalar_t w = alpha * T;
-          const scalar_t* __restrict__ col = colors + gi * C;
-          scalar_t* __restrict__ a = acc.data();
-          for (int64_t c = 0; c < C; ++c) a[c] += w * col[c];
-          T = test_T;
-          last = int32_t(j - ranges[tile] + 1);
+      std::fill(acc.begin(), acc.end(), scalar_t(0));
+      std::fill(T.begin(), T.end(), scalar_t(1));
+      std::fill(last.begin(), last.end(), 0);
+      std::fill(done.begin(), done.end(), 0);
+      int64_t n_done = 0;
+      // Splat the row's candidates front to back onto the pixels each can reach: every pixel
+      // sees the same Gaussians in the same order as a per-pixel loop would (eval_alpha
+      // rejects the rest exactly), so the result is the same, without testing every
+      // candidate at every pixel.
+      for (const int64_t j : cand) {
+        if (n_done == n_px) break;
+        const int64_t gi = list[j];
+        const Prim<scalar_t>& p = prims[gi];
+        int64_t xa = x_lo, xb = x_hi - 1;  // pixels whose centre may lie within mx -+ ex
+        const double reach_lo = double(p.mx) - double(p.ex), reach_hi = double(p.mx) + p.ex;
+        if (std::isfinite(reach_lo) && std::isfinite(reach_hi)) {
+          xa = std::max(xa, int64_t(std::floor(reach_lo - 0.5)) - 1);
+          xb = std::min(xb, int64_t(std::ceil(reach_hi - 0.5)) + 1);
         }
-        const int64_t pix = y * grid.width + x;
+        const scalar_t* __restrict__ col = colors + gi * C;
+        for (int64_t x = xa; x <= xb; ++x) {
+          const int64_t k = x - x_lo;
+          if (done[k]) continue;
+          scalar_t dx, dy, g, alpha;
+          if (!eval_alpha(p, scalar_t(x) + scalar_t(0.5), py, dx, dy, g, alpha)) continue;
+          const scalar_t test_T = T[k] * (scalar_t(1) - alpha);
+          if (test_T < scalar_t(kTMin)) {
+            done[k] = 1;
+            ++n_done;
+            continue;
+          }
+          const scalar_t w = alpha * T[k];
+          scalar_t* __restrict__ a = acc.data() + k * C;
+          for (int64_t c = 0; c < C; ++c) a[c] += w * col[c];
+          T[k] = test_T;
+          last[k] = int32_t(j - ranges[tile] + 1);
+        }
+      }
+      for (int64_t k = 0; k < n_px; ++k) {
+        const int64_t pix = y * grid.width + x_lo + k;
         scalar_t* o = out + pix * C;
-        for (int64_t c = 0; c < C; ++c) o[c] = acc[c] + T * bg[c];
-        t_final[pix] = T;
-        last_contrib[pix] = last;
+        const scalar_t* a = acc.data() + k * C;
+        for (int64_t c = 0; c < C; ++c) o[c] = a[c] + T[k] * bg[c];
+        t_final[pix] = T[k];
+        last_contrib[pix] = last[k];
       }
     }
   });
