@@ -63,10 +63,10 @@ def run(map_dir: Path, data_dir: Path, edges: list[int], iterations: int, device
                 times[k].append(r.timing_ms[k])
             errors.append(pose_errors(r.w2c, gt) if r.success else (np.inf, np.inf))
         e = np.array(errors)
-        fine = loc.dense_camera(images[0][1])
+        fine_cam = loc.dense_camera(images[0][1])
         rows.append({"device": device, "longest_edge": edge, "size": [images[0][1].width,
                                                                       images[0][1].height],
-                     "fine_size": [fine.width, fine.height],
+                     "fine_size": [fine_cam.width, fine_cam.height],
                      "dense_iterations": iterations, "num_queries": len(images),
                      "repeat": repeat,
                      "median_ms": {k: float(np.median(v)) for k, v in times.items()},

@@ -415,3 +415,16 @@ def test_triangle_downsample_equals_antialiased_interpolation(factor: int) -> No
     if factor > 1:
         with pytest.raises(ValueError, match="multiples of the factor"):
             triangle_downsample(x[..., :-1], factor)
+
+
+def test_tensor_helpers_as_batch_and_normalize_channels() -> None:
+    from stdloc.ops import as_batch, normalize_channels
+
+    hwd = torch.randn(12, 16, 8, generator=torch.Generator().manual_seed(0))
+    x = hwd.permute(2, 0, 1)  # a channels-last [D, H, W] view
+    b = as_batch(x)
+    assert torch.equal(b, x[None]) and b.stride()[0] == x.numel()
+    assert b.is_contiguous(memory_format=torch.channels_last)
+    for t, dim in ((x, 0), (b, 1), (hwd, -1)):
+        assert torch.allclose(normalize_channels(t, dim), F.normalize(t, dim=dim), atol=1e-7)
+    assert torch.equal(normalize_channels(torch.zeros(3, 4), 1), torch.zeros(3, 4))

@@ -32,6 +32,7 @@ from torch import nn
 
 from stdloc.atomic import atomic_write
 from stdloc.configs import ConfigDict
+from stdloc.ops import as_batch
 
 __all__ = [
     "DETECTOR_FORMAT",
@@ -122,7 +123,7 @@ class SceneDetector(nn.Module):
             descriptors: one L2-normalised descriptor map. # [D, h, w]
             stride: image pixels per feature pixel (for the image coordinates).
         """
-        heat = self.heatmap(descriptors[None])[0, 0]
+        heat = self.heatmap(as_batch(descriptors))[0, 0]
         return nms_topk(heat, self.config.nms_radius, self.config.max_keypoints,
                         self.config.score_threshold, stride)
 

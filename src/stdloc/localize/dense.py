@@ -55,7 +55,7 @@ from stdloc.localize.matching import (
     mutual_nearest_neighbours,
 )
 from stdloc.localize.pnp import DENSE_RANSAC, RansacConfig, estimate_absolute_pose
-from stdloc.ops import normalize_channels
+from stdloc.ops import as_batch, normalize_channels
 from stdloc.render import BACKENDS, render
 
 __all__ = [
@@ -194,7 +194,9 @@ class DenseConfig:
             fine 160: at the ground-truth pose the median sub-pixel error 0.31 -> 0.22 px;
             after 4 iterations the worst of 60 queries 1.99 cm / 0.67 deg -> 1.73 cm / 0.55
             deg (medians unchanged); no difference at 320.
-        window_batch: fine windows matched per batch (bounds memory).
+        window_batch: fine windows matched per batch (bounds memory; small batches keep their
+            ``[batch, 64, 256]`` logits in cache: 32 instead of 2,048 took the demo's fine
+            matching at 320 from 161 to 87 ms on 2 cores).
     """
 
     fine_longest_edge: int = 640
@@ -476,10 +478,7 @@ def triangle_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     if factor == 1:
         return x
     if B == 1:
-        # a size-1 batch's stride is never used, but oneDNN reads it to detect channels-last:
-        # ``x[None]`` of a channels-last [D, H, W] map has batch stride D and would be copied
-        # to another layout first (~9 ms at 320x240)
-        x = x.as_strided(x.shape, (D * H * W, *x.stride()[1:]))
+        x = as_batch(x[0])  # a batch stride oneDNN takes for channels-last (see as_batch)
     t = torch.arange(-factor, 2 * factor, dtype=x.dtype, device=x.device)  # tap offsets
     w = (1 - (t - (factor - 1) / 2).abs() / factor).clamp_min(0)  # triangle at each centre
     taps = torch.nonzero(w).squeeze(1)

@@ -106,18 +106,28 @@ def batched_mutual_nearest_neighbours(
     Returns:
         ``(batch, idx_a, idx_b)`` of the K matches, sorted by batch then row. # [K] int64 each
     """
-    if scores.dim() != 3:
-        raise ValueError(f"scores must be [B, N, M], got {tuple(scores.shape)}")
-    B, N, M = scores.shape
-    empty = torch.zeros(0, dtype=torch.long, device=scores.device)
-    if B == 0 or N == 0 or M == 0:
-        return empty, empty, empty.clone()
+    empty = _no_matches(scores, "scores")
+    if empty is not None:
+        return empty
+    N = scores.shape[1]
     best_val, best_b = scores.max(2)  # [B, N]
     best_a = scores.max(1).indices  # [B, M] (max(1) is much faster than argmax(1) on CPU)
     mutual = torch.gather(best_a, 1, best_b) == torch.arange(N, device=scores.device)  # [B, N]
     keep = mutual & (best_val > (0.0 if threshold is None else threshold))
     batch, idx_a = torch.nonzero(keep, as_tuple=True)
     return batch, idx_a, best_b[batch, idx_a]
+
+
+def _no_matches(x: torch.Tensor, name: str
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Check that ``x`` is a batch of matrices # [B, N, M]; the empty ``(batch, idx_a, idx_b)``
+    if it has no entry, else None."""
+    if x.dim() != 3:
+        raise ValueError(f"{name} must be [B, N, M], got {tuple(x.shape)}")
+    if x.numel() > 0:
+        return None
+    empty = torch.zeros(0, dtype=torch.long, device=x.device)
+    return empty, empty.clone(), empty.clone()
 
 
 def mutual_nearest_neighbours(
@@ -166,12 +176,10 @@ def dual_softmax_mutual_nearest_neighbours(
     Returns:
         ``(batch, idx_a, idx_b)`` as :func:`batched_mutual_nearest_neighbours`. # [K] int64 each
     """
-    if logits.dim() != 3:
-        raise ValueError(f"logits must be [B, N, M], got {tuple(logits.shape)}")
-    B, N, M = logits.shape
-    empty = torch.zeros(0, dtype=torch.long, device=logits.device)
-    if B == 0 or N == 0 or M == 0:
-        return empty, empty, empty.clone()
+    empty = _no_matches(logits, "logits")
+    if empty is not None:
+        return empty
+    N = logits.shape[1]
     e = logits if overwrite else logits.clone()
     e.sub_(e.amax(dim=(1, 2), keepdim=True)).exp_()  # E, in (0, 1]
     if mask_a is not None:

@@ -20,6 +20,7 @@ import numpy as np
 import poselib
 
 from stdloc.cameras import Camera
+from stdloc.geometry import project_points
 
 __all__ = ["DENSE_RANSAC", "SPARSE_RANSAC", "PoseEstimate", "RansacConfig",
            "estimate_absolute_pose"]
@@ -133,8 +134,9 @@ def estimate_absolute_pose(
     """Estimate a world-to-camera pose from 2D-3D correspondences with PoseLib.
 
     Runs ``poselib.estimate_absolute_pose`` (LO-RANSAC with P3P, then Levenberg-Marquardt
-    refinement on the inliers) with a ``PINHOLE`` camera built from ``camera.K``. Rows with a
-    non-finite coordinate are dropped before RANSAC (and flagged as outliers).
+    refinement on the inliers; with ``config.max_sample_points``, RANSAC on a subset and the
+    refinement on the inliers of all rows) with a ``PINHOLE`` camera built from ``camera.K``.
+    Rows with a non-finite coordinate are dropped before RANSAC (and flagged as outliers).
 
     Args:
         points2d: image points in continuous pixel coordinates (pixel centres at +0.5) of the
@@ -182,7 +184,7 @@ def estimate_absolute_pose(
     else:
         pose, info = poselib.estimate_absolute_pose(p2[sample], p3[sample], cam, ransac_opt,
                                                     bundle_opt)
-        found = _refine_on_all(p2, p3, pose, cam, bundle_opt, config, info)
+        found = _refine_on_all(p2, p3, pose, cam, camera.K, bundle_opt, config, info)
     iterations = int(info.get("iterations", 0))
     inliers = np.zeros(n, dtype=bool)
     inliers[finite] = found
@@ -213,31 +215,31 @@ def _sample(m: int, config: RansacConfig) -> np.ndarray | None:
     return np.sort(np.random.default_rng(config.seed).choice(m, size=k, replace=False))
 
 
-def _inliers(p2: np.ndarray, p3: np.ndarray, pose: poselib.CameraPose, cam: dict,
+def _inliers(p2: np.ndarray, p3: np.ndarray, pose: poselib.CameraPose, K: np.ndarray,
              threshold: float) -> np.ndarray:
     """Correspondences in front of the camera reprojecting within ``threshold`` px. # [N]"""
-    fx, fy, cx, cy = cam["params"]
-    xc = p3 @ np.asarray(pose.R).T + np.asarray(pose.t)  # [N, 3]
-    z = xc[:, 2]
+    w2c = np.eye(4)
+    w2c[:3, :4] = np.asarray(pose.Rt, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([fx * xc[:, 0] / z + cx, fy * xc[:, 1] / z + cy], 1)
+        uv, z = project_points(p3, K, w2c)
         err2 = ((uv - p2) ** 2).sum(1)
     return (z > 0) & (err2 < threshold * threshold)
 
 
 def _refine_on_all(p2: np.ndarray, p3: np.ndarray, pose: poselib.CameraPose, cam: dict,
-                   bundle_opt: dict, config: RansacConfig, info: dict) -> np.ndarray:
+                   K: np.ndarray, bundle_opt: dict, config: RansacConfig, info: dict
+                   ) -> np.ndarray:
     """Refine a subset's RANSAC ``pose`` in place on the inliers of all correspondences;
     return their inlier flags under the refined pose. # [N] bool"""
     thr = float(config.max_reproj_error)
     if not np.asarray(info.get("inliers", []), dtype=bool).any():
         return np.zeros(p2.shape[0], dtype=bool)
-    inl = _inliers(p2, p3, pose, cam, thr)
+    inl = _inliers(p2, p3, pose, K, thr)
     if inl.sum() >= _MIN_POINTS and config.refine_iterations > 0:
         refined, _ = poselib.refine_absolute_pose(np.ascontiguousarray(p2[inl]),
                                                   np.ascontiguousarray(p3[inl]), pose, cam,
                                                   bundle_opt)
         pose.q, pose.t = refined.q, refined.t
-        inl = _inliers(p2, p3, pose, cam, thr)
+        inl = _inliers(p2, p3, pose, K, thr)
     info["sample_points"] = int(config.max_sample_points or 0)
     return inl

@@ -36,6 +36,7 @@ from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descripto
 from stdloc.device import synchronize
 from stdloc.localize.matching import mutual_nearest_neighbours
 from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
+from stdloc.ops import as_batch
 
 __all__ = ["SparseConfig", "SparseResult", "localize_sparse", "match_landmarks",
            "refine_keypoints"]
@@ -162,7 +163,7 @@ def _keypoints(descriptors: torch.Tensor, stride: int, detector: SceneDetector |
         if detector is None:
             raise ValueError("SparseConfig.keypoints='scene' needs the scene-specific detector "
                              "(the map's detector.pt)")
-        heat = detector.heatmap(descriptors[None])[0, 0]
+        heat = detector.heatmap(as_batch(descriptors))[0, 0]
         radius, k = detector.config.nms_radius, detector.config.max_keypoints
         threshold = detector.config.score_threshold
         score_stride = stride
