@@ -105,7 +105,8 @@ def main() -> None:
     for r in rows:
         size = f"{r['size'][0]}x{r['size'][1]}"
         fine = f"{r['fine_size'][0]}x{r['fine_size'][1]}"
-        print(f"{r['device']:<7}{size:>9}{fine:>9}" + "".join(f"{r['median_ms'][k]:>13.1f}" for k in keys)
+        print(f"{r['device']:<7}{size:>9}{fine:>9}"
+              + "".join(f"{r['median_ms'][k]:>13.1f}" for k in keys)
               + f"{100 * r['median_translation_error']:>10.2f}"
               + f"{r['median_rotation_error_deg']:>10.3f}")
     if args.json is not None:

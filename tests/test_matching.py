@@ -125,7 +125,7 @@ def test_fused_dual_softmax_mnn_equals_the_reference(threshold: float | None) ->
         ref = batched_mutual_nearest_neighbours(dual_softmax(logits, 1.0, ma, mb), threshold)
         out = dual_softmax_mutual_nearest_neighbours(logits, ma, mb, threshold)
         assert len(ref[0]) > (100 if threshold is None else 20)
-        for a, b in zip(ref, out):
+        for a, b in zip(ref, out, strict=True):
             assert torch.equal(a, b)
     assert not (out[0] <= 1).any()  # nothing matches in the fully masked matrices 0 and 1
 

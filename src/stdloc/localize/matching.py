@@ -179,7 +179,6 @@ def dual_softmax_mutual_nearest_neighbours(
     empty = _no_matches(logits, "logits")
     if empty is not None:
         return empty
-    N = logits.shape[1]
     e = logits if overwrite else logits.clone()
     e.sub_(e.amax(dim=(1, 2), keepdim=True)).exp_()  # E, in (0, 1]
     if mask_a is not None:
@@ -195,7 +194,8 @@ def dual_softmax_mutual_nearest_neighbours(
     mutual = (torch.gather(by_col, 2, best_b[:, :, None])[:, :, 0]
               == torch.gather(by_col.amax(1), 1, best_b))  # [B, N]
     e_best = torch.gather(e, 2, best_b[:, :, None])[:, :, 0]  # [B, N]
-    prob = (e_best / rows.clamp_min(tiny)) * (e_best / torch.gather(cols, 1, best_b).clamp_min(tiny))
+    col_best = torch.gather(cols, 1, best_b)  # [B, N]
+    prob = (e_best / rows.clamp_min(tiny)) * (e_best / col_best.clamp_min(tiny))
     keep = mutual & (prob > (0.0 if threshold is None else threshold))
     batch, idx_a = torch.nonzero(keep, as_tuple=True)
     return batch, idx_a, best_b[batch, idx_a]
