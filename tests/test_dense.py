@@ -39,6 +39,7 @@ from stdloc.localize.dense import (
     valid_depth_mask,
 )
 from stdloc.localize.pnp import DENSE_RANSAC
+from stdloc.ops import as_batch
 from stdloc.render import render
 
 FINE = 160
@@ -406,9 +407,9 @@ def test_triangle_downsample_equals_antialiased_interpolation(factor: int) -> No
     x = torch.randn(2, 5, 6 * factor, 7 * factor, generator=g)
     ref = F.interpolate(x, size=(6, 7), mode="bilinear", align_corners=False, antialias=True)
     assert torch.allclose(triangle_downsample(x, factor), ref, atol=1e-6)
-    # a channels-last [D, H, W] view with a batch axis added (as the dense stage passes it)
+    # a channels-last [D, H, W] view batched as the dense stage passes it
     hwd = torch.randn(6 * factor, 7 * factor, 16, generator=g)
-    view = hwd.permute(2, 0, 1)[None]
+    view = as_batch(hwd.permute(2, 0, 1))
     ref = F.interpolate(view.contiguous(), size=(6, 7), mode="bilinear", align_corners=False,
                         antialias=True)
     assert torch.allclose(triangle_downsample(view, factor), ref, atol=1e-6)
@@ -418,7 +419,7 @@ def test_triangle_downsample_equals_antialiased_interpolation(factor: int) -> No
 
 
 def test_tensor_helpers_as_batch_and_normalize_channels() -> None:
-    from stdloc.ops import as_batch, normalize_channels
+    from stdloc.ops import normalize_channels
 
     hwd = torch.randn(12, 16, 8, generator=torch.Generator().manual_seed(0))
     x = hwd.permute(2, 0, 1)  # a channels-last [D, H, W] view

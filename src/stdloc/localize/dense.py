@@ -466,7 +466,8 @@ def triangle_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
     instead of ~7 ms, 2 threads).
 
     Args:
-        x: feature maps, ``H`` and ``W`` multiples of ``factor``. # [B, D, H, W]
+        x: feature maps, ``H`` and ``W`` multiples of ``factor`` (a single channels-last map:
+            batch it with :func:`stdloc.ops.as_batch`, not ``x[None]``). # [B, D, H, W]
         factor: integer downsampling factor.
 
     Returns:
@@ -477,8 +478,6 @@ def triangle_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
         raise ValueError(f"sides {H}x{W} are not multiples of the factor {factor}")
     if factor == 1:
         return x
-    if B == 1:
-        x = as_batch(x[0])  # a batch stride oneDNN takes for channels-last (see as_batch)
     t = torch.arange(-factor, 2 * factor, dtype=x.dtype, device=x.device)  # tap offsets
     w = (1 - (t - (factor - 1) / 2).abs() / factor).clamp_min(0)  # triangle at each centre
     taps = torch.nonzero(w).squeeze(1)
@@ -529,7 +528,7 @@ def dense_matches(
 
     # coarse level: bilinear downsampling of the fine maps (cropped to whole cells)
     def coarse(x: torch.Tensor) -> torch.Tensor:
-        x = x[None, :, :Hc * f, :Wc * f]
+        x = as_batch(x[:, :Hc * f, :Wc * f])  # channels-last stays so (see as_batch)
         if config.coarse_antialias:
             x = triangle_downsample(x, f)[0]
         else:
