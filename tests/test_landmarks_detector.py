@@ -30,6 +30,7 @@ from stdloc.geometry import look_at, pose_errors, project_points
 from stdloc.landmarks import LandmarkFormatError, Landmarks, load_landmarks, save_landmarks
 from stdloc.localize.sparse import SparseConfig, localize_sparse, match_landmarks, refine_keypoints
 from stdloc.mapping.detector import (
+    DetectorTargets,
     DetectorTrainConfig,
     balanced_bce,
     detector_targets,
@@ -887,6 +888,13 @@ def test_detector_targets_visible_occluded_and_masked(device: torch.device):
     expected2 = torch.zeros(9, 12, dtype=torch.bool)
     expected2[4, 8] = expected2[4, 5] = True
     assert torch.equal(both[1], expected2)
+    # held as the positive pixels' flat indices; slices and the positive fraction
+    assert isinstance(both, DetectorTargets)
+    assert both.indices[1].tolist() == [4 * 12 + 5, 4 * 12 + 8]
+    assert both.indices[1].dtype == torch.int32 and both.sizes == [(9, 12)] * 2
+    assert torch.equal(both[1:][0], expected2) and len(both[1:]) == 1
+    assert both.positive_fraction() == pytest.approx(3 / (2 * 9 * 12))
+    assert both[0].data_ptr() != both[0].data_ptr()  # built when indexed, not held
 
 
 # -- match_landmarks -----------------------------------------------------------------------------

@@ -483,8 +483,8 @@ def test_reference_map_is_complete_and_loadable(reference_map: Path) -> None:
 
 def test_feature_targets_are_cached_on_disk(reference_map: Path, tiny_synthetic_dataset: Path,
                                             alike_t: DenseExtractor) -> None:
-    files = sorted((reference_map / CACHE_DIR).rglob("*.npy"))
-    assert len(files) == 16 + 6
+    assert len(list((reference_map / CACHE_DIR / "features-alike-t").glob("*.npy"))) == 16 + 6
+    assert len(list((reference_map / CACHE_DIR / "images").glob("*.npy"))) == 16 + 6
     views = load_views(load_synthetic(tiny_synthetic_dataset).split("train")[:3], None)
 
     class Exploding(torch.nn.Module):
@@ -524,15 +524,45 @@ def test_views_hold_uint8_pixels_on_the_host(tiny_synthetic_dataset: Path) -> No
     expected = np.asarray(Image.open(frame.image_path).convert("RGB"), np.float32) / 255.0
     assert torch.equal(view.image, torch.from_numpy(expected))  # exactly the old float image
     assert torch.equal(view.image_on("cpu"), view.image)
+    assert view.in_memory
 
 
-def test_memory_estimate_refuses_what_cannot_fit(tiny_synthetic_dataset: Path,
+def test_views_with_a_cache_read_their_pixels_from_disk(tmp_path: Path,
+                                                        tiny_synthetic_dataset: Path) -> None:
+    frames = load_synthetic(tiny_synthetic_dataset).split("train")[:2]
+    held = load_views(frames, 40)
+    cached = load_views(frames, 40, tmp_path)
+    files = sorted((tmp_path / "images").glob("*.npy"))
+    assert len(files) == 2 and not cached[0].in_memory and cached[0].source in files
+    for a, b in zip(held, cached, strict=True):
+        assert torch.equal(a.pixels, b.pixels) and b.pixels.dtype == torch.uint8
+        assert (a.camera.width, a.camera.fx) == (b.camera.width, b.camera.fx)
+    assert cached[0].pixels.data_ptr() != cached[0].pixels.data_ptr()  # a fresh read each time
+    # a second load reuses the files (same paths, not rewritten)
+    first = cached[0].source
+    stamp = first.stat().st_mtime_ns
+    again = load_views(frames, 40, tmp_path)
+    assert again[0].source == first and first.stat().st_mtime_ns == stamp
+    # another working size is another file; a damaged file is rewritten on load, a missing
+    # one at use is a clear error
+    assert load_views(frames[:1], 20, tmp_path)[0].source not in files
+    first.write_bytes(b"not a npy file")
+    assert torch.equal(load_views(frames, 40, tmp_path)[0].pixels, held[0].pixels)
+    cached[1].source.unlink()
+    with pytest.raises(RuntimeError, match=r"cached image of view .* is missing or damaged"):
+        cached[1].pixels
+
+
+def test_memory_estimate_refuses_what_cannot_fit(tiny_synthetic_dataset: Path, tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     from stdloc.mapping import views as views_mod
 
     views = load_views(load_synthetic(tiny_synthetic_dataset).split("train"), None)
     est = mapping_memory(views, 64, 3000)
-    assert est["images"] == 16 * 80 * 60 * 3 and est["detector_targets"] == 16 * 80 * 60
+    assert est["images"] == 16 * 80 * 60 * 3 and est["detector_targets"] == 16 * 80 * 60 // 5
+    # views read from a cache hold no images
+    assert mapping_memory(load_views(load_synthetic(tiny_synthetic_dataset).split("train"),
+                                     None, tmp_path), 64, 3000)["images"] == 0
     assert est["gaussians"] == 3000 * 5 * (59 + 64) * 16
     monkeypatch.setattr(views_mod, "_available_host_bytes", lambda: 10**12)
     check_memory(est, torch.device("cpu"))

@@ -3,7 +3,8 @@
 Targets: for every training view, a binary map at the feature resolution with 1 at the
 feature pixel containing the projected centre of each landmark visible in that view
 (occlusion tested against the rendered depth with
-:func:`stdloc.mapping.landmarks.visible_points`) and 0 elsewhere.
+:func:`stdloc.mapping.landmarks.visible_points`) and 0 elsewhere, held as the indices of its
+positive pixels (:class:`DetectorTargets`), so thousands of views take a few MB.
 
 Loss: binary cross-entropy on the logits. Positives are a few percent of the pixels at most
 (2,000 visible landmarks in a 640x480 map are 0.7 %), so an unweighted BCE learns to say "no"
@@ -21,9 +22,9 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import torch
 import torch.nn.functional as F
@@ -38,7 +39,8 @@ from stdloc.mapping.landmarks import visible_points
 from stdloc.mapping.views import target_sizes
 from stdloc.render import render
 
-__all__ = ["DetectorTrainConfig", "balanced_bce", "detector_targets", "train_detector"]
+__all__ = ["DetectorTargets", "DetectorTrainConfig", "balanced_bce", "detector_targets",
+           "train_detector"]
 
 logger = logging.getLogger(__name__)
 
@@ -82,12 +84,53 @@ class DetectorTrainConfig(ConfigDict):
             raise ValueError(f"DetectorTrainConfig.pos_weight must be > 0 or None, got "
                              f"{self.pos_weight}")
 
-
-
     def net_config(self, in_dim: int) -> DetectorConfig:
         """The detector architecture/inference config for descriptors of dimension ``in_dim``."""
         return DetectorConfig(in_dim=in_dim, hidden=self.hidden, nms_radius=self.nms_radius,
                               max_keypoints=self.max_keypoints)
+
+
+class DetectorTargets(Sequence[torch.Tensor]):
+    """Binary target maps held as the flat indices of their positive pixels (host).
+
+    Indexing gives one view's dense map, a new tensor # [h, w] bool.
+
+    Attributes:
+        indices: per view, the positive pixels ``y * w + x``, sorted, unique. # [K] int32
+        sizes: per view, the map's ``(h, w)``.
+    """
+
+    def __init__(self, indices: Sequence[torch.Tensor], sizes: Sequence[tuple[int, int]]) -> None:
+        if len(indices) != len(sizes):
+            raise ValueError(f"DetectorTargets: {len(indices)} index sets but {len(sizes)} sizes")
+        self.indices = list(indices)
+        self.sizes = [(int(h), int(w)) for h, w in sizes]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @overload
+    def __getitem__(self, index: int) -> torch.Tensor: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> DetectorTargets: ...
+
+    def __getitem__(self, index: int | slice) -> torch.Tensor | DetectorTargets:
+        if isinstance(index, slice):
+            return DetectorTargets(self.indices[index], self.sizes[index])
+        h, w = self.sizes[index]
+        target = torch.zeros(h * w, dtype=torch.bool)
+        target[self.indices[index].long()] = True
+        return target.view(h, w)
+
+    def __iter__(self) -> Iterator[torch.Tensor]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def positive_fraction(self) -> float:
+        """Positive pixels over all pixels, over every view."""
+        pixels = sum(h * w for h, w in self.sizes)
+        return sum(len(i) for i in self.indices) / max(pixels, 1)
 
 
 @torch.no_grad()
@@ -108,12 +151,12 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
             landmarks on excluded pixels are not targets.
 
     Returns:
-        One map per view, on the host (bool, one byte per feature pixel, so thousands of
-        views fit). # [h, w] bool
+        The maps of every view, on the host, as positive-pixel indices (indexing gives
+        one map # [h, w] bool).
     """
     device = gaussians.means.device
     points = torch.from_numpy(landmarks.positions).float().to(device)
-    out = []
+    indices = []
     for i, (cam, (h, w)) in enumerate(zip(cameras, feature_sizes, strict=True)):
         r = render(gaussians, cam, backend=config.backend, render_features=False)
         visible, uv = visible_points(points, cam, r.depth, r.alpha,
@@ -127,10 +170,9 @@ def detector_targets(gaussians: FeatureGaussians, landmarks: Landmarks,
         ij = (uv[visible] / stride).floor().long()
         ij[:, 0].clamp_(0, w - 1)
         ij[:, 1].clamp_(0, h - 1)
-        target = torch.zeros(h, w, dtype=torch.bool, device=device)
-        target[ij[:, 1], ij[:, 0]] = True
-        out.append(target.cpu())  # the training loop moves each batch to its device
-    return out
+        flat = torch.unique(ij[:, 1] * w + ij[:, 0])  # sorted
+        indices.append(flat.int().cpu())  # the training loop moves each batch to its device
+    return DetectorTargets(indices, feature_sizes)
 
 
 def balanced_bce(logits: torch.Tensor, target: torch.Tensor,
@@ -156,7 +198,8 @@ def train_detector(features: Sequence[torch.Tensor], targets: Sequence[torch.Ten
 
     Args:
         features: descriptor maps of the training views. # [h, w, D] each (float16 or 32)
-        targets: their binary targets (:func:`detector_targets`). # [h, w] each
+        targets: their binary targets (:func:`detector_targets`; any sequence of maps
+            # [h, w] each, read one batch at a time).
         config: the training settings.
         progress: show a progress bar with the loss.
         device: where to train.
@@ -176,18 +219,18 @@ def train_detector(features: Sequence[torch.Tensor], targets: Sequence[torch.Ten
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, config.steps) / config.steps)))
-    # one feature map at a time (a FeatureTargets reads its file when indexed); the targets
-    # are held as bool
-    y_all = [t.bool() for t in targets]
+    # one batch at a time: a FeatureTargets reads its files when indexed, DetectorTargets
+    # builds its maps
     sizes = target_sizes(features)
-    positive_fraction = float(sum(float(t.sum()) for t in y_all)
-                              / sum(t.numel() for t in y_all))
+    positive_fraction = (targets.positive_fraction() if isinstance(targets, DetectorTargets)
+                         else float(sum(int(t.sum()) for t in targets)
+                                    / sum(t.numel() for t in targets)))
     t0 = time.perf_counter()
     model.train()
     loss_value = float("nan")
     bar = tqdm(range(config.steps), desc="detector", disable=not progress, leave=False)
     for step in bar:
-        batch = torch.randint(len(y_all), (config.batch_size,), generator=gen).tolist()
+        batch = torch.randint(len(targets), (config.batch_size,), generator=gen).tolist()
         loss = torch.zeros((), device=device)
         groups: dict[tuple[int, ...], list[int]] = {}
         for b in batch:  # one forward per image size
@@ -195,7 +238,7 @@ def train_detector(features: Sequence[torch.Tensor], targets: Sequence[torch.Ten
         for members in groups.values():
             x = torch.stack([features[b].to(device).permute(2, 0, 1).float()
                              for b in members])
-            y = torch.stack([y_all[b][None] for b in members]).to(device).float()
+            y = torch.stack([targets[b][None] for b in members]).to(device).float()
             loss = loss + balanced_bce(model(x), y, config.pos_weight) * len(members)
         loss = loss / len(batch)
         opt.zero_grad(set_to_none=True)

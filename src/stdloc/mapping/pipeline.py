@@ -175,7 +175,8 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
     gaussians = loaded.gaussians
     gs_stage = loaded.stage("gaussians")
     extractor = create_extractor(loaded.extractor_name, device=device)
-    views = load_views(scene.split("train"), gs_stage["config"].get("longest_edge"))
+    views = load_views(scene.split("train"), gs_stage["config"].get("longest_edge"),
+                       map_dir / CACHE_DIR)
     targets = compute_feature_targets(extractor, views, map_dir / CACHE_DIR, progress)
     cameras = [v.camera for v in views]
     if redo_lm:

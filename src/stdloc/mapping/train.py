@@ -6,11 +6,12 @@ cloud into a map directory holding ``gaussians.ply`` and ``map.json``
 
 What happens, in order:
 
-1. Train images (and at most 50 evenly spaced test images) are loaded once as uint8 on the
-   host and resized to the working resolution (:attr:`GaussianTrainConfig.longest_edge`)
-   with their K rescaled (:meth:`Camera.with_longest_edge`); each step moves only its own
-   view to the training device (:mod:`stdloc.mapping.views`). The estimated peak memory is
-   logged first, and a run that cannot fit is refused with advice.
+1. Train images (and at most 50 evenly spaced test images) are loaded once as uint8,
+   resized to the working resolution (:attr:`GaussianTrainConfig.longest_edge`) with their
+   K rescaled (:meth:`Camera.with_longest_edge`) and written to ``MAP_DIR/cache/images``
+   (held on the host with ``cache_features=False``); each step reads its own view back and
+   moves only that one to the training device (:mod:`stdloc.mapping.views`). The estimated
+   peak memory is logged first, and a run that cannot fit is refused with advice.
 2. The extractor's feature map of every image is computed once at that resolution and
    written as float16 to ``MAP_DIR/cache/`` (where a resumed run finds them; removed with
    the checkpoints unless ``keep_feature_cache``); training reads one map per step back from
@@ -557,8 +558,10 @@ def train_gaussians(
         config: the training configuration.
         extractor: the dense extractor to use (default: ``create_extractor(config.extractor)``,
             pretrained); its name must equal ``config.extractor``.
-        cache_features: also keep the extracted feature maps on disk under
-            ``map_dir/cache`` while training, so a resumed run does not extract again.
+        cache_features: keep the resized images and the extracted feature maps on disk
+            under ``map_dir/cache`` while training, each step reading its own back (host
+            memory then does not grow with the views), so a resumed run does not extract
+            again. False: both held in memory.
         keep_feature_cache: keep that cache once the map is complete (it holds
             ``views x h x w x D`` float16 values: ~200 MB for the demo room, far more for
             real scenes, so it is removed by default, with the checkpoints).
@@ -590,8 +593,10 @@ def train_gaussians(
         raise ValueError(f"scene {scene.root} has no training frames")
     device = torch.device(device)
     extractor = _resolve_extractor(config, extractor, device)
-    views = load_views(train_frames, config.longest_edge)
-    test_views = load_views(_evenly_spaced(test_frames, _QUERY_EVAL_VIEWS), config.longest_edge)
+    cache_dir = map_dir / CACHE_DIR if cache_features else None
+    views = load_views(train_frames, config.longest_edge, cache_dir)
+    test_views = load_views(_evenly_spaced(test_frames, _QUERY_EVAL_VIEWS), config.longest_edge,
+                            cache_dir)
     center, extent = camera_extent([v.camera for v in views])
     logger.info("%d train / %d test views at %s, camera extent %.3f, %d SfM points", len(views),
                 len(test_views), sorted({(v.camera.width, v.camera.height) for v in views}),
@@ -600,7 +605,6 @@ def train_gaussians(
                   else config.num_random_points)
     check_memory(mapping_memory(views, extractor.descriptor_dim, num_points), device)
     map_dir.mkdir(parents=True, exist_ok=True)
-    cache_dir = map_dir / CACHE_DIR if cache_features else None
     t_feat = time.perf_counter()
     targets = compute_feature_targets(extractor, views, cache_dir, progress)
     feature_seconds = time.perf_counter() - t_feat

@@ -1,8 +1,10 @@
 """Training views and their feature targets, with memory bounded by one view at a time.
 
-* :class:`TrainView`: one image at the working resolution, kept as **uint8 on the host**
-  (4x smaller than float32; :attr:`TrainView.image` gives float32 in [0, 1] on demand). A
-  training step moves only its own view to the training device.
+* :class:`TrainView`: one image at the working resolution as **uint8** (4x smaller than
+  float32; :attr:`TrainView.image` gives float32 in [0, 1] on demand), held on the host or,
+  with a cache folder, in a ``.npy`` file there read back when the view is used, so the
+  host holds the images of a step only, however many views there are. A training step
+  moves only its own view to the training device.
 * :func:`compute_feature_targets`: the extractor's feature map of every view, computed once.
   With a cache folder the maps are written there as float16 ``.npy`` files and returned as
   :class:`FeatureTargets`, a sequence that reads one map from disk when indexed, so the
@@ -48,7 +50,8 @@ class TrainView:
     Attributes:
         name: frame name.
         camera: intrinsics rescaled to the working resolution and the pose.
-        pixels: RGB on the host. # [H, W, 3] uint8
+        source: the RGB pixels on the host # [H, W, 3] uint8, or the ``.npy`` file holding
+            them (:func:`load_views` with a cache folder), read at each use.
         image_path: the source file (the feature-cache key).
         mask: valid pixels (None: all), from the frame's mask file; excluded pixels do not
             enter the RGB and feature losses nor the detector targets. # [H, W] bool
@@ -56,9 +59,26 @@ class TrainView:
 
     name: str
     camera: Camera
-    pixels: torch.Tensor
+    source: torch.Tensor | Path
     image_path: Path
     mask: torch.Tensor | None = None
+
+    @property
+    def in_memory(self) -> bool:
+        """Whether the pixels are held in memory (else read from :attr:`source` at each use)."""
+        return isinstance(self.source, torch.Tensor)
+
+    @property
+    def pixels(self) -> torch.Tensor:
+        """RGB on the host. # [H, W, 3] uint8"""
+        if isinstance(self.source, torch.Tensor):
+            return self.source
+        pixels = _read_npy(self.source, np.uint8, (self.camera.height, self.camera.width, 3))
+        if pixels is None:
+            raise RuntimeError(f"{self.source}: the cached image of view {self.name!r} is "
+                               "missing or damaged (it was written when the views were "
+                               "loaded); rerun the stage to load it again")
+        return pixels
 
     @property
     def image(self) -> torch.Tensor:
@@ -84,12 +104,23 @@ def _load_pixels(frame: Frame, camera: Camera) -> torch.Tensor:
     return torch.from_numpy(np.array(im, dtype=np.uint8))
 
 
-def load_views(frames: Sequence[Frame], longest_edge: int | None) -> list[TrainView]:
-    """Load and resize every frame's image once (uint8, host), with K rescaled to match.
+def _cached_pixels(frame: Frame, camera: Camera, cache_dir: Path) -> Path:
+    """The ``.npy`` file holding ``frame``'s uint8 image at ``camera``'s size, written if absent."""
+    path = _cache_path(cache_dir, "images", frame.name, camera, Path(frame.image_path))
+    if not _npy_matches(path, np.uint8, (camera.height, camera.width, 3)):
+        _write_npy(path, _load_pixels(frame, camera).numpy())
+    return path
+
+
+def load_views(frames: Sequence[Frame], longest_edge: int | None,
+               cache_dir: Path | None = None) -> list[TrainView]:
+    """Load and resize every frame's image once (uint8), with K rescaled to match.
 
     Args:
         frames: the frames (any split).
         longest_edge: working resolution (None: native).
+        cache_dir: where to keep the resized images as ``.npy`` files (reused when present);
+            the views then read them at each use instead of holding them. None: in memory.
 
     Returns:
         One :class:`TrainView` per frame, in order.
@@ -101,7 +132,9 @@ def load_views(frames: Sequence[Frame], longest_edge: int | None) -> list[TrainV
         cam = _working_camera(f.camera, longest_edge)
         mask = (load_mask(f, (cam.width, cam.height))
                 if getattr(f, "mask_path", None) is not None else None)
-        views.append(TrainView(f.name, cam, _load_pixels(f, cam), Path(f.image_path), mask))
+        source = (_load_pixels(f, cam) if cache_dir is None
+                  else _cached_pixels(f, cam, cache_dir))
+        views.append(TrainView(f.name, cam, source, Path(f.image_path), mask))
     return views
 
 
@@ -129,27 +162,50 @@ def masked_prediction(pred: torch.Tensor, target: torch.Tensor,
 # -- feature targets ------------------------------------------------------------------------------
 
 
-def _cache_path(cache_dir: Path, view: TrainView, extractor_name: str) -> Path:
-    """Cache file of one view's features: keyed by name, size, extractor and file stamp."""
-    st = view.image_path.stat()
-    key = (f"{view.name}|{view.camera.width}x{view.camera.height}|{extractor_name}|"
-           f"{st.st_size}|{st.st_mtime_ns}")
+def _cache_path(cache_dir: Path, kind: str, name: str, camera: Camera,
+                image_path: Path) -> Path:
+    """Cache file of one view: keyed by name, working size, ``kind`` and the file's stamp."""
+    st = image_path.stat()
+    key = f"{name}|{camera.width}x{camera.height}|{kind}|{st.st_size}|{st.st_mtime_ns}"
     digest = hashlib.sha1(key.encode()).hexdigest()[:20]
-    return cache_dir / f"features-{extractor_name}" / f"{digest}.npy"
+    return cache_dir / kind / f"{digest}.npy"
 
 
-def _read_cached(path: Path, shape: tuple[int, int, int] | None) -> torch.Tensor | None:
-    """A cached float16 feature map, or None if absent or of the wrong shape."""
+def _feature_cache_path(cache_dir: Path, view: TrainView, extractor_name: str) -> Path:
+    """Cache file of one view's features (one folder per extractor)."""
+    return _cache_path(cache_dir, f"features-{extractor_name}", view.name, view.camera,
+                       view.image_path)
+
+
+def _npy_matches(path: Path, dtype: type, shape: tuple[int, ...]) -> bool:
+    """Whether ``path`` is a ``.npy`` file of this dtype and shape (its header only is read)."""
+    if not path.is_file():
+        return False
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError):
+        return False
+    return arr.dtype == dtype and arr.shape == shape
+
+
+def _read_npy(path: Path, dtype: type, shape: tuple[int, ...] | None) -> torch.Tensor | None:
+    """A cached array of this dtype (and shape, unless None), or None if absent or wrong."""
     if not path.is_file():
         return None
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError):
-        logger.warning("ignoring unreadable feature cache file %s", path)
+        logger.warning("ignoring unreadable cache file %s", path)
         return None
-    if arr.dtype != np.float16 or arr.ndim != 3 or (shape is not None and arr.shape != shape):
+    if arr.dtype != dtype or (shape is not None and arr.shape != shape):
         return None
     return torch.from_numpy(arr)
+
+
+def _read_cached(path: Path, shape: tuple[int, int, int] | None) -> torch.Tensor | None:
+    """A cached float16 feature map, or None if absent or of the wrong shape."""
+    feats = _read_npy(path, np.float16, shape)
+    return feats if feats is None or feats.ndim == 3 else None
 
 
 def _write_npy(path: Path, array: np.ndarray) -> None:
@@ -239,8 +295,9 @@ def compute_feature_targets(
     for view in tqdm(views, desc="features", disable=not progress, leave=False):
         shape = (math.ceil(view.camera.height / stride), math.ceil(view.camera.width / stride),
                  dim)
-        path = _cache_path(cache_dir, view, extractor.name) if cache_dir is not None else None
-        if path is not None and path.is_file() and _read_cached(path, shape) is not None:
+        path = (_feature_cache_path(cache_dir, view, extractor.name)
+                if cache_dir is not None else None)
+        if path is not None and _npy_matches(path, np.float16, shape):
             hits += 1
         else:
             feats = _extract(extractor, view.image)
@@ -273,16 +330,18 @@ def mapping_memory(views: Sequence[TrainView], feature_dim: int, num_points: int
                    growth: float = 5.0) -> dict[str, Any]:
     """Estimated peak memory of training on ``views`` (bytes, rounded).
 
-    ``host``: the uint8 images, one float32 image and feature map in flight and the
-    detector targets (bool); ``gaussians``: ``num_points x growth`` Gaussians (densification
+    ``host``: the uint8 images held in memory (none when the views read them from a cache
+    folder), one float32 image and feature map in flight and the detector targets (an int32
+    index per landmark projection, counted as one per 20 feature pixels, more than the
+    scenes seen so far have); ``gaussians``: ``num_points x growth`` Gaussians (densification
     grew the demo room's 20k points 5x) with 59 + D float32 values each, their gradients
     and Adam state, on the training device. A rough guide, not a bound.
     """
     pixels = sum(v.camera.width * v.camera.height for v in views)
     largest = max((v.camera.width * v.camera.height for v in views), default=0)
-    images = 3 * pixels
+    images = sum(3 * v.camera.width * v.camera.height for v in views if v.in_memory)
     in_flight = largest * (3 * 4 + feature_dim * (2 + 4 * 3))  # image, target, render, grads
-    detector_targets = pixels  # bool, at most one per pixel (stride 1)
+    detector_targets = 4 * pixels // 20
     gaussians = int(num_points * growth) * (59 + feature_dim) * _TRAIN_BYTES
     return {"images": images, "in_flight": in_flight, "detector_targets": detector_targets,
             "gaussians": gaussians, "host": images + in_flight + detector_targets,
