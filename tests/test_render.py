@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -273,6 +274,31 @@ def test_native_projection_matches_torch_including_fov_clamp():
         assert torch.allclose(a[vis], b[vis], rtol=1e-10, atol=1e-12)
     for a, b in zip(gt, gc, strict=True):
         assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * a.abs().max())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_tile_binning_equals_torch(dtype):
+    """Same per-tile lists, same front-to-back order (ties in depth by index), culled and
+    off-screen Gaussians left out."""
+    from stdloc.render.cpu_backend import bin_tiles_cpu
+    from stdloc.render.projection import bin_tiles, project_gaussians
+
+    cam = camera(70, 50)
+    gs = random_gaussians(600, 1, dtype=dtype, spread=3.0, log_scale=-1.8)
+    with torch.no_grad():
+        p = project_gaussians(gs.means, gs.quats, gs.log_scales.exp(),
+                              torch.as_tensor(cam.K, dtype=dtype),
+                              torch.as_tensor(cam.w2c, dtype=dtype), 70, 50)
+    p.depths[::7] = p.depths[3]  # ties: broken by index in both
+    assert p.visible.sum() > 100 and (~p.visible).sum() > 50
+    ranges, lists = bin_tiles(p)
+    ranges_c, lists_c = bin_tiles_cpu(p)
+    assert ranges_c.dtype == lists_c.dtype == torch.long
+    assert torch.equal(ranges, ranges_c) and torch.equal(lists, lists_c)
+    assert len(lists) > 2 * int(p.visible.sum())  # many Gaussians cover several tiles
+    nothing = dataclasses.replace(p, radii=torch.zeros_like(p.radii))
+    ranges_0, lists_0 = bin_tiles_cpu(nothing)
+    assert torch.equal(ranges_0, torch.zeros(5 * 4 + 1, dtype=torch.long)) and len(lists_0) == 0
 
 
 def test_fused_normalize_matches_functional_normalize():

@@ -222,13 +222,16 @@ def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,
                backend: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Bin and composite with the torch or native backend (``rgb_background``: behind the
     first three channels; None: no colour channels). -> # [H, W, C], # [H, W]"""
-    ranges, tile_gaussians = bin_tiles(proj)
-    bg = torch.zeros(colors.shape[1], dtype=colors.dtype, device=colors.device)
-    if rgb_background is not None:
-        bg[:3] = rgb_background
     if backend == "cpu":
+        from stdloc.render.cpu_backend import bin_tiles_cpu as binning
         from stdloc.render.cpu_backend import rasterize_cpu as fn
     else:
         from stdloc.render.torch_backend import rasterize_torch as fn
+
+        binning = bin_tiles
+    ranges, tile_gaussians = binning(proj)
+    bg = torch.zeros(colors.shape[1], dtype=colors.dtype, device=colors.device)
+    if rgb_background is not None:
+        bg[:3] = rgb_background
     return fn(proj.means2d, proj.conics, colors, opacities, ranges, tile_gaussians,
               width, height, tile_size, bg)

@@ -18,8 +18,8 @@ import torch
 
 from stdloc.render.projection import Projected
 
-__all__ = ["NativeBuildError", "load_extension", "native_available", "project_cpu",
-           "rasterize_cpu"]
+__all__ = ["NativeBuildError", "bin_tiles_cpu", "load_extension", "native_available",
+           "project_cpu", "rasterize_cpu"]
 
 log = logging.getLogger(__name__)
 _SOURCES = [Path(__file__).parent / "csrc" / name
@@ -28,6 +28,22 @@ _SOURCES = [Path(__file__).parent / "csrc" / name
 
 class NativeBuildError(RuntimeError):
     """The native CPU kernel could not be compiled or loaded."""
+
+
+def _cpu_flags() -> list[str]:
+    """``-mavx2 -mfma`` where this CPU has both (x86-64 Linux), else nothing.
+
+    The compositing loops then run 8 floats wide (~10 % faster renders). The flags are part
+    of the build command, so on a machine whose CPU lacks them a cached build made elsewhere
+    is rebuilt (ninja tracks the command), not loaded.
+    """
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return []
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                  if line.startswith("flags")), [])
+    return ["-mavx2", "-mfma"] if {"avx2", "fma"} <= set(flags) else []
 
 
 @functools.lru_cache(maxsize=1)
@@ -41,7 +57,7 @@ def load_extension() -> ModuleType:
         module = cpp_extension.load(
             name="stdloc_rasterize_cpu",
             sources=[str(p) for p in _SOURCES],
-            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"],
+            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp", *_cpu_flags()],
             extra_ldflags=["-fopenmp"],  # at::parallel_for is serial without OpenMP
             verbose=False,
         )
@@ -147,3 +163,12 @@ def project_cpu(
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     return Projected(means2d, conics, depths, radii, rects, tiles_x, tiles_y)
+
+
+def bin_tiles_cpu(proj: Projected) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native equivalent of :func:`stdloc.render.projection.bin_tiles` (same output: one
+    sort by depth, then a counting sort by tile). -> # [T + 1] int64, # [L] int64"""
+    ranges, gaussians = load_extension().bin_tiles(
+        proj.rects.to(torch.int32), proj.depths.detach(), proj.radii.to(torch.int32),
+        proj.tiles_x, proj.tiles_y)
+    return ranges, gaussians

@@ -12,6 +12,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -145,7 +146,20 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     int32_t* rec = rects.data_ptr<int32_t>();
     at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
       for (int64_t i = begin; i < end; ++i) {
-        const Fwd f = forward_one(mu + 3 * i, q + 4 * i, s + 3 * i, cam);
+        const scalar_t* m = mu + 3 * i;
+        const double z = cam.R[6] * m[0] + cam.R[7] * m[1] + cam.R[8] * m[2] + cam.t[2];
+        if (!(z > cam.near && z < cam.far)) {
+          // culled by depth (often half a room's map): its radius and rectangle stay 0 and
+          // nothing reads its conic, so the covariance is not computed
+          dep[i] = scalar_t(z);
+          for (int k = 0; k < 2; ++k)
+            m2[2 * i + k] = scalar_t((k ? cam.fy : cam.fx) *
+                                         (cam.R[3 * k] * m[0] + cam.R[3 * k + 1] * m[1] +
+                                          cam.R[3 * k + 2] * m[2] + cam.t[k]) +
+                                     (k ? cam.cy : cam.cx));
+          continue;
+        }
+        const Fwd f = forward_one(m, q + 4 * i, s + 3 * i, cam);
         dep[i] = scalar_t(f.tcam[2]);
         const double zs = (f.tcam[2] > cam.near && f.tcam[2] < cam.far) ? f.tcam[2] : 1.0;
         const double u = cam.fx * f.tcam[0] / zs + cam.cx, v = cam.fy * f.tcam[1] / zs + cam.cy;
@@ -271,9 +285,64 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   return {g_means, g_quats, g_scales};
 }
 
+// Per-tile lists of the visible Gaussians, front to back: the native twin of
+// stdloc.render.projection.bin_tiles with the same output. A Gaussian is visible when its
+// radius is positive and its tile rectangle is not empty. One sort of the visible Gaussians
+// by (depth, index), then a counting sort by tile, which keeps that order inside each tile.
+template <typename scalar_t>
+std::vector<torch::Tensor> bin_tiles_impl(const torch::Tensor& rects, const torch::Tensor& depths,
+                                          const torch::Tensor& radii, int64_t tiles_x,
+                                          int64_t tiles_y) {
+  const int64_t n = rects.size(0), n_tiles = tiles_x * tiles_y;
+  const int32_t* rec = rects.data_ptr<int32_t>();
+  const int32_t* rad = radii.data_ptr<int32_t>();
+  const scalar_t* dep = depths.data_ptr<scalar_t>();
+  std::vector<std::pair<scalar_t, int64_t>> order;
+  order.reserve(size_t(n));
+  for (int64_t i = 0; i < n; ++i) {
+    const int32_t* r = rec + 4 * i;
+    if (rad[i] > 0 && r[2] > r[0] && r[3] > r[1]) order.emplace_back(dep[i], i);
+  }
+  std::sort(order.begin(), order.end());  // by depth, ties by index: a stable argsort
+  auto ranges = torch::zeros({n_tiles + 1}, torch::dtype(torch::kLong));
+  int64_t* rg = ranges.data_ptr<int64_t>();
+  for (const auto& o : order) {
+    const int32_t* r = rec + 4 * o.second;
+    for (int32_t ty = r[1]; ty < r[3]; ++ty)
+      for (int32_t tx = r[0]; tx < r[2]; ++tx) ++rg[ty * tiles_x + tx + 1];
+  }
+  for (int64_t t = 0; t < n_tiles; ++t) rg[t + 1] += rg[t];
+  auto gaussians = torch::empty({rg[n_tiles]}, torch::dtype(torch::kLong));
+  int64_t* out = gaussians.data_ptr<int64_t>();
+  std::vector<int64_t> cursor(rg, rg + n_tiles);
+  for (const auto& o : order) {
+    const int32_t* r = rec + 4 * o.second;
+    for (int32_t ty = r[1]; ty < r[3]; ++ty)
+      for (int32_t tx = r[0]; tx < r[2]; ++tx) out[cursor[ty * tiles_x + tx]++] = o.second;
+  }
+  return {ranges, gaussians};
+}
+
+std::vector<torch::Tensor> bin_tiles(torch::Tensor rects, torch::Tensor depths,
+                                     torch::Tensor radii, int64_t tiles_x, int64_t tiles_y) {
+  const int64_t n = rects.size(0);
+  TORCH_CHECK(rects.dim() == 2 && rects.size(1) == 4 && rects.scalar_type() == torch::kInt,
+              "rects must be [N, 4] int32");
+  TORCH_CHECK(depths.dim() == 1 && depths.size(0) == n, "depths must be [N]");
+  TORCH_CHECK(radii.dim() == 1 && radii.size(0) == n && radii.scalar_type() == torch::kInt,
+              "radii must be [N] int32");
+  rects = rects.contiguous(); depths = depths.contiguous(); radii = radii.contiguous();
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(depths.scalar_type(), "bin_tiles", [&] {
+    out = bin_tiles_impl<scalar_t>(rects, depths, radii, tiles_x, tiles_y);
+  });
+  return out;
+}
+
 }  // namespace
 
 void register_projection(pybind11::module& m) {
+  m.def("bin_tiles", &bin_tiles, "per-tile front-to-back Gaussian lists (CPU)");
   m.def("project_forward", &project_forward, "EWA projection forward (CPU)");
   m.def("project_backward", &project_backward, "EWA projection backward (CPU)");
 }

@@ -7,12 +7,15 @@
 //   stop before the Gaussian that would bring T below 1e-4
 //   out = sum_i alpha_i T_i c_i + T_final * background
 //
-// Speed-ups that do not change the result:
+// Speed-ups that do not change the result (beyond float rounding):
 //   * per tile row, only the Gaussians whose alpha >= 1/255 ellipse reaches that row are walked
 //     (the bound is conservative; every candidate is still tested exactly), and the forward
 //     splats each of them onto the pixels of the row its ellipse's x-extent reaches, instead
 //     of testing every candidate at every pixel (each pixel composites the same Gaussians
 //     in the same order);
+//   * the alphas of a candidate along its reach of a row are computed in one branch-free loop
+//     (vectorized), with a polynomial exp within 2 ulp of std::exp in float (the backward
+//     evaluates the same expressions);
 //   * tiles are interleaved over threads (at::parallel_for), a fixed assignment so that the
 //     backward's per-thread gradient sums are deterministic;
 //   * the backward replays compositing front to back with running sums in double, so no
@@ -20,8 +23,12 @@
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+#ifdef __AVX2__
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
+#include <bit>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -87,6 +94,32 @@ void row_candidates(const std::vector<Prim<scalar_t>>& prims, const int64_t* lis
   }
 }
 
+// exp(x) for x <= 0 in float without a library call, so that loops over pixels vectorize:
+// Cephes' expf (range reduction by ln 2, degree-5 polynomial, 2^n from the exponent bits),
+// within 2 ulp of std::exp on [-87, 0]. Double keeps std::exp.
+inline float exp_nonpositive(float x) {
+  x = std::max(x, -87.0f);
+  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  float r = x - n * 0.693359375f;
+  r = r + n * 2.12194440e-4f;
+  float y = 1.9875691500e-4f;
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * r * r + (r + 1.0f);
+  const int32_t bits = (int32_t(n) + 127) << 23;
+  return y * std::bit_cast<float>(bits);
+}
+inline double exp_nonpositive(double x) { return std::exp(x); }
+
+// The Gaussian's exponent at offset (dx, dy) from its centre.
+template <typename scalar_t>
+inline scalar_t power_at(const Prim<scalar_t>& p, scalar_t dx, scalar_t dy) {
+  return scalar_t(-0.5) * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy;
+}
+
 // Alpha of Gaussian p at pixel centre (px, py); returns false if it is skipped.
 template <typename scalar_t>
 inline bool eval_alpha(const Prim<scalar_t>& p, scalar_t px, scalar_t py, scalar_t& dx,
@@ -94,12 +127,71 @@ inline bool eval_alpha(const Prim<scalar_t>& p, scalar_t px, scalar_t py, scalar
   dx = p.mx - px;
   if (std::abs(dx) > p.ex) return false;
   dy = p.my - py;
-  const scalar_t power = scalar_t(-0.5) * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy;
+  const scalar_t power = power_at(p, dx, dy);
   if (power > 0 || power < p.pmin) return false;
-  g = std::exp(power);
+  g = exp_nonpositive(power);
   alpha = std::min(scalar_t(kAlphaMax), p.o * g);
   return alpha >= scalar_t(kAlphaMin);
 }
+
+// eval_alpha at the pixel centres xs[0..n) of row py: out[k] = the alpha, or 0 where
+// eval_alpha skips the pixel. xs and out hold at least n rounded up to 8 entries.
+template <typename scalar_t>
+inline void row_alphas(const Prim<scalar_t>& p, const scalar_t* __restrict__ xs, int64_t n,
+                       scalar_t py, scalar_t* __restrict__ out) {
+  for (int64_t k = 0; k < n; ++k) {
+    scalar_t dx, dy, g, alpha;
+    out[k] = eval_alpha(p, xs[k], py, dx, dy, g, alpha) ? alpha : scalar_t(0);
+  }
+}
+
+#ifdef __AVX2__
+// exp_nonpositive of 8 floats (the same operations, fused multiply-adds included).
+inline __m256 exp_nonpositive8(__m256 x) {
+  x = _mm256_max_ps(x, _mm256_set1_ps(-87.0f));
+  const __m256 n = _mm256_floor_ps(
+      _mm256_fmadd_ps(x, _mm256_set1_ps(1.44269504088896341f), _mm256_set1_ps(0.5f)));
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), x);
+  r = _mm256_fmadd_ps(n, _mm256_set1_ps(2.12194440e-4f), r);
+  __m256 y = _mm256_set1_ps(1.9875691500e-4f);
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.3981999507e-3f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(8.3334519073e-3f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(4.1665795894e-2f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.6666665459e-1f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(5.0000001201e-1f));
+  y = _mm256_fmadd_ps(_mm256_mul_ps(y, r), r, _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
+  const __m256i bits = _mm256_slli_epi32(
+      _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(y, _mm256_castsi256_ps(bits));
+}
+
+// row_alphas for float, 8 pixels at a time (the tail lanes are computed and ignored).
+template <>
+inline void row_alphas<float>(const Prim<float>& p, const float* __restrict__ xs, int64_t n,
+                              float py, float* __restrict__ out) {
+  const float dy = p.my - py;
+  const __m256 mx = _mm256_set1_ps(p.mx), ex = _mm256_set1_ps(p.ex);
+  const __m256 a = _mm256_set1_ps(p.a), b_dy = _mm256_set1_ps(p.b * dy);
+  const __m256 c_dy2 = _mm256_set1_ps(p.c * dy * dy), half = _mm256_set1_ps(-0.5f);
+  const __m256 zero = _mm256_setzero_ps(), pmin = _mm256_set1_ps(p.pmin);
+  const __m256 o = _mm256_set1_ps(p.o), amax = _mm256_set1_ps(float(kAlphaMax));
+  const __m256 amin = _mm256_set1_ps(float(kAlphaMin));
+  const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  for (int64_t k = 0; k < n; k += 8) {
+    const __m256 dx = _mm256_sub_ps(mx, _mm256_loadu_ps(xs + k));
+    // power = -0.5 (a dx^2 + c dy^2) - b dx dy, as power_at
+    const __m256 power = _mm256_fnmadd_ps(
+        b_dy, dx, _mm256_mul_ps(half, _mm256_fmadd_ps(_mm256_mul_ps(a, dx), dx, c_dy2)));
+    const __m256 alpha = _mm256_min_ps(
+        amax, _mm256_mul_ps(o, exp_nonpositive8(_mm256_min_ps(power, zero))));
+    __m256 keep = _mm256_cmp_ps(_mm256_and_ps(dx, abs_mask), ex, _CMP_LE_OQ);
+    keep = _mm256_and_ps(keep, _mm256_cmp_ps(power, zero, _CMP_LE_OQ));
+    keep = _mm256_and_ps(keep, _mm256_cmp_ps(power, pmin, _CMP_GE_OQ));
+    keep = _mm256_and_ps(keep, _mm256_cmp_ps(alpha, amin, _CMP_GE_OQ));
+    _mm256_storeu_ps(out + k, _mm256_and_ps(alpha, keep));
+  }
+}
+#endif
 
 template <typename scalar_t>
 inline double dot(const scalar_t* __restrict__ x, const scalar_t* __restrict__ y, int64_t n) {
@@ -138,9 +230,12 @@ void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colo
     const int64_t x_hi = std::min(x_lo + grid.tile, grid.width);
     const int64_t y_hi = std::min(y_lo + grid.tile, grid.height);
     const int64_t n_px = x_hi - x_lo;
-    std::vector<scalar_t> acc(n_px * C), T(n_px);
+    // row_alphas reads and writes whole blocks of 8 from any start in the row
+    const int64_t n_pad = 2 * ((n_px + 7) / 8 * 8);
+    std::vector<scalar_t> acc(n_px * C), T(n_px), xs(n_pad), alphas(n_pad);
     std::vector<int32_t> last(n_px);
     std::vector<char> done(n_px);
+    for (int64_t k = 0; k < n_pad; ++k) xs[k] = scalar_t(x_lo + k) + scalar_t(0.5);
     for (int64_t y = y_lo; y < y_hi; ++y) {
       const scalar_t py = scalar_t(y) + scalar_t(0.5);
       row_candidates(prims, list, ranges[tile], ranges[tile + 1], double(py), double(x_lo),
@@ -165,11 +260,12 @@ void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colo
           xb = std::min(xb, int64_t(std::ceil(reach_hi - 0.5)) + 1);
         }
         const scalar_t* __restrict__ col = colors + gi * C;
+        if (xa > xb) continue;
+        row_alphas(p, xs.data() + (xa - x_lo), xb - xa + 1, py, alphas.data());
         for (int64_t x = xa; x <= xb; ++x) {
           const int64_t k = x - x_lo;
-          if (done[k]) continue;
-          scalar_t dx, dy, g, alpha;
-          if (!eval_alpha(p, scalar_t(x) + scalar_t(0.5), py, dx, dy, g, alpha)) continue;
+          const scalar_t alpha = alphas[x - xa];
+          if (alpha == scalar_t(0) || done[k]) continue;
           const scalar_t test_T = T[k] * (scalar_t(1) - alpha);
           if (test_T < scalar_t(kTMin)) {
             done[k] = 1;
