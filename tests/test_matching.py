@@ -108,9 +108,12 @@ def test_top1() -> None:
 
 
 @pytest.mark.parametrize("threshold", [None, 0.05, 0.5])
-def test_fused_dual_softmax_mnn_equals_the_reference(threshold: float | None) -> None:
+@pytest.mark.parametrize("logit_bound", [None, 10.0, 100.0])
+def test_fused_dual_softmax_mnn_equals_the_reference(threshold: float | None,
+                                                     logit_bound: float | None) -> None:
     """The one-exp fused version gives exactly the matches of dual_softmax -> batched MNN,
-    with masked rows / columns, fully masked matrices and correlated (matchable) windows."""
+    with masked rows / columns, fully masked matrices and correlated (matchable) windows;
+    with or without the shift by the maxima (a bound of 10 skips it, 100 does not)."""
     g = _gen(7)
     B, N, M, D = 40, 64, 256, 32
     q = F.normalize(torch.randn(B, N, D, generator=g), dim=-1)
@@ -123,7 +126,8 @@ def test_fused_dual_softmax_mnn_equals_the_reference(threshold: float | None) ->
     mask_b[1] = False  # no valid column
     for ma, mb in ((None, None), (mask_a, None), (None, mask_b), (mask_a, mask_b)):
         ref = batched_mutual_nearest_neighbours(dual_softmax(logits, 1.0, ma, mb), threshold)
-        out = dual_softmax_mutual_nearest_neighbours(logits, ma, mb, threshold)
+        out = dual_softmax_mutual_nearest_neighbours(logits, ma, mb, threshold,
+                                                     logit_bound=logit_bound)
         assert len(ref[0]) > (100 if threshold is None else 20)
         for a, b in zip(ref, out, strict=True):
             assert torch.equal(a, b)

@@ -550,23 +550,25 @@ def dense_matches(
     # fine level: the window under each coarse match in both maps
     q_flat = _channels_last(query) if query_flat is None else query_flat  # [H*W, D]
     r_flat = _channels_last(rendered) if rendered_flat is None else rendered_flat
-    v_flat = valid.reshape(-1)
+    # the window pixels of every match at once, then the matrices in cache-sized batches
+    xy_q, in_q = _window_pixels(cells_q, Wc, f, config.window, H, W)  # [K, w^2, 2], [K, w^2]
+    xy_r, in_r = _window_pixels(cells_r, Wc, f, config.window + 2 * config.rendered_window_margin,
+                                H, W)  # [K, wr^2, 2], [K, wr^2]
+    lin_q = xy_q[..., 1].clamp(0, H - 1) * W + xy_q[..., 0].clamp(0, W - 1)  # [K, w^2]
+    lin_r = xy_r[..., 1].clamp(0, H - 1) * W + xy_r[..., 0].clamp(0, W - 1)  # [K, wr^2]
+    ok_r = in_r & valid.reshape(-1)[lin_r]
     out_q, out_r = [], []
     for s in range(0, cells_q.numel(), config.window_batch):
-        xy_q, in_q = _window_pixels(cells_q[s:s + config.window_batch], Wc, f, config.window,
-                                    H, W)
-        xy_r, in_r = _window_pixels(cells_r[s:s + config.window_batch], Wc, f,
-                                    config.window + 2 * config.rendered_window_margin, H, W)
-        lin_q = (xy_q[..., 1].clamp(0, H - 1) * W + xy_q[..., 0].clamp(0, W - 1))  # [k, w^2]
-        lin_r = (xy_r[..., 1].clamp(0, H - 1) * W + xy_r[..., 0].clamp(0, W - 1))
+        batch = slice(s, s + config.window_batch)
         # logits sim / temperature, the division folded into the smaller query block
-        q_win = _rows(q_flat, lin_q) * (1.0 / config.temperature)  # [k, w^2, D]
-        logits = q_win @ _rows(r_flat, lin_r).transpose(1, 2)  # [k, w^2, wr^2]
-        mask_q = None if bool(in_q.all()) else in_q  # windows inside the image: no row mask
+        q_win = _rows(q_flat, lin_q[batch]) * (1.0 / config.temperature)  # [k, w^2, D]
+        logits = q_win @ _rows(r_flat, lin_r[batch]).transpose(1, 2)  # [k, w^2, wr^2]
+        mask_q = None if bool(in_q[batch].all()) else in_q[batch]  # inside: no row mask
         b, ia, ib = dual_softmax_mutual_nearest_neighbours(
-            logits, mask_q, in_r & v_flat[lin_r], config.fine_threshold, overwrite=True)
-        out_q.append(xy_q[b, ia])
-        out_r.append(xy_r[b, ib])
+            logits, mask_q, ok_r[batch], config.fine_threshold, overwrite=True,
+            logit_bound=1.01 / config.temperature)  # unit features: |cosine| <= 1
+        out_q.append(xy_q[batch][b, ia])
+        out_r.append(xy_r[batch][b, ib])
     mq, mr = torch.cat(out_q), torch.cat(out_r)
     if config.window > f:  # overlapping windows can repeat a match
         key = torch.stack([mq[:, 1] * W + mq[:, 0], mr[:, 1] * W + mr[:, 0]], 1)

@@ -148,6 +148,10 @@ def mutual_nearest_neighbours(
     return idx_a, idx_b
 
 
+#: |logits| below which ``exp`` stays well inside float32 (and a matrix's sums too).
+_SAFE_EXP = 64.0
+
+
 def dual_softmax_mutual_nearest_neighbours(
     logits: torch.Tensor,
     mask_a: torch.Tensor | None = None,
@@ -155,6 +159,7 @@ def dual_softmax_mutual_nearest_neighbours(
     threshold: float | None = None,
     *,
     overwrite: bool = False,
+    logit_bound: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``batched_mutual_nearest_neighbours(dual_softmax(logits, 1, mask_a, mask_b), threshold)``
     with one ``exp`` per entry and no full-size temporaries beyond two scaled copies.
@@ -172,6 +177,10 @@ def dual_softmax_mutual_nearest_neighbours(
         mask_b: columns that may match. # [B, M] bool
         threshold: minimum dual-softmax probability of a match (None: any positive).
         overwrite: ``logits`` may be overwritten (saves a copy).
+        logit_bound: a bound on every ``|logit|`` (``1 / t`` for cosines of unit vectors at
+            temperature ``t``, up to rounding). Below 64, ``exp(logits)`` can neither
+            overflow nor underflow float32 and the shift by the maxima (one pass over the
+            matrices) is skipped: the dual softmax does not depend on it.
 
     Returns:
         ``(batch, idx_a, idx_b)`` as :func:`batched_mutual_nearest_neighbours`. # [K] int64 each
@@ -180,7 +189,10 @@ def dual_softmax_mutual_nearest_neighbours(
     if empty is not None:
         return empty
     e = logits if overwrite else logits.clone()
-    e.sub_(e.amax(dim=(1, 2), keepdim=True)).exp_()  # E, in (0, 1]
+    if logit_bound is not None and logit_bound < _SAFE_EXP:
+        e.exp_()  # E times a per-matrix constant, which every ratio below cancels
+    else:
+        e.sub_(e.amax(dim=(1, 2), keepdim=True)).exp_()  # E, in (0, 1]
     if mask_a is not None:
         e.mul_(mask_a[:, :, None])
     if mask_b is not None:
