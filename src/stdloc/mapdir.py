@@ -9,7 +9,7 @@ Layout::
       detector.pt     scene-specific detector, config + state dict (stdloc.detector),
                       stage "detector"
       checkpoints/    resumable training state (removed when a stage completes)
-      cache/          extracted training-image features (while training; kept on request)
+      cache/          resized training images and their features (while mapping; kept on request)
 
 ``map.json`` (format version :data:`FORMAT_VERSION`)::
 

@@ -563,8 +563,9 @@ def train_gaussians(
             memory then does not grow with the views), so a resumed run does not extract
             again. False: both held in memory.
         keep_feature_cache: keep that cache once the map is complete (it holds
-            ``views x h x w x D`` float16 values: ~200 MB for the demo room, far more for
-            real scenes, so it is removed by default, with the checkpoints).
+            ``views x h x w x D`` float16 values and the uint8 images: ~200 MB for the demo
+            room, far more for real scenes, so it is removed by default, with the
+            checkpoints).
         progress: show progress bars.
         callback: called as ``callback(step, model)`` after every step (and after that step's
             checkpoint); an exception raised there aborts training, leaving the checkpoints.
