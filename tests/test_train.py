@@ -550,7 +550,7 @@ def test_views_with_a_cache_read_their_pixels_from_disk(tmp_path: Path,
     assert torch.equal(load_views(frames, 40, tmp_path)[0].pixels, held[0].pixels)
     cached[1].source.unlink()
     with pytest.raises(RuntimeError, match=r"cached image of view .* is missing or damaged"):
-        cached[1].pixels
+        _ = cached[1].pixels
 
 
 def test_memory_estimate_refuses_what_cannot_fit(tiny_synthetic_dataset: Path, tmp_path: Path,
