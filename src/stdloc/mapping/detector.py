@@ -22,9 +22,9 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, overload
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +36,7 @@ from stdloc.detector import DetectorConfig, SceneDetector
 from stdloc.gaussians import FeatureGaussians
 from stdloc.landmarks import Landmarks
 from stdloc.mapping.landmarks import visible_points
-from stdloc.mapping.views import target_sizes
+from stdloc.mapping.views import PerViewMaps, target_sizes
 from stdloc.render import render
 
 __all__ = ["DetectorTargets", "DetectorTrainConfig", "balanced_bce", "detector_targets",
@@ -90,7 +90,7 @@ class DetectorTrainConfig(ConfigDict):
                               max_keypoints=self.max_keypoints)
 
 
-class DetectorTargets(Sequence[torch.Tensor]):
+class DetectorTargets(PerViewMaps):
     """Binary target maps held as the flat indices of their positive pixels (host).
 
     Indexing gives one view's dense map, a new tensor # [h, w] bool.
@@ -109,23 +109,14 @@ class DetectorTargets(Sequence[torch.Tensor]):
     def __len__(self) -> int:
         return len(self.indices)
 
-    @overload
-    def __getitem__(self, index: int) -> torch.Tensor: ...
+    def _subset(self, index: slice) -> DetectorTargets:
+        return DetectorTargets(self.indices[index], self.sizes[index])
 
-    @overload
-    def __getitem__(self, index: slice) -> DetectorTargets: ...
-
-    def __getitem__(self, index: int | slice) -> torch.Tensor | DetectorTargets:
-        if isinstance(index, slice):
-            return DetectorTargets(self.indices[index], self.sizes[index])
+    def _item(self, index: int) -> torch.Tensor:
         h, w = self.sizes[index]
         target = torch.zeros(h * w, dtype=torch.bool)
         target[self.indices[index].long()] = True
         return target.view(h, w)
-
-    def __iter__(self) -> Iterator[torch.Tensor]:
-        for i in range(len(self)):
-            yield self[i]
 
     def positive_fraction(self) -> float:
         """Positive pixels over all pixels, over every view."""

@@ -37,8 +37,9 @@ from stdloc.data.frames import Frame
 from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor
 
-__all__ = ["FeatureTargets", "TrainView", "check_memory", "compute_feature_targets",
-           "load_views", "mapping_memory", "masked_prediction", "target_sizes"]
+__all__ = ["FeatureTargets", "PerViewMaps", "TrainView", "check_memory",
+           "compute_feature_targets", "load_views", "mapping_memory", "masked_prediction",
+           "target_sizes"]
 
 logger = logging.getLogger(__name__)
 
@@ -224,7 +225,35 @@ def _extract(extractor: DenseExtractor, image: torch.Tensor) -> torch.Tensor:
     return desc.permute(1, 2, 0).to("cpu", torch.float16).contiguous()
 
 
-class FeatureTargets(Sequence[torch.Tensor]):
+class PerViewMaps(Sequence[torch.Tensor]):
+    """A sequence of one map per view, each built when indexed (a new tensor); a slice is
+    the same kind of sequence over those views. Subclasses give ``__len__``, ``_item`` and
+    ``_subset``."""
+
+    def __len__(self) -> int:
+        raise NotImplementedError
+
+    def _item(self, index: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _subset(self, index: slice) -> PerViewMaps:
+        raise NotImplementedError
+
+    @overload
+    def __getitem__(self, index: int) -> torch.Tensor: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> PerViewMaps: ...
+
+    def __getitem__(self, index: int | slice) -> torch.Tensor | PerViewMaps:
+        return self._subset(index) if isinstance(index, slice) else self._item(index)
+
+    def __iter__(self) -> Iterator[torch.Tensor]:
+        for i in range(len(self)):
+            yield self._item(i)
+
+
+class FeatureTargets(PerViewMaps):
     """Feature maps in ``.npy`` files, read one at a time when indexed (host, float16).
 
     Attributes:
@@ -241,15 +270,10 @@ class FeatureTargets(Sequence[torch.Tensor]):
     def __len__(self) -> int:
         return len(self.paths)
 
-    @overload
-    def __getitem__(self, index: int) -> torch.Tensor: ...
+    def _subset(self, index: slice) -> FeatureTargets:
+        return FeatureTargets(self.paths[index], self.shapes[index])
 
-    @overload
-    def __getitem__(self, index: slice) -> FeatureTargets: ...
-
-    def __getitem__(self, index: int | slice) -> torch.Tensor | FeatureTargets:
-        if isinstance(index, slice):
-            return FeatureTargets(self.paths[index], self.shapes[index])
+    def _item(self, index: int) -> torch.Tensor:
         path = self.paths[index]
         feats = _read_cached(path, self.shapes[index])
         if feats is None:
@@ -257,10 +281,6 @@ class FeatureTargets(Sequence[torch.Tensor]):
                                "was written at the start of this mapping stage); rerun the "
                                "stage to extract it again")
         return feats
-
-    def __iter__(self) -> Iterator[torch.Tensor]:
-        for i in range(len(self)):
-            yield self[i]
 
 
 def target_sizes(targets: Sequence[torch.Tensor]) -> list[tuple[int, int]]:
