@@ -33,9 +33,10 @@ class NativeBuildError(RuntimeError):
 def _cpu_flags() -> list[str]:
     """``-mavx2 -mfma`` where this CPU has both (x86-64 Linux), else nothing.
 
-    The compositing loops then run 8 floats wide (~10 % faster renders). The flags are part
-    of the build command, so on a machine whose CPU lacks them a cached build made elsewhere
-    is rebuilt (ninja tracks the command), not loaded.
+    They enable the kernel's AVX2 path for a row's alphas and let the compositing loops run
+    8 floats wide (without them the same results come from the scalar path, slower). The
+    flags are part of the build command, so on a machine whose CPU lacks them a cached build
+    made elsewhere is rebuilt (ninja tracks the command), not loaded.
     """
     try:
         text = Path("/proc/cpuinfo").read_text()
