@@ -442,6 +442,30 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view", help="a 3D web viewer of a map and its evaluation (viser; "
+                                    "needs stdloc[viewer])")
+    p.add_argument("map_dir", type=Path)
+    p.add_argument("--eval", type=Path, default=None, dest="eval_dir",
+                   help="an output folder of `stdloc evaluate`: its queries at GT and "
+                        "estimated poses, coloured by error")
+    p.add_argument("--data", type=Path, default=None,
+                   help="the map's dataset (default: the one recorded in map.json)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--max-splats", type=int, default=200_000,
+                   help="show at most this many Gaussians, the most opaque (default 200k)")
+    p.set_defaults(func=_run_view)
+
+
+def _run_view(args: argparse.Namespace) -> int:
+    from stdloc.viewer import serve
+
+    serve(args.map_dir, args.data, args.eval_dir, host=args.host, port=args.port,
+          max_splats=args.max_splats)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``stdloc`` command."""
     from stdloc import __version__
@@ -458,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_serve(sub)
     _add_bench(sub)
+    _add_view(sub)
     return parser
 
 
