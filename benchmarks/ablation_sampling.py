@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stdloc.data import load_dataset
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete
 from stdloc.evaluate import stage_summary
 from stdloc.features import create_extractor
@@ -42,15 +43,10 @@ from stdloc.geometry import pose_errors
 from stdloc.landmarks import Landmarks
 from stdloc.localize.sparse import SparseConfig, localize_sparse
 from stdloc.mapdir import load_map
-from stdloc.mapping.detector import detector_targets, train_detector
-from stdloc.mapping.landmarks import matching_scores, sample_landmarks
 from stdloc.mapping.pipeline import get_map_preset
-from stdloc.mapping.train import (
-    compute_feature_targets,
-    load_scene,
-    load_views,
-    train_gaussians,
-)
+from stdloc.mapping.sample_landmarks import matching_scores, sample_landmarks
+from stdloc.mapping.train import compute_feature_targets, load_views, train_gaussians
+from stdloc.mapping.train_detector import detector_targets, train_detector
 
 log = logging.getLogger("ablation")
 
@@ -69,7 +65,7 @@ def _ensure_map(work: Path, preset: str) -> tuple[Path, Path]:
     if not is_complete(data, SyntheticConfig()):
         generate(data, SyntheticConfig())
     config = get_map_preset(preset)
-    train_gaussians(load_scene(data), map_dir, config.gaussians, progress=True)
+    train_gaussians(load_dataset(data), map_dir, config.gaussians, progress=True)
     return data, map_dir
 
 
@@ -104,7 +100,7 @@ def main() -> None:
     loaded = load_map(map_dir)
     gaussians = loaded.gaussians
     extractor = create_extractor(loaded.extractor_name)
-    scene = load_scene(data)
+    scene = load_dataset(data)
     views = load_views(scene.split("train"), config.gaussians.longest_edge)
     targets = compute_feature_targets(extractor, views, progress=True)
     cameras = [v.camera for v in views]

@@ -39,15 +39,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 
 from stdloc.cameras import Camera
+from stdloc.data import load_dataset
 from stdloc.features import create_extractor
 from stdloc.geometry import perturb_pose, pose_errors
 from stdloc.localize.dense import DENSE_PRESETS, DenseConfig, DenseResult, refine_dense
-from stdloc.localize.localizer import _resize
+from stdloc.localize.localizer import _resize, load_image
 from stdloc.mapdir import load_map
-from stdloc.mapping.train import load_scene
 
 STAGES = ("extract", "raster", "match", "pnp", "dense", "total", "total_cpu")
 THRESHOLDS = ((0.02, 2.0), (0.05, 5.0))  # (metres, degrees)
@@ -63,13 +62,6 @@ class Query:
     init_w2c: np.ndarray  # [4, 4], perturbed GT
     extract_ms: float
     extract_cpu_ms: float
-
-
-def load_rgb(path: str | os.PathLike[str]) -> torch.Tensor:
-    """An image file as float32 RGB in [0, 1]. -> # [3, H, W]"""
-    with Image.open(path) as im:
-        arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
-    return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
 
 
 def resize(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -93,11 +85,12 @@ def prepare_queries(data_dir: str, extractor: torch.nn.Module, fine_longest_edge
     ranges, random axis and direction) is drawn with the seed ``(seed, i)``, so it does not
     depend on the resolution or on ``limit``.
     """
-    frames = load_scene(data_dir).split(split)[:limit]
+    frames = load_dataset(data_dir).split(split)[:limit]
     queries = []
     for i, frame in enumerate(frames):
         camera = frame.camera.with_longest_edge(fine_longest_edge)
-        image = resize(load_rgb(frame.image_path), camera.width, camera.height)
+        image = resize(load_image(frame.image_path).permute(2, 0, 1), camera.width,
+                       camera.height)
         t0, c0 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             desc = extractor(image[None]).descriptors[0].contiguous()

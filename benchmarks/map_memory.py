@@ -25,14 +25,14 @@ from typing import Any
 CHILD = r"""
 import json, resource, sys, time, torch
 from stdloc.mapping.pipeline import MapConfig, build_map, get_map_preset
-from stdloc.mapping.train import load_scene
+from stdloc.data import load_dataset
 import dataclasses
 data, out, steps, det_steps, device = sys.argv[1:6]
 preset = get_map_preset("cpu-quick", steps=int(steps), checkpoint_every=0, longest_edge=320)
 config = MapConfig(preset.gaussians, preset.landmarks,
                    dataclasses.replace(preset.detector, steps=int(det_steps)))
 t0 = time.perf_counter()
-build_map(load_scene(data), out, config, progress=False, device=device, force=True)
+build_map(load_dataset(data), out, config, progress=False, device=device, force=True)
 meta = json.load(open(out + "/map.json"))["stages"]
 cuda = torch.cuda.max_memory_allocated() if torch.cuda.is_available() else None
 print(json.dumps({"peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,

@@ -33,9 +33,9 @@ from typing import Any
 import httpx
 import numpy as np
 
+from stdloc.data import load_dataset
 from stdloc.evaluate import write_json
 from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
-from stdloc.mapping.train import load_scene
 from stdloc.service.serve import launch_local, stop
 
 KEY = "serve-load-benchmark-key"
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=Path("outputs/serve_load.json"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    frames = load_scene(args.data).split("test")
+    frames = load_dataset(args.data).split("test")
     config = LocalizerConfig()
     if args.iterations is not None:
         config = LocalizerConfig(dense=DenseConfig(iterations=args.iterations))

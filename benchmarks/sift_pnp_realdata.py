@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 
 from stdloc.baselines import SiftPnPConfig, SiftPnPLocalizer, evaluate_sift_pnp
+from stdloc.data import load_dataset
 from stdloc.evaluate import write_json
-from stdloc.mapping.train import load_scene
 
 log = logging.getLogger("sift_pnp_realdata")
 
@@ -43,7 +43,7 @@ def _default_data() -> Path:
 
 def run_scene(root: Path, work: Path, config: SiftPnPConfig, progress: bool) -> dict[str, Any]:
     """Build on ``train``, evaluate ``test``; the scene's record (see the module docstring)."""
-    scene = load_scene(root)
+    scene = load_dataset(root)
     train, test = scene.split("train"), scene.split("test")
     t0 = time.perf_counter()
     localizer = SiftPnPLocalizer.build(train, work, config, progress=progress)

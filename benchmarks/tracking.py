@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from stdloc.data import load_dataset
 from stdloc.evaluate import write_json
 from stdloc.geometry import perturb_pose, pose_errors
 from stdloc.localize import Localizer
-from stdloc.mapping.train import load_scene
 
 
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=Path("outputs/tracking.json"))
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    frames = load_scene(args.data).split("test")
+    frames = load_dataset(args.data).split("test")
     loc = Localizer.from_map(args.map)
     loc.localize(frames[0].image_path, frames[0].camera)  # warm-up (lazy inits)
     rng = np.random.default_rng(0)

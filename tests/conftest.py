@@ -57,11 +57,11 @@ def small_room(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def small_map(small_room: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A complete map (Gaussians, landmarks, detector) of the room (read-only)."""
+    from stdloc.data import load_dataset
     from stdloc.mapping.pipeline import build_map
-    from stdloc.mapping.train import load_scene
 
     out = tmp_path_factory.mktemp("small_map") / "map"
-    return build_map(load_scene(small_room), out, small_map_config(), progress=False)
+    return build_map(load_dataset(small_room), out, small_map_config(), progress=False)
 
 
 @pytest.fixture(scope="session")
@@ -75,6 +75,6 @@ def localizer(small_map: Path):
 @pytest.fixture(scope="session")
 def queries(small_room: Path):
     """The room's 20 query frames (with GT poses)."""
-    from stdloc.mapping.train import load_scene
+    from stdloc.data import load_dataset
 
-    return load_scene(small_room).split("test")
+    return load_dataset(small_room).split("test")

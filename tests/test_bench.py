@@ -194,7 +194,7 @@ _METHOD = '[[methods]]\nname = "stdloc"\n'
     (_SCENE + _METHOD + "localizer = {iteration = 2}\n",
      "methods[0]: unknown localizer options ['iteration']"),
     (_SCENE + '[[methods]]\nname = "sift-pnp"\nbaseline = {top_k = 3}\n',
-     "methods[0]: SiftPnPConfig: unknown keys ['top_k']"),
+     "methods[0]: unknown SiftPnPConfig keys ['top_k']"),
     (_SCENE + '[[methods]]\nname = "sift-pnp"\nlocalizer = {iterations = 1}\n',
      "'localizer' and 'map' apply to kind 'stdloc' only"),
     ('[bench]\nbaseline = "orb"\n' + _SCENE + _METHOD,

@@ -27,7 +27,7 @@ from stdloc.data.align import (
     similarity_align,
     transform_w2c,
 )
-from stdloc.data.blender import load_json_with_lines, random_frustum_points, read_blender
+from stdloc.data.blender import load_json, random_frustum_points, read_blender
 from stdloc.data.cambridge import read_cambridge, read_cambridge_list
 from stdloc.data.colmap import UNDISTORT_MARKER, read_colmap, write_colmap
 from stdloc.data.export import (
@@ -430,11 +430,11 @@ def test_transforms_errors(tmp_path: Path) -> None:
             f'     "transform_matrix": {json.dumps(good)}}},\n'
             '    {"file_path": "a.png"}\n  ]\n}\n')
     path.write_text(text)
-    with pytest.raises(ValueError, match=r"transforms\.json:6: frames\[1\]: missing "
+    with pytest.raises(ValueError, match=r"transforms\.json: frames\[1\]: missing "
                                          r"'transform_matrix'"):
         read_blender(tmp_path)
     path.write_text(text.replace('{"file_path": "a.png"}', '{"file_path": "b"}'))
-    with pytest.raises(FileNotFoundError, match=r"transforms\.json:6: frames\[1\]: image 'b' "
+    with pytest.raises(FileNotFoundError, match=r"transforms\.json: frames\[1\]: image 'b' "
                                                 r"not found"):
         read_blender(tmp_path)
     bad = np.eye(4)
@@ -449,17 +449,23 @@ def test_transforms_errors(tmp_path: Path) -> None:
     ]:
         doc = {"fl_x": 30, "frames": [{"file_path": "a.png"} | frame]}
         path.write_text(json.dumps(doc, indent=1))
-        with pytest.raises(ValueError, match=r"transforms\.json:4: frames\[0\]: .*" + message):
+        with pytest.raises(ValueError, match=r"transforms\.json: frames\[0\]: .*" + message):
             read_blender(tmp_path)
     path.write_text(json.dumps({"frames": [{"file_path": "a.png", "transform_matrix": good}]}))
-    with pytest.raises(ValueError, match=r"transforms\.json:1: frames\[0\]: no focal length"):
+    with pytest.raises(ValueError, match=r"transforms\.json: frames\[0\]: no focal length"):
         read_blender(tmp_path)
     # a half-size copy of the images rescales K with it
     path.write_text(json.dumps({"fl_x": 60, "w": 80, "h": 60,
                                 "frames": [{"file_path": "a.png", "transform_matrix": good}]}))
     (frame,) = read_blender(tmp_path, num_random_points=10).frames
     np.testing.assert_allclose([frame.camera.fx, frame.camera.cx, frame.camera.cy], [30, 20, 15])
-    assert load_json_with_lines(path)["frames"][0].line == 1
+    assert load_json(path)["fl_x"] == 60
+    # a top-level value is named as such
+    path.write_text(json.dumps({"fl_x": "wide", "frames": [{"file_path": "a.png",
+                                                            "transform_matrix": good}]}))
+    with pytest.raises(ValueError, match=r"transforms\.json: top level: 'fl_x' must be a "
+                                         r"finite number, got 'wide'"):
+        read_blender(tmp_path)
 
 
 def test_random_frustum_points(room: Scene) -> None:

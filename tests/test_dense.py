@@ -29,7 +29,6 @@ from stdloc.localize.dense import (
     DENSE_PAPER_INDOOR,
     DENSE_PAPER_OUTDOOR,
     DENSE_PRESETS,
-    TIMING_KEYS,
     TUNED_DENSE_RANSAC,
     DenseConfig,
     dense_matches,
@@ -39,6 +38,7 @@ from stdloc.localize.dense import (
     valid_depth_mask,
 )
 from stdloc.localize.pnp import DENSE_RANSAC
+from stdloc.localize.timing import DENSE_TIMING_KEYS
 from stdloc.ops import as_batch
 from stdloc.render import render
 
@@ -121,7 +121,7 @@ def test_refinement_converges(field_scenes: dict[int, FieldScene], view: int) ->
         assert it.success and it.w2c is not None
         assert it.num_inliers >= CONFIG.min_inliers
         assert it.num_inliers >= 0.9 * it.num_matches  # a self-consistent field
-        assert set(it.timing_ms) == set(TIMING_KEYS) and all(
+        assert set(it.timing_ms) == set(DENSE_TIMING_KEYS) and all(
             v > 0 for v in it.timing_ms.values())
         err = pose_errors(it.w2c, gt)
         # never much worse than the pose it started from (noise in the near-degenerate
@@ -277,6 +277,15 @@ def test_config_validation_and_presets() -> None:
         DenseConfig.from_dict({"windw": 4})
     with pytest.raises(ValueError, match=r"unknown DenseConfig.ransac keys \['tresh'\]"):
         DenseConfig.from_dict({"ransac": {"tresh": 4}})
+    # the sparse stage's config is as strict (it was not), nested RANSAC settings included
+    from stdloc.localize.sparse import SparseConfig
+
+    sparse = SparseConfig(keypoints="extractor", refine_radius=1)
+    assert SparseConfig.from_dict(json.loads(json.dumps(sparse.to_dict()))) == sparse
+    with pytest.raises(ValueError, match=r"unknown SparseConfig keys \['match'\]"):
+        SparseConfig.from_dict({"match": "mnn"})
+    with pytest.raises(ValueError, match=r"unknown SparseConfig.ransac keys \['iters'\]"):
+        SparseConfig.from_dict({"ransac": {"iters": 5}})
     cam = Camera.from_params(500, 500, 320, 240, 1280, 960)
     fine = DENSE_INDOOR.fine_camera(cam)
     assert (fine.width, fine.height) == (640, 480) and fine.fx == 250

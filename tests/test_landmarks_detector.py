@@ -29,20 +29,20 @@ from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import look_at, pose_errors, project_points
 from stdloc.landmarks import LandmarkFormatError, Landmarks, load_landmarks, save_landmarks
 from stdloc.localize.sparse import SparseConfig, localize_sparse, match_landmarks, refine_keypoints
-from stdloc.mapping.detector import (
-    DetectorTargets,
-    DetectorTrainConfig,
-    balanced_bce,
-    detector_targets,
-    train_detector,
-)
-from stdloc.mapping.landmarks import (
+from stdloc.mapping.sample_landmarks import (
     LandmarkConfig,
     build_landmarks,
     farthest_point_sampling,
     matching_scores,
     sample_landmarks,
     visible_points,
+)
+from stdloc.mapping.train_detector import (
+    DetectorTargets,
+    DetectorTrainConfig,
+    balanced_bce,
+    detector_targets,
+    train_detector,
 )
 from stdloc.render import render
 
@@ -228,7 +228,7 @@ def test_detector_config_validation_and_dict_round_trip():
         DetectorConfig(hidden=(8, 8))
     with pytest.raises(ValueError, match="nms_radius >= 0 and max_keypoints > 0"):
         DetectorConfig(max_keypoints=0)
-    with pytest.raises(ValueError, match=re.escape("unknown keys ['bogus']")):
+    with pytest.raises(ValueError, match=re.escape("unknown DetectorConfig keys ['bogus']")):
         DetectorConfig.from_dict({"bogus": 1})
 
 

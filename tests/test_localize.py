@@ -20,6 +20,7 @@ import pytest
 from conftest import SMALL_ROOM  # noqa: I001
 from stdloc.cameras import Camera
 from stdloc.cli import main
+from stdloc.data import load_dataset
 from stdloc.data.synthetic import SyntheticRoom
 from stdloc.detector import load_detector
 from stdloc.evaluate import evaluate_queries, write_evaluation
@@ -27,7 +28,6 @@ from stdloc.geometry import pose_errors
 from stdloc.landmarks import load_landmarks
 from stdloc.localize import Localizer, LocalizerConfig
 from stdloc.mapdir import MapFormatError, load_map
-from stdloc.mapping.train import load_scene
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def test_rebuilding_a_complete_map_skips_every_stage(small_map: Path, small_room
     copy = tmp_path / "map"
     shutil.copytree(small_map, copy)
     before = {p.name: p.stat().st_mtime_ns for p in copy.iterdir()}
-    build_map(load_scene(small_room), copy, small_map_config(), progress=False)
+    build_map(load_dataset(small_room), copy, small_map_config(), progress=False)
     after = {p.name: p.stat().st_mtime_ns for p in copy.iterdir()}
     assert before == after
 

@@ -11,9 +11,10 @@ import pytest
 
 from conftest import small_map_config  # noqa: I001
 from stdloc.cli import main
+from stdloc.data import load_dataset
 from stdloc.data.frames import Scene
 from stdloc.mapping.pipeline import clear_map
-from stdloc.mapping.train import _load_checkpoint, load_scene, scene_fingerprint, train_gaussians
+from stdloc.mapping.train import _load_checkpoint, scene_fingerprint, train_gaussians
 
 
 @pytest.fixture()
@@ -25,11 +26,11 @@ def map_copy(small_map: Path, tmp_path: Path) -> Path:
 
 def test_map_json_records_the_scene_fingerprint(small_map: Path, small_room: Path) -> None:
     meta = json.loads((small_map / "map.json").read_text())
-    fp = scene_fingerprint(load_scene(small_room))
+    fp = scene_fingerprint(load_dataset(small_room))
     assert meta["scene"]["sha256"] == fp["sha256"] and meta["scene"]["num_mapping_frames"] == 60
     assert meta["scene"]["preprocess"] == []
     # preprocessing changes the fingerprint: a CLAHE map is another map
-    scene = load_scene(small_room)
+    scene = load_dataset(small_room)
     clahe = Scene(scene.root, scene.frames, scene.points, {**scene.info, "preprocess": ["clahe"]})
     assert scene_fingerprint(clahe)["sha256"] != fp["sha256"]
 
@@ -41,7 +42,7 @@ def test_building_into_a_map_of_another_scene_is_refused(map_copy: Path, small_r
     meta["scene"]["root"] = "/data/kitchen"
     (map_copy / "map.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="another scene.*kitchen.*--force"):
-        train_gaussians(load_scene(small_room), map_copy, small_map_config().gaussians)
+        train_gaussians(load_dataset(small_room), map_copy, small_map_config().gaussians)
     clear_map(map_copy)
     assert sorted(p.name for p in map_copy.iterdir()) == []
 

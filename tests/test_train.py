@@ -240,7 +240,7 @@ def test_get_preset_overrides_and_errors() -> None:
     assert PRESETS["cpu-quick"].steps != 7  # the preset itself is untouched
     with pytest.raises(ValueError, match="valid presets: paper, cpu-quick"):
         get_preset("fast")
-    with pytest.raises(ValueError, match=r"\['stepz'\].*valid keys: seed, steps"):
+    with pytest.raises(ValueError, match=r"\['stepz'\]; valid keys: \[.*'seed'.*'steps'"):
         get_preset("paper", stepz=1)
     with pytest.raises(ValueError, match="steps=0"):
         get_preset("paper", steps=0)

@@ -79,13 +79,13 @@ def baseline(room, baseline_dir: Path) -> SiftPnPLocalizer:
 def test_configs_round_trip_and_reject_bad_values() -> None:
     cfg = TriangulationConfig(pairs_per_image=5, max_reproj_error_px=2.0)
     assert TriangulationConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="unknown keys.*pairs_per_imag"):
+    with pytest.raises(ValueError, match="unknown TriangulationConfig keys.*pairs_per_imag"):
         TriangulationConfig.from_dict({"pairs_per_imag": 3})
     with pytest.raises(ValueError, match="max_reproj_error_px"):
         TriangulationConfig(max_reproj_error_px=0.0)
     base = SiftPnPConfig(triangulation=cfg, retrieval_top_k=3)
     assert SiftPnPConfig.from_dict(base.to_dict()) == base
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match=r"unknown SiftPnPConfig keys \['top_k'\]"):
         SiftPnPConfig.from_dict({"top_k": 3})
     with pytest.raises(ValueError, match="min_inliers"):
         SiftPnPConfig(min_inliers=2)
@@ -289,9 +289,9 @@ def test_temple_ring_points_lie_in_the_object_box(tmp_path: Path) -> None:
     root = _realdata_dir() / "temple-ring"
     if not root.is_dir():
         pytest.skip(f"real data not found: {root} (set STDLOC_REALDATA_DIR)")
-    from stdloc.mapping.train import load_scene
+    from stdloc.data import load_dataset
 
-    train = load_scene(root).split("train")
+    train = load_dataset(root).split("train")
     assert len(train) == 38
     result = triangulate_frames(train, tmp_path, TriangulationConfig(), progress=False)
     xyz = result.points.xyz

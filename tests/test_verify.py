@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from stdloc.data import load_dataset
 from stdloc.data.frames import PointCloud, Scene
 from stdloc.geometry import perturb_pose
 from stdloc.localize import Localizer, LocalizerConfig
 from stdloc.localize.verify import VerifyConfig, texture_mask, verify_pose
 from stdloc.mapping.initialize import dataset_points, initial_points
-from stdloc.mapping.train import load_scene
 
 
 def test_texture_mask_finds_texture_only_where_it_is() -> None:
@@ -79,7 +79,7 @@ def test_fine_resolution_is_bounded_by_the_map(small_map: Path, queries) -> None
 
 
 def test_initial_points_methods(tiny_synthetic_dataset: Path, tmp_path: Path) -> None:
-    scene = load_scene(tiny_synthetic_dataset)
+    scene = load_dataset(tiny_synthetic_dataset)
     pts, rec = initial_points(scene, "auto", tmp_path)
     assert rec == {"method": "dataset", "num_points": len(scene.points)} and pts is scene.points
     rand, rec = initial_points(scene, "random", tmp_path, seed=3, num_random=500)

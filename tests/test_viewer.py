@@ -96,14 +96,14 @@ def test_viewer_serves_the_map_cameras_and_queries(small_map: Path, small_room: 
     landmarks, 60 mapping frustums and each query at its GT and estimated pose."""
     import viser
 
+    from stdloc.data import load_dataset
     from stdloc.landmarks import load_landmarks
     from stdloc.mapdir import load_map
-    from stdloc.mapping.train import load_scene
 
     port = _free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     try:
-        scene = load_scene(small_room)
+        scene = load_dataset(small_room)
         loaded = load_map(small_map)
         lms = load_landmarks(small_map / "landmarks.npz").positions
         rec = build_scene(server, loaded.gaussians, scene, landmarks=lms, eval_dir=evaluation,

@@ -1,7 +1,9 @@
-"""Atomic file writes: a reader never sees a half-written file (temp file, fsync, rename)."""
+"""Atomic file writes (a reader never sees a half-written file: temp file, fsync, rename) and
+file hashes."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import uuid
@@ -9,7 +11,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
+           "file_sha256"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
@@ -57,3 +60,12 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     """Atomically write ``obj`` as indented JSON (NaN/inf rejected: not valid JSON)."""
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True,
                                               allow_nan=False) + "\n")
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Lowercase hex SHA-256 of a file (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

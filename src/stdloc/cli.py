@@ -73,9 +73,9 @@ def _add_dataset_args(p: argparse.ArgumentParser) -> None:
 
 
 def _scene(args: argparse.Namespace):
-    from stdloc.mapping.train import load_scene
+    from stdloc.data import load_dataset
 
-    return load_scene(args.data_dir, args.format, masks_dir=args.masks_dir, clahe=args.clahe,
+    return load_dataset(args.data_dir, args.format, masks_dir=args.masks_dir, clahe=args.clahe,
                       undistort_dir=args.undistort_dir)
 
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-__all__ = ["ConfigDict"]
+__all__ = ["ConfigDict", "check_keys"]
 
 
 class ConfigDict:
@@ -30,8 +30,14 @@ class ConfigDict:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Self:
         """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
-        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; valid: {sorted(names)}")
+        check_keys(cls, data)
         return cls(**dict(data))
+
+
+def check_keys(cls: type, data: Mapping[str, Any], what: str | None = None) -> None:
+    """Raise ``ValueError`` naming the keys of ``data`` that are not fields of the dataclass
+    ``cls``, and the valid ones (``what``: the name in the message, default ``cls``'s)."""
+    known = sorted(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"unknown {what or cls.__name__} keys {unknown}; valid keys: {known}")

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,10 +35,11 @@ from stdloc.data.frames import Scene
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
 from stdloc.demo_report import write_demo_report
 from stdloc.device import resolve_device
-from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, write_evaluation
+from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, jsonable, write_evaluation
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
 from stdloc.localize import DENSE_INDOOR, Localizer, LocalizerConfig
+from stdloc.localize.localizer import load_image
 from stdloc.mapdir import load_map
 from stdloc.mapping.losses import psnr
 from stdloc.mapping.pipeline import build_map
@@ -83,12 +83,6 @@ class DemoConfig:
     device: str = "auto"
 
 
-def load_rgb(path: str | Path) -> torch.Tensor:
-    """An image file as float RGB in [0, 1]. -> # [H, W, 3]"""
-    with Image.open(path) as im:
-        return torch.from_numpy(np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0)
-
-
 def check_dataset(scene: Scene, max_frames: int = 10) -> dict:
     """Check that the COLMAP points agree with the ground-truth depth maps.
 
@@ -130,7 +124,7 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
         with torch.no_grad():
             out = render(gaussians, frame.camera, backend=config.backend)
         times.append(time.perf_counter() - t0)
-        image = load_rgb(frame.image_path).to(device)
+        image = load_image(frame.image_path).to(device)
         psnrs.append(float(psnr(out.rgb.clamp(0, 1), image)))
         if i < 3:
             depth = out.depth / max(float(out.depth.max()), 1e-6)
@@ -211,8 +205,8 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     summary["localization"] = loc_summary
     summary["report"] = str(write_demo_report(out_dir / "report", localizer, queries, rows,
                                               loc_summary, summary["mapping"]))
-    summary["config"] = _jsonable(asdict(config))
-    atomic_write_text(out_dir / "summary.json", json.dumps(_finite(summary), indent=2))
+    summary["config"] = jsonable(asdict(config))
+    atomic_write_text(out_dir / "summary.json", json.dumps(jsonable(summary), indent=2))
     log.info("summary written to %s", out_dir / "summary.json")
     return summary
 
@@ -245,25 +239,3 @@ def _regenerate(data_dir: Path, map_dir: Path, config: DemoConfig) -> None:
         if d.exists():
             shutil.rmtree(d)
     generate(data_dir, config.synthetic)
-
-
-def _finite(obj):
-    """inf/NaN -> None, recursively (strict JSON)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def _jsonable(obj):
-    """Paths and tuples to JSON-friendly values, recursively."""
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj

@@ -3,7 +3,7 @@
 The detector is a small fully convolutional network over a *dense feature map* (the
 extractor's descriptors, not the image): four 3x3 convolutions with SiLU between them and a
 sigmoid heatmap at the feature map's resolution. It is trained per scene
-(:mod:`stdloc.mapping.detector`) to fire at the projected centres of the map's landmarks, so
+(:mod:`stdloc.mapping.train_detector`) to fire at the projected centres of the map's landmarks, so
 at query time it picks the pixels whose descriptors are worth matching against the landmarks.
 
 Keypoints are selected by non-maximum suppression (radius 4: a pixel is kept if it is the

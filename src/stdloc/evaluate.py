@@ -48,6 +48,7 @@ from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Frame
 from stdloc.geometry import pose_errors, rotmat_to_quat
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
+from stdloc.localize.timing import DENSE_TIMING_KEYS
 
 __all__ = ["Journal", "RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries",
            "evaluate_rows", "jsonable", "localize_row", "pose_lines", "recall_curve",
@@ -321,20 +322,22 @@ def summarize(rows: Sequence[dict[str, Any]], dense: bool,
         trans = [r.get("dense_translation_error", math.inf) for r in rows]
         summary["dense"] = stage_summary(rot, trans, [bool(r.get("dense_refined")) for r in rows],
                                          radius)
-    keys = TIMING_KEYS if dense else TIMING_KEYS[:4] + TIMING_KEYS[-2:]
+    keys = TIMING_KEYS if dense else tuple(k for k in TIMING_KEYS if k not in DENSE_TIMING_KEYS)
     summary["timing_ms"] = {k: float(np.median([r[f"ms_{k}"] for r in rows])) if rows else None
                             for k in keys}
     return summary
 
 
 def jsonable(x: Any) -> Any:
-    """inf/NaN -> None (strict JSON), recursively."""
+    """Strict-JSON values, recursively: inf/NaN -> None, tuples -> lists, paths -> strings."""
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, dict):
         return {k: jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
     return x
 
 

@@ -2,7 +2,7 @@
 
 Landmarks are the subset of the map's Feature Gaussians that sparse localization matches
 query keypoints against (paper Sec. 3.2). They are sampled by
-:mod:`stdloc.mapping.landmarks`; this module holds the record and its file format only.
+:mod:`stdloc.mapping.sample_landmarks`; this module holds the record and its file format only.
 
 ``landmarks.npz`` holds (L landmarks, D feature dimensions):
 

@@ -39,7 +39,6 @@ with what was expected and what was found.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -51,7 +50,13 @@ from typing import Any
 
 import torch
 
-from stdloc.atomic import atomic_write, atomic_write_bytes, atomic_write_json, atomic_write_text
+from stdloc.atomic import (
+    atomic_write,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    file_sha256,
+)
 from stdloc.gaussians import FeatureGaussians, load_ply
 
 __all__ = [
@@ -93,18 +98,6 @@ STAGE_COMPLETE = "complete"
 
 class MapFormatError(ValueError):
     """A map directory is missing, incomplete or inconsistent; the message names file and field."""
-
-
-# -- files ------------------------------------------------------------------------------------
-
-
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """Lowercase hex SHA-256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # -- map.json -----------------------------------------------------------------------------------

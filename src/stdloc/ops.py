@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["as_batch", "normalize_channels"]
+__all__ = ["as_batch", "normalize_channels", "parabola_vertex"]
 
 
 def normalize_channels(x: torch.Tensor, dim: int = 1, eps: float = 1e-12) -> torch.Tensor:
@@ -35,3 +35,14 @@ def as_batch(x: torch.Tensor) -> torch.Tensor:
     size-1 batch's stride is never used for indexing, so this is the same tensor.
     """
     return x[None].as_strided((1, *x.shape), (x.numel(), *x.stride()))
+
+
+def parabola_vertex(lo: torch.Tensor, mid: torch.Tensor, hi: torch.Tensor,
+                    min_curvature: float) -> torch.Tensor:
+    """Sub-sample peak of three samples at -1, 0 and 1: the vertex of the parabola through
+    them, clipped to ``[-0.5, 0.5]``; 0 where they are not peaked (``lo - 2 mid + hi`` not
+    below ``-min_curvature``). All # [...] (same shape)."""
+    curv = lo - 2.0 * mid + hi
+    peaked = curv < -min_curvature
+    off = 0.5 * (lo - hi) / torch.where(peaked, curv, torch.ones_like(curv))
+    return torch.where(peaked, off.clamp(-0.5, 0.5), torch.zeros_like(off))

@@ -152,10 +152,9 @@ def _show_query(server: Any, panel: dict[str, Any], query: dict[str, Any],
         lines.append(f"reason: {row['reason']}")
     panel["text"].content = "  \n".join(lines)
     if image_path is not None and image_path.is_file():
-        from PIL import Image
+        from stdloc.data.preprocess import read_rgb
 
-        with Image.open(image_path) as im:
-            panel["image"].image = np.asarray(im.convert("RGB"))
+        panel["image"].image = read_rgb(image_path)
 
 
 def build_scene(server: Any, gaussians: FeatureGaussians, scene: Scene | None = None, *,
@@ -270,15 +269,15 @@ def serve(map_dir: str | os.PathLike[str], data_dir: str | os.PathLike[str] | No
         import viser
     except ImportError as exc:
         raise ImportError("stdloc view needs viser: pip install 'stdloc[viewer]'") from exc
+    from stdloc.data import load_dataset
     from stdloc.landmarks import load_landmarks
     from stdloc.mapdir import load_map
-    from stdloc.mapping.train import load_scene
 
     loaded = load_map(map_dir)
     if data_dir is None:
         root = (loaded.meta.get("scene") or {}).get("root")
         data_dir = root if root and Path(root).is_dir() else None
-    scene = load_scene(data_dir) if data_dir is not None else None
+    scene = load_dataset(data_dir) if data_dir is not None else None
     lm_path = Path(map_dir) / "landmarks.npz"
     landmarks = load_landmarks(lm_path).positions if lm_path.is_file() else None
     server = viser.ViserServer(host=host, port=port, verbose=False)

@@ -33,7 +33,6 @@ The baseline writes only into its own ``work_dir`` (no map directory).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import os
@@ -49,7 +48,7 @@ import torch
 
 from stdloc.atomic import atomic_write_json
 from stdloc.cameras import Camera
-from stdloc.configs import ConfigDict
+from stdloc.configs import ConfigDict, check_keys
 from stdloc.data.frames import Frame, PointCloud, frames_sha256
 from stdloc.detector import Keypoints
 from stdloc.evaluate import Journal, evaluate_queries, scene_radius
@@ -122,10 +121,7 @@ class SiftPnPConfig(ConfigDict):
         data = dict(data)
         if isinstance(data.get("triangulation"), Mapping):
             data["triangulation"] = TriangulationConfig.from_dict(data["triangulation"])
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"SiftPnPConfig: unknown keys {unknown}; valid: {sorted(names)}")
+        check_keys(cls, data)
         return cls(**data)
 
 

@@ -136,7 +136,7 @@ def _prepare_scene(spec: SceneSpec, output: Path, progress: bool,
     """Generate a synthetic scene if needed, then read it with its preprocessing (``clahe``:
     None for the recipe's; False for the raw images a stdloc map's queries need, since the
     map applies its recorded CLAHE itself)."""
-    from stdloc.mapping.train import load_scene
+    from stdloc.data import load_dataset
 
     path = spec.path
     if spec.synthetic is not None:
@@ -158,7 +158,7 @@ def _prepare_scene(spec: SceneSpec, output: Path, progress: bool,
         options["masks_dir"] = spec.masks_dir
     if spec.undistort_dir is not None:
         options["undistort_dir"] = spec.undistort_dir
-    return load_scene(path, spec.format, **options)
+    return load_dataset(path, spec.format, **options)
 
 
 def _check_prebuilt(spec: SceneSpec, scene: Scene) -> None:

@@ -38,10 +38,7 @@ errors give line and column.
 
 from __future__ import annotations
 
-import bisect
 import json
-import json.decoder
-import json.scanner
 import logging
 import math
 import os
@@ -64,7 +61,7 @@ __all__ = [
     "OPENGL_TO_OPENCV",
     "TEST_EVERY",
     "composite_rgba",
-    "load_json_with_lines",
+    "load_json",
     "random_frustum_points",
     "read_blender",
 ]
@@ -86,14 +83,8 @@ _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 _MIN_ACCEPT = 0.01  # lower the required frustum share below this acceptance rate
 
 
-class _LineDict(dict):
-    """A JSON object that remembers the 1-based line where it starts."""
-
-    line: int = 0
-
-
-def load_json_with_lines(path: str | os.PathLike) -> Any:
-    """Parse a JSON file; every object is a ``dict`` with a ``.line`` attribute.
+def load_json(path: str | os.PathLike) -> Any:
+    """Parse a JSON file.
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -102,27 +93,10 @@ def load_json_with_lines(path: str | os.PathLike) -> Any:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
-    text = path.read_text()
-    newlines = [i for i, ch in enumerate(text) if ch == "\n"]
-    decoder = json.JSONDecoder()
-
-    def parse_object(s_and_end, *args, **kwargs):
-        start = s_and_end[1] - 1  # index of the opening brace
-        obj, end = json.decoder.JSONObject(s_and_end, *args, **kwargs)
-        out = _LineDict(obj)
-        out.line = bisect.bisect_left(newlines, start) + 1
-        return out, end
-
-    decoder.parse_object = parse_object
-    decoder.scan_once = json.scanner.py_make_scanner(decoder)  # the C scanner ignores hooks
     try:
-        return decoder.decode(text)
+        return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}:{err.lineno}:{err.colno}: invalid JSON: {err.msg}") from None
-
-
-def _line(obj: Any) -> int:
-    return getattr(obj, "line", 0)
 
 
 class _Source:
@@ -131,14 +105,16 @@ class _Source:
     def __init__(self, path: Path, meta: dict) -> None:
         self.path, self.meta = path, meta
 
-    def error(self, obj: Any, msg: str) -> ValueError:
-        return ValueError(f"{self.path}:{_line(obj)}: {msg}")
+    def error(self, msg: str) -> ValueError:
+        """An error naming the file; ``msg`` names the entry (e.g. ``frames[3]: ...``)."""
+        return ValueError(f"{self.path}: {msg}")
 
 
 def _number(src: _Source, obj: dict, key: str, what: str) -> float:
     value = obj[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise src.error(obj, f"{what}: {key!r} must be a finite number, got {value!r}")
+        where = "top level" if obj is src.meta else what
+        raise src.error(f"{where}: {key!r} must be a finite number, got {value!r}")
     return float(value)
 
 
@@ -152,14 +128,14 @@ def _get(src: _Source, frame: dict, key: str, what: str) -> float | None:
 
 def _resolve_image(src: _Source, frame: dict, root: Path, what: str) -> tuple[str, Path]:
     if "file_path" not in frame or not isinstance(frame["file_path"], str):
-        raise src.error(frame, f"{what}: missing 'file_path' (a string)")
+        raise src.error(f"{what}: missing 'file_path' (a string)")
     rel = PurePosixPath(frame["file_path"].replace("\\", "/"))
     rel = PurePosixPath(*[p for p in rel.parts if p != "."])
     candidates = [rel] if rel.suffix else [rel.with_suffix(s) for s in _IMAGE_SUFFIXES]
     for cand in candidates:
         if (root / cand).is_file():
             return str(cand), root / cand
-    raise FileNotFoundError(f"{src.path}:{_line(frame)}: {what}: image "
+    raise FileNotFoundError(f"{src.path}: {what}: image "
                             f"{frame['file_path']!r} not found (looked for "
                             f"{', '.join(str(root / c) for c in candidates)})")
 
@@ -168,13 +144,13 @@ def _camera(src: _Source, frame: dict, size: tuple[int, int], what: str) -> Came
     """Intrinsics (at the image's size) and OpenCV ``w2c`` of one frame."""
     model = frame.get("camera_model", src.meta.get("camera_model"))
     if model not in _PINHOLE_MODELS:
-        raise src.error(frame, f"{what}: camera_model {model!r} is not a pinhole model "
-                               f"(supported: {', '.join(str(m) for m in _PINHOLE_MODELS[1:])})")
+        raise src.error(f"{what}: camera_model {model!r} is not a pinhole model "
+                        f"(supported: {', '.join(str(m) for m in _PINHOLE_MODELS[1:])})")
     dist = {k: v for k in _DISTORTION_KEYS if (v := _get(src, frame, k, what))}
     if dist:
-        raise src.error(frame, f"{what}: lens distortion {dist} is not supported; undistort "
-                               "the images first (e.g. COLMAP image_undistorter) and use "
-                               "format 'colmap'")
+        raise src.error(f"{what}: lens distortion {dist} is not supported; undistort "
+                        "the images first (e.g. COLMAP image_undistorter) and use "
+                        "format 'colmap'")
     W, H = size
     w, h = _get(src, frame, "w", what), _get(src, frame, "h", what)
     ref_w, ref_h = int(w) if w is not None else W, int(h) if h is not None else H
@@ -182,8 +158,8 @@ def _camera(src: _Source, frame: dict, size: tuple[int, int], what: str) -> Came
     if fx is None:
         angle = _get(src, frame, "camera_angle_x", what)
         if angle is None:
-            raise src.error(frame, f"{what}: no focal length: expected 'fl_x' or "
-                                   "'camera_angle_x' in the frame or at the top level")
+            raise src.error(f"{what}: no focal length: expected 'fl_x' or "
+                            "'camera_angle_x' in the frame or at the top level")
         fx = 0.5 * ref_w / math.tan(0.5 * angle)
     if fy is None:
         angle_y = _get(src, frame, "camera_angle_y", what)
@@ -192,34 +168,34 @@ def _camera(src: _Source, frame: dict, size: tuple[int, int], what: str) -> Came
     cx = ref_w / 2.0 if cx is None else cx
     cy = ref_h / 2.0 if cy is None else cy
     if "transform_matrix" not in frame:
-        raise src.error(frame, f"{what}: missing 'transform_matrix'")
+        raise src.error(f"{what}: missing 'transform_matrix'")
     try:
         c2w = np.array(frame["transform_matrix"], dtype=np.float64)
     except (TypeError, ValueError):
         c2w = np.zeros(0)
     if c2w.shape not in ((4, 4), (3, 4)) or not np.isfinite(c2w).all():
-        raise src.error(frame, f"{what}: 'transform_matrix' must be a 4x4 (or 3x4) matrix of "
-                               "finite numbers")
+        raise src.error(f"{what}: 'transform_matrix' must be a 4x4 (or 3x4) matrix of "
+                        "finite numbers")
     if c2w.shape == (3, 4):
         c2w = np.vstack([c2w, [0.0, 0.0, 0.0, 1.0]])
     c2w = c2w @ OPENGL_TO_OPENCV
     R = c2w[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0 or not np.allclose(
             c2w[3], [0.0, 0.0, 0.0, 1.0]):
-        raise src.error(frame, f"{what}: 'transform_matrix' is not a rigid camera-to-world "
-                               "transform (rotation block not orthonormal, or last row not "
-                               "[0, 0, 0, 1])")
+        raise src.error(f"{what}: 'transform_matrix' is not a rigid camera-to-world "
+                        "transform (rotation block not orthonormal, or last row not "
+                        "[0, 0, 0, 1])")
     w2c = np.eye(4)
     w2c[:3, :3] = R.T
     w2c[:3, 3] = -R.T @ c2w[:3, 3]
     try:
         camera = Camera.from_params(fx, fy, cx, cy, ref_w, ref_h, w2c)
     except ValueError as err:
-        raise src.error(frame, f"{what}: {err}") from None
+        raise src.error(f"{what}: {err}") from None
     if (ref_w, ref_h) != (W, H):
         if abs(ref_w * H - ref_h * W) > max(ref_w, ref_h):  # aspect differs by > 1 pixel
-            raise src.error(frame, f"{what}: the image is {W}x{H} but the intrinsics are for "
-                                   f"{ref_w}x{ref_h} (another aspect ratio)")
+            raise src.error(f"{what}: the image is {W}x{H} but the intrinsics are for "
+                            f"{ref_w}x{ref_h} (another aspect ratio)")
         camera = camera.rescaled(W, H)
     return camera
 
@@ -316,7 +292,7 @@ def _read_ply_points(path: Path, src: _Source) -> PointCloud:
     import plyfile
 
     if not path.is_file():
-        raise FileNotFoundError(f"{src.path}:{_line(src.meta)}: ply_file_path {path} does "
+        raise FileNotFoundError(f"{src.path}: ply_file_path {path} does "
                                 "not exist")
     vertex = plyfile.PlyData.read(str(path))["vertex"]
     names = vertex.data.dtype.names
@@ -332,10 +308,10 @@ def _read_ply_points(path: Path, src: _Source) -> PointCloud:
 def _frames_of(src: _Source) -> list:
     frames = src.meta.get("frames")
     if not isinstance(frames, list) or not frames:
-        raise src.error(src.meta, "expected a non-empty 'frames' list")
+        raise src.error("expected a non-empty 'frames' list")
     for i, f in enumerate(frames):
         if not isinstance(f, dict):
-            raise src.error(src.meta, f"frames[{i}] is not an object")
+            raise src.error(f"frames[{i}] is not an object")
     return frames
 
 
@@ -347,13 +323,13 @@ def _split_lists(src: _Source, root: Path) -> dict[str, set[str]] | None:
         if key in src.meta:
             names = src.meta[key]
             if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-                raise src.error(src.meta, f"{key!r} must be a list of file paths")
+                raise src.error(f"{key!r} must be a list of file paths")
             out[split] = {str(PurePosixPath(*[p for p in PurePosixPath(n).parts if p != "."]))
                           for n in names}
     if not out:
         return None
     if "train" not in out:
-        raise src.error(src.meta, "'train_filenames' is missing while other split lists exist")
+        raise src.error("'train_filenames' is missing while other split lists exist")
     if "test" not in out and "val" in out:
         out["test"] = out.pop("val")
     out.pop("val", None)
@@ -403,11 +379,11 @@ def read_blender(
         for split, key in (("train", "train"), ("test", query)):
             path = root / BLENDER_FILES[key]
             if path.is_file():
-                sources.append((split, _Source(path, load_json_with_lines(path))))
+                sources.append((split, _Source(path, load_json(path))))
     elif (root / NERFSTUDIO_FILE).is_file():
         layout = "nerfstudio"
         path = root / NERFSTUDIO_FILE
-        sources.append((None, _Source(path, load_json_with_lines(path))))
+        sources.append((None, _Source(path, load_json(path))))
     else:
         raise FileNotFoundError(f"no Blender/nerfstudio dataset in {root}: expected "
                                 f"{root / BLENDER_FILES['train']} or {root / NERFSTUDIO_FILE}")
@@ -423,7 +399,7 @@ def read_blender(
             name, path = _resolve_image(src, fr, root, what)
             with Image.open(path) as im:
                 size = im.size
-            entries.append((name, path, _camera(src, fr, size, what), fr))
+            entries.append((name, path, _camera(src, fr, size, what), what))
         if split is None:  # nerfstudio: split lists, or every test_every-th frame
             lists = _split_lists(src, root)
             if lists is None:
@@ -436,11 +412,11 @@ def read_blender(
                             test_every, len(held))
             else:
                 split_of = {}
-                for name, _, _, fr in entries:
+                for name, _, _, what in entries:
                     s = [k for k, names in lists.items() if name in names]
                     if len(s) != 1:
-                        raise src.error(fr, f"image {name!r} is in "
-                                            f"{'both' if s else 'neither'} of the split lists")
+                        raise src.error(f"{what}: image {name!r} is in "
+                                        f"{'both' if s else 'neither'} of the split lists")
                     split_of[name] = s[0]
             entries.sort(key=lambda e: split_of[e[0]] != "train")
         for name, path, cam, _ in entries:

@@ -33,7 +33,7 @@ import os
 import shutil
 import tempfile
 import uuid
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from stdloc.cameras import Camera
+from stdloc.configs import check_keys
 from stdloc.data.colmap import read_colmap, write_colmap
 from stdloc.data.frames import Frame, PointCloud, Scene
 from stdloc.geometry import lift_pixels, look_at, pixel_centers, project_points
@@ -160,10 +161,7 @@ class SyntheticConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SyntheticConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown SyntheticConfig keys {unknown}; known keys: {sorted(known)}")
+        check_keys(cls, data)
         return cls(**data)
 
 

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
+from stdloc import atomic
+
 __all__ = [
     "CACHE_SUBDIR",
     "ENV_OFFLINE",
@@ -142,11 +144,7 @@ def file_sha256(path: str | Path) -> str:
 def _sha256_memo(path: str, size: int, mtime_ns: int) -> str:
     """Hash ``path``; ``size`` and ``mtime_ns`` only key the memo so edits invalidate it."""
     del size, mtime_ns
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_CHUNK), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return atomic.file_sha256(path)
 
 
 def _offline_by_env() -> bool:

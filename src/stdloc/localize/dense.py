@@ -46,6 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from stdloc.cameras import Camera
+from stdloc.configs import check_keys
 from stdloc.device import synchronize
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import lift_pixels
@@ -55,7 +56,8 @@ from stdloc.localize.matching import (
     mutual_nearest_neighbours,
 )
 from stdloc.localize.pnp import DENSE_RANSAC, RansacConfig, estimate_absolute_pose
-from stdloc.ops import as_batch, normalize_channels
+from stdloc.localize.timing import DENSE_TIMING_KEYS
+from stdloc.ops import as_batch, normalize_channels, parabola_vertex
 from stdloc.render import BACKENDS, render
 
 __all__ = [
@@ -78,7 +80,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-TIMING_KEYS = ("rasterization", "dense_matching", "dense_pnp")
 
 
 #: stdloc's dense-stage RANSAC: 4 px at the reference resolution 640 (with
@@ -279,19 +280,11 @@ class DenseConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> DenseConfig:
         """Inverse of :meth:`to_dict`; unknown keys (also in ``ransac``) raise ``ValueError``."""
         data = dict(data)
-        _check_keys(cls, data, "DenseConfig")
+        check_keys(cls, data)
         if isinstance(data.get("ransac"), Mapping):
-            _check_keys(RansacConfig, data["ransac"], "DenseConfig.ransac")
+            check_keys(RansacConfig, data["ransac"], "DenseConfig.ransac")
             data["ransac"] = RansacConfig(**data["ransac"])
         return cls(**data)
-
-
-def _check_keys(cls: type, data: Mapping[str, Any], what: str) -> None:
-    """Raise ``ValueError`` naming the keys of ``data`` that are not fields of ``cls``."""
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"unknown {what} keys {unknown}; known keys: {sorted(known)}")
 
 
 #: 7-Scenes setting of the paper (4 iterations) with stdloc's tuned defaults.
@@ -352,7 +345,8 @@ class DenseIteration:
     num_inliers: int
     success: bool
     reason: str
-    timing_ms: dict[str, float] = field(default_factory=lambda: dict.fromkeys(TIMING_KEYS, 0.0))
+    timing_ms: dict[str, float] = field(
+        default_factory=lambda: dict.fromkeys(DENSE_TIMING_KEYS, 0.0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -391,7 +385,8 @@ class DenseResult:
     @property
     def timing_ms(self) -> dict[str, float]:
         """Per-stage milliseconds summed over iterations."""
-        return {k: sum(it.timing_ms.get(k, 0.0) for it in self.iterations) for k in TIMING_KEYS}
+        return {k: sum(it.timing_ms.get(k, 0.0) for it in self.iterations)
+                for k in DENSE_TIMING_KEYS}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: final pose, outcome, timings and every iteration (no matches)."""
@@ -611,10 +606,8 @@ def subpixel_offsets(feature_map: torch.Tensor, descriptors: torch.Tensor, xy: t
         lo, hi = (c - 1).clamp(0, size - 1), (c + 1).clamp(0, size - 1)
         s_m = sim(lo, y) if axis == 0 else sim(x, lo)
         s_p = sim(hi, y) if axis == 0 else sim(x, hi)
-        curv = s_m - 2.0 * s_0 + s_p  # < 0 at a peak
-        peaked = inner & (curv < -1e-12)
-        off = 0.5 * (s_m - s_p) / torch.where(peaked, curv, torch.ones_like(curv))
-        offsets[:, axis] = torch.where(peaked, off.clamp(-0.5, 0.5), torch.zeros_like(off))
+        off = parabola_vertex(s_m, s_0, s_p, 1e-12)
+        offsets[:, axis] = torch.where(inner, off, torch.zeros_like(off))
     return offsets
 
 
@@ -709,7 +702,7 @@ def _iterate(gaussians: FeatureGaussians, query: torch.Tensor, camera: Camera,
     channels-last table, computed if None)."""
     if query_flat is None:
         query_flat = _channels_last(query)
-    timing = dict.fromkeys(TIMING_KEYS, 0.0)
+    timing = dict.fromkeys(DENSE_TIMING_KEYS, 0.0)
     device = query.device
 
     def fail(reason: str, num_matches: int = 0, num_inliers: int = 0) -> DenseIteration:

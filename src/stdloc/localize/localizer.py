@@ -49,6 +49,7 @@ from stdloc.geometry import rotmat_to_quat
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse
+from stdloc.localize.timing import TIMING_KEYS
 from stdloc.localize.verify import Verification, VerifyConfig, texture_mask, verify_pose
 from stdloc.mapdir import MapFormatError, load_map
 
@@ -56,9 +57,6 @@ __all__ = ["LocalizationResult", "Localizer", "LocalizerConfig", "TIMING_KEYS", 
 
 logger = logging.getLogger(__name__)
 
-#: The per-module times of the paper's appendix table, in milliseconds.
-TIMING_KEYS = ("feature_extraction", "detector", "sparse_matching", "sparse_pnp",
-               "rasterization", "dense_matching", "dense_pnp", "verification", "total")
 
 
 @dataclass(frozen=True)

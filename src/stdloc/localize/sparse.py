@@ -32,11 +32,12 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
+from stdloc.configs import check_keys
 from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descriptors
 from stdloc.device import synchronize
-from stdloc.localize.matching import mutual_nearest_neighbours
+from stdloc.localize.matching import mutual_nearest_neighbours, top1
 from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
-from stdloc.ops import as_batch
+from stdloc.ops import as_batch, parabola_vertex
 
 __all__ = ["SparseConfig", "SparseResult", "localize_sparse", "match_landmarks",
            "refine_keypoints"]
@@ -93,8 +94,11 @@ class SparseConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SparseConfig:
+        """Inverse of :meth:`to_dict`; unknown keys (also in ``ransac``) raise ``ValueError``."""
         data = dict(data)
+        check_keys(cls, data)
         if isinstance(data.get("ransac"), Mapping):
+            check_keys(RansacConfig, data["ransac"], "SparseConfig.ransac")
             data["ransac"] = RansacConfig(**data["ransac"])
         return cls(**data)
 
@@ -143,7 +147,7 @@ def match_landmarks(query: torch.Tensor, landmarks: torch.Tensor, method: str = 
         return empty, empty, torch.zeros(0, device=query.device)
     sim = query @ landmarks.T  # [K, L]
     if method == "top1":
-        best, lm = sim.max(dim=1)
+        lm, best = top1(sim)
         qi = torch.arange(len(query), device=query.device)
     else:
         qi, lm = mutual_nearest_neighbours(sim)
@@ -230,13 +234,8 @@ def refine_keypoints(descriptors: torch.Tensor, ij: torch.Tensor, targets: torch
     by, bx = best // S + 1, best % S + 1
     m = torch.arange(len(ij), device=ij.device)
 
-    def parabola(lo: torch.Tensor, mid: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        den = lo - 2 * mid + hi
-        off = torch.where(den < -1e-6, 0.5 * (lo - hi) / den, torch.zeros_like(den))
-        return off.clamp(-0.5, 0.5)
-
-    dx = parabola(sim[m, by, bx - 1], sim[m, by, bx], sim[m, by, bx + 1])
-    dy = parabola(sim[m, by - 1, bx], sim[m, by, bx], sim[m, by + 1, bx])
+    dx = parabola_vertex(sim[m, by, bx - 1], sim[m, by, bx], sim[m, by, bx + 1], 1e-6)
+    dy = parabola_vertex(sim[m, by - 1, bx], sim[m, by, bx], sim[m, by + 1, bx], 1e-6)
     shift_row = rows[m, by].float() + dy - ij[:, 0].float()
     shift_col = cols[m, bx].float() + dx - ij[:, 1].float()
     return centers + torch.stack([shift_col, shift_row], dim=1) * stride

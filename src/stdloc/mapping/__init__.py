@@ -27,7 +27,6 @@ from stdloc.mapping.densify import (
 from stdloc.mapping.losses import feature_gs_loss, psnr, ssim
 from stdloc.mapping.train import (
     evaluate_gaussians,
-    load_scene,
     train_gaussians,
     train_gaussians_from_dir,
 )
@@ -44,7 +43,6 @@ __all__ = [
     "evaluate_gaussians",
     "feature_gs_loss",
     "get_preset",
-    "load_scene",
     "psnr",
     "reset_opacity",
     "ssim",

@@ -25,6 +25,8 @@ from dataclasses import dataclass, fields
 from types import MappingProxyType
 from typing import Any
 
+from stdloc.configs import check_keys
+
 __all__ = [
     "PRESETS",
     "RUNTIME_FIELDS",
@@ -242,7 +244,7 @@ class GaussianTrainConfig:
         Raises:
             ValueError: unknown keys (named, with the valid ones) or invalid values.
         """
-        _check_keys(data.keys(), "GaussianTrainConfig keys")
+        check_keys(cls, data)
         return cls(**{k: tuple(v) if k == "background" and v is not None else v
                       for k, v in data.items()})
 
@@ -272,18 +274,6 @@ class GaussianTrainConfig:
 
 #: Fields that do not change the trained Gaussians; a run may resume with other values.
 RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
-
-
-def _field_names() -> list[str]:
-    return [f.name for f in fields(GaussianTrainConfig)]
-
-
-def _check_keys(keys: Any, what: str) -> None:
-    """Raise ``ValueError`` naming any key that is not a config field."""
-    valid = _field_names()
-    unknown = sorted(set(keys) - set(valid))
-    if unknown:
-        raise ValueError(f"unknown {what} {unknown}; valid keys: {', '.join(valid)}")
 
 
 # cpu-quick: the paper's method scaled to the demo setting (default SyntheticConfig: 60 train
@@ -367,5 +357,5 @@ def get_preset(name: str, **overrides: Any) -> GaussianTrainConfig:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
-    _check_keys(overrides.keys(), "GaussianTrainConfig override keys")
+    check_keys(GaussianTrainConfig, overrides, "GaussianTrainConfig override")
     return dataclasses.replace(PRESETS[name], **overrides)

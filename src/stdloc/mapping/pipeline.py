@@ -2,9 +2,9 @@
 
 1. ``gaussians``: Feature Gaussians (:func:`stdloc.mapping.train.train_gaussians`;
    checkpointed, resumes mid-way).
-2. ``landmarks``: matching-oriented sampling (:mod:`stdloc.mapping.landmarks`) ->
+2. ``landmarks``: matching-oriented sampling (:mod:`stdloc.mapping.sample_landmarks`) ->
    ``landmarks.npz``.
-3. ``detector``: the scene-specific detector (:mod:`stdloc.mapping.detector`) ->
+3. ``detector``: the scene-specific detector (:mod:`stdloc.mapping.train_detector`) ->
    ``detector.pt``.
 
 A stage whose record in ``map.json`` is complete with the same config is skipped; a changed
@@ -44,9 +44,9 @@ from stdloc.mapdir import (
     update_stage,
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
-from stdloc.mapping.detector import DetectorTrainConfig, detector_targets, train_detector
-from stdloc.mapping.landmarks import LandmarkConfig, build_landmarks
+from stdloc.mapping.sample_landmarks import LandmarkConfig, build_landmarks
 from stdloc.mapping.train import train_gaussians
+from stdloc.mapping.train_detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
 
 __all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MapConfig", "STAGES", "build_map",

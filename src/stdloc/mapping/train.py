@@ -113,7 +113,6 @@ __all__ = [
     "compute_feature_targets",
     "evaluate_gaussians",
     "learning_rates",
-    "load_scene",
     "masked_prediction",
     "load_views",
     "train_gaussians",
@@ -170,21 +169,6 @@ def learning_rates(config: GaussianTrainConfig, extent: float, step: int = 1) ->
         "sh_rest": config.sh_rest_lr,
         "features": config.feature_lr,
     }
-
-
-def load_scene(data_dir: str | os.PathLike[str], format: str = "auto",
-               **options: Any) -> Scene:
-    """Read a dataset folder of any supported format (:func:`stdloc.data.formats.load_dataset`).
-
-    Args:
-        data_dir: the dataset folder.
-        format: ``"auto"`` or a format name (colmap, 7scenes, cambridge, blender, synthetic).
-        **options: preprocessing options of ``load_dataset`` (masks_dir, clahe,
-            undistort_dir, background, cache_dir).
-    """
-    from stdloc.data.formats import load_dataset
-
-    return load_dataset(data_dir, format, **options)
 
 
 # -- evaluation ----------------------------------------------------------------------------------
@@ -666,7 +650,7 @@ def train_gaussians_from_dir(
     """:func:`train_gaussians` on a dataset folder (``stdloc map DATA MAP --stage gaussians``).
 
     Args:
-        data_dir: a stdloc synthetic dataset or a COLMAP dataset (see :func:`load_scene`).
+        data_dir: a stdloc synthetic dataset or a COLMAP dataset (see :func:`load_dataset`).
         map_dir: output map directory.
         config: a config, or the name of a preset (:func:`~stdloc.mapping.config.get_preset`).
         longest_edge: override of the working resolution (None: the config's).
@@ -682,7 +666,9 @@ def train_gaussians_from_dir(
         config = get_preset(config, **overrides)
     elif overrides:
         config = _with_overrides(config, **overrides)
-    return train_gaussians(load_scene(data_dir), map_dir, config, progress=progress)
+    from stdloc.data import load_dataset
+
+    return train_gaussians(load_dataset(data_dir), map_dir, config, progress=progress)
 
 
 def _with_overrides(config: GaussianTrainConfig, **overrides: Any) -> GaussianTrainConfig:

@@ -3,7 +3,7 @@
 Targets: for every training view, a binary map at the feature resolution with 1 at the
 feature pixel containing the projected centre of each landmark visible in that view
 (occlusion tested against the rendered depth with
-:func:`stdloc.mapping.landmarks.visible_points`) and 0 elsewhere, held as the indices of its
+:func:`stdloc.mapping.sample_landmarks.visible_points`) and 0 elsewhere, held as the indices of its
 positive pixels (:class:`DetectorTargets`), so thousands of views take a few MB.
 
 Loss: binary cross-entropy on the logits. Positives are a few percent of the pixels at most
@@ -35,7 +35,7 @@ from stdloc.configs import ConfigDict
 from stdloc.detector import DetectorConfig, SceneDetector
 from stdloc.gaussians import FeatureGaussians
 from stdloc.landmarks import Landmarks
-from stdloc.mapping.landmarks import visible_points
+from stdloc.mapping.sample_landmarks import visible_points
 from stdloc.mapping.views import PerViewMaps, target_sizes
 from stdloc.render import render
 
