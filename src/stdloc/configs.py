@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-__all__ = ["ConfigDict", "check_keys"]
+__all__ = ["ConfigDict", "check_choice", "check_keys"]
 
 
 class ConfigDict:
@@ -41,3 +41,11 @@ def check_keys(cls: type, data: Mapping[str, Any], what: str | None = None) -> N
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"unknown {what or cls.__name__} keys {unknown}; valid keys: {known}")
+
+
+def check_choice(what: str, value: Any, choices: tuple[str, ...]) -> None:
+    """Raise ``ValueError`` unless ``value`` is one of ``choices``: ``"{what}: expected 'a'
+    or 'b', got 'c'"``."""
+    if value not in choices:
+        names = " or ".join(repr(c) for c in choices)
+        raise ValueError(f"{what}: expected {names}, got {value!r}")

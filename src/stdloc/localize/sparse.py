@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
-from stdloc.configs import check_keys
+from stdloc.configs import check_choice, check_keys
 from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descriptors
 from stdloc.device import synchronize
 from stdloc.localize.matching import mutual_nearest_neighbours, top1
@@ -75,12 +75,8 @@ class SparseConfig:
     refine_radius: int = 2
 
     def __post_init__(self) -> None:
-        if self.keypoints not in ("scene", "extractor"):
-            raise ValueError(f"SparseConfig.keypoints: expected 'scene' or 'extractor', got "
-                             f"{self.keypoints!r}")
-        if self.matching not in ("top1", "mnn"):
-            raise ValueError(f"SparseConfig.matching: expected 'top1' or 'mnn', got "
-                             f"{self.matching!r}")
+        check_choice("SparseConfig.keypoints", self.keypoints, ("scene", "extractor"))
+        check_choice("SparseConfig.matching", self.matching, ("top1", "mnn"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

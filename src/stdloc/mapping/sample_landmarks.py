@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from stdloc.cameras import Camera
-from stdloc.configs import ConfigDict
+from stdloc.configs import ConfigDict, check_choice
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
 from stdloc.landmarks import Landmarks
@@ -88,12 +88,9 @@ class LandmarkConfig(ConfigDict):
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.feature_source not in ("observed", "gaussian"):
-            raise ValueError(f"LandmarkConfig.feature_source: expected 'observed' or "
-                             f"'gaussian', got {self.feature_source!r}")
-        if self.anchor_sampling not in ("random", "fps"):
-            raise ValueError(f"LandmarkConfig.anchor_sampling: expected 'random' or 'fps', got "
-                             f"{self.anchor_sampling!r}")
+        check_choice("LandmarkConfig.feature_source", self.feature_source,
+                     ("observed", "gaussian"))
+        check_choice("LandmarkConfig.anchor_sampling", self.anchor_sampling, ("random", "fps"))
         if self.num_anchors <= 0 or self.k <= 0 or self.min_views <= 0:
             raise ValueError(f"LandmarkConfig: num_anchors, k and min_views must be > 0, got "
                              f"{self.num_anchors}, {self.k}, {self.min_views}")
