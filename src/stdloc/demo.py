@@ -205,7 +205,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     summary["localization"] = loc_summary
     summary["report"] = str(write_demo_report(out_dir / "report", localizer, queries, rows,
                                               loc_summary, summary["mapping"]))
-    summary["config"] = jsonable(asdict(config))
+    summary["config"] = asdict(config)  # cleaned with the summary below
     atomic_write_text(out_dir / "summary.json", json.dumps(jsonable(summary), indent=2))
     log.info("summary written to %s", out_dir / "summary.json")
     return summary

@@ -74,10 +74,10 @@ def splat_arrays(gaussians: FeatureGaussians, max_splats: int | None = None
     """
     with torch.no_grad():
         g = gaussians.detach().to("cpu", torch.float32)
-        opacity = g.opacities
         if max_splats is not None and len(g) > max_splats:
-            keep = torch.argsort(opacity, descending=True, stable=True)[:max_splats]
-            g, opacity = g.select(torch.sort(keep).values), opacity[torch.sort(keep).values]
+            keep = torch.argsort(g.opacities, descending=True, stable=True)[:max_splats]
+            g = g.select(torch.sort(keep).values)  # in map order
+        opacity = g.opacities
         R = quat_to_rotmat(g.quats)  # [N, 3, 3]
         M = R * g.scales[:, None, :]
         cov = M @ M.transpose(1, 2)
@@ -237,15 +237,15 @@ def _add_queries(server: Any, scene: Scene, eval_dir: str | os.PathLike[str], sc
                            eval_dir)
             continue
         gt_name = f"/queries/{i:04d}/gt"
-        record.handles[gt_name] = _frustum(server, gt_name, frame.camera, frame.camera.w2c,
-                                           GT_COLOR, scale)
-        query = {"name": row["name"], "gt_center": _frustum_pose(frame.camera.w2c)[1],
+        gt = record.handles[gt_name] = _frustum(server, gt_name, frame.camera,
+                                                frame.camera.w2c, GT_COLOR, scale)
+        query = {"name": row["name"], "gt_center": np.asarray(gt.position, np.float64),
                  "est_center": None, "color": tuple(int(c) for c in color), "row": row}
         if row.get("pose") is not None:
             w2c = _pose_from7(row["pose"])
             est_name = f"/queries/{i:04d}/estimate"
             handle = _frustum(server, est_name, frame.camera, w2c, query["color"], scale)
-            query["est_center"] = _frustum_pose(w2c)[1]
+            query["est_center"] = np.asarray(handle.position, np.float64)
             seg = np.stack([query["gt_center"], query["est_center"]])[None].astype(np.float32)
             server.scene.add_line_segments(f"/queries/{i:04d}/offset", seg, query["color"],
                                            thickness=0.2 * scale)
@@ -272,13 +272,14 @@ def serve(map_dir: str | os.PathLike[str], data_dir: str | os.PathLike[str] | No
     from stdloc.data import load_dataset
     from stdloc.landmarks import load_landmarks
     from stdloc.mapdir import load_map
+    from stdloc.mapping.pipeline import LANDMARKS_NPZ
 
     loaded = load_map(map_dir)
     if data_dir is None:
         root = (loaded.meta.get("scene") or {}).get("root")
         data_dir = root if root and Path(root).is_dir() else None
     scene = load_dataset(data_dir) if data_dir is not None else None
-    lm_path = Path(map_dir) / "landmarks.npz"
+    lm_path = Path(map_dir) / LANDMARKS_NPZ
     landmarks = load_landmarks(lm_path).positions if lm_path.is_file() else None
     server = viser.ViserServer(host=host, port=port, verbose=False)
     try:

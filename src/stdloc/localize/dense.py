@@ -282,8 +282,7 @@ class DenseConfig:
         data = dict(data)
         check_keys(cls, data)
         if isinstance(data.get("ransac"), Mapping):
-            check_keys(RansacConfig, data["ransac"], "DenseConfig.ransac")
-            data["ransac"] = RansacConfig(**data["ransac"])
+            data["ransac"] = RansacConfig.from_dict(data["ransac"], "DenseConfig.ransac")
         return cls(**data)
 
 

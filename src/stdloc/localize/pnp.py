@@ -14,12 +14,15 @@ reason; no identity or prior pose is ever passed off as an answer.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import poselib
 
 from stdloc.cameras import Camera
+from stdloc.configs import check_keys
 from stdloc.geometry import project_points
 
 __all__ = ["DENSE_RANSAC", "SPARSE_RANSAC", "PoseEstimate", "RansacConfig",
@@ -63,6 +66,12 @@ class RansacConfig:
     refine_iterations: int = 100
     seed: int = 0
     max_sample_points: int | None = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], what: str = "RansacConfig") -> RansacConfig:
+        """From a dict of fields; unknown keys raise ``ValueError`` naming ``what``."""
+        check_keys(cls, data, what)
+        return cls(**dict(data))
 
     def __post_init__(self) -> None:
         if not self.max_reproj_error > 0:

@@ -94,8 +94,7 @@ class SparseConfig:
         data = dict(data)
         check_keys(cls, data)
         if isinstance(data.get("ransac"), Mapping):
-            check_keys(RansacConfig, data["ransac"], "SparseConfig.ransac")
-            data["ransac"] = RansacConfig(**data["ransac"])
+            data["ransac"] = RansacConfig.from_dict(data["ransac"], "SparseConfig.ransac")
         return cls(**data)
 
 
