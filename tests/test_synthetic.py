@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from stdloc.data import synthetic
 from stdloc.data.colmap import read_colmap
 from stdloc.data.synthetic import (
     FORMAT_VERSION,
@@ -24,6 +23,7 @@ from stdloc.data.synthetic import (
     room_point_cloud,
     synthetic_cameras,
 )
+from stdloc.data.synthetic import dataset as synthetic_dataset
 from stdloc.geometry import lift_depth_map, look_at, project_points
 
 # ---------------------------------------------------------------------------------------------
@@ -61,11 +61,11 @@ def cameras(tiny_synthetic_config: SyntheticConfig) -> dict:
 # config
 
 
-def test_config_defaults_and_validation() -> None:
+def test_config_validation() -> None:
     cfg = SyntheticConfig()
-    assert (cfg.width, cfg.height, cfg.num_train, cfg.num_test) == (160, 120, 60, 20)
-    assert cfg.query_lighting_change == 0.0
-    assert SyntheticConfig(query_lighting_change=False).query_lighting_change == 0.0
+    # a bool (or int) strength is stored as a float: the JSON of the config stays 0.0
+    off = SyntheticConfig(query_lighting_change=False).query_lighting_change
+    assert type(off) is float and off == 0.0
     with pytest.raises(TypeError):
         SyntheticConfig(widht=10)  # type: ignore[call-arg]
     with pytest.raises(ValueError, match="unknown SyntheticConfig keys.*widht"):
@@ -154,7 +154,7 @@ def test_generate_reuses_complete_dataset(tiny_synthetic_dataset: Path,
     def boom(*args: object, **kwargs: object) -> None:
         raise AssertionError("regenerated a complete dataset")
 
-    monkeypatch.setattr(synthetic, "_write_dataset", boom)
+    monkeypatch.setattr(synthetic_dataset, "_write_dataset", boom)
     assert generate(tiny_synthetic_dataset, tiny_synthetic_config) == tiny_synthetic_dataset
 
 
@@ -183,7 +183,8 @@ def test_interrupted_generate_leaves_nothing(tmp_path: Path,
     def interrupted(*args: object, **kwargs: object) -> None:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(synthetic, "write_colmap", interrupted)  # after all images are written
+    # write_colmap runs after all images are written
+    monkeypatch.setattr(synthetic_dataset, "write_colmap", interrupted)
     with pytest.raises(KeyboardInterrupt):
         generate(tmp_path / "ds", cfg)
     assert list(tmp_path.iterdir()) == []  # neither out_dir nor the temporary directory

@@ -96,7 +96,8 @@ def _object_center() -> np.ndarray:
 
 def _build(config: ObjectSceneConfig) -> SyntheticRoom:
     """The object inside a far, invisible room (its walls are the transparent background)."""
-    from stdloc.data.synthetic import _build_atlas, _build_faces
+    from stdloc.data.synthetic.room import _build_faces
+    from stdloc.data.synthetic.textures import _build_atlas
 
     rng = np.random.default_rng(config.seed)
     lo, hi = np.array([-8.0, -8.0, -8.0]), np.array([8.0, 8.0, 8.0])

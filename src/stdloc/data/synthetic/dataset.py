@@ -1,0 +1,171 @@
+"""Writing and reading synthetic room datasets on disk (generate, is_complete, load_synthetic)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from stdloc.data.colmap import read_colmap, write_colmap
+from stdloc.data.frames import Frame, Scene
+from stdloc.data.synthetic.config import SyntheticConfig
+from stdloc.data.synthetic.room import SyntheticRoom
+from stdloc.data.synthetic.textures import TEXTURE_IMAGES
+from stdloc.data.synthetic.trajectories import _trajectories
+
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "generate", "is_complete", "load_synthetic"]
+
+logger = logging.getLogger(__name__)
+
+#: ``format`` field of ``synthetic.json``.
+FORMAT_NAME = "stdloc-synthetic"
+#: Bumped whenever the files :func:`generate` writes for a given config change.
+FORMAT_VERSION = 1
+
+
+def _frame_name(split: str, i: int) -> str:
+    return f"{split}/{i:04d}.png"
+
+
+def _depth_rel(name: str) -> Path:
+    """Depth file of image ``name`` relative to the dataset root (``depths/<name>.npy``)."""
+    return Path("depths") / Path(name).with_suffix(".npy")
+
+
+def _expected_files(root: Path, names: list[str]) -> list[Path]:
+    model = [root / "sparse" / "0" / f"{s}.bin" for s in ("cameras", "images", "points3D")]
+    return model + [p for n in names for p in (root / "images" / n, root / _depth_rel(n))]
+
+
+def is_complete(root: str | os.PathLike, config: SyntheticConfig) -> bool:
+    """Whether ``root`` holds a complete dataset that :func:`generate` wrote for ``config``."""
+    root = Path(root)
+    try:
+        meta = json.loads((root / "synthetic.json").read_text())
+        if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
+            return False
+        if SyntheticConfig.from_dict(meta["config"]) != config:
+            return False
+        names = {s: (root / f"{s}.txt").read_text().split() for s in ("train", "test")}
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if len(names["train"]) != config.num_train or len(names["test"]) != config.num_test:
+        return False
+    return all(p.is_file() for p in _expected_files(root, names["train"] + names["test"]))
+
+
+def _write_dataset(tmp: Path, final: Path, config: SyntheticConfig) -> None:
+    """Render and write every file of the dataset into ``tmp`` (``synthetic.json`` last)."""
+    rng = np.random.default_rng(config.seed)
+    room = SyntheticRoom._from_rng(config, rng)
+    train, test = _trajectories(config, room, rng)
+    frames: list[Frame] = []
+    views = [("train", i, c) for i, c in enumerate(train)] + [
+        ("test", i, c) for i, c in enumerate(test)]
+    for split, i, cam in tqdm(views, desc="synthetic views", unit="view", disable=None):
+        name = _frame_name(split, i)
+        rgb, depth = room.render(cam, config.query_lighting_change if split == "test" else 0.0)
+        img_path, depth_path = tmp / "images" / name, tmp / _depth_rel(name)
+        img_path.parent.mkdir(parents=True, exist_ok=True)
+        depth_path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.round(rgb * 255.0).astype(np.uint8)).save(img_path, compress_level=3)
+        np.save(depth_path, depth.astype(np.float32))
+        frames.append(Frame(name, final / "images" / name, cam, split, final / _depth_rel(name)))
+    logger.info("sampling %d surface points", config.num_points)
+    points = room.sample_points(config.num_points, train, rng)
+    write_colmap(tmp / "sparse" / "0", frames, points)
+    for split in ("train", "test"):
+        names = [f.name for f in frames if f.split == split]
+        (tmp / f"{split}.txt").write_text("".join(n + "\n" for n in names))
+    meta = {
+        "format": FORMAT_NAME, "version": FORMAT_VERSION, "config": config.to_dict(),
+        "room": {"min": room.lo.tolist(), "max": room.hi.tolist()},
+        "boxes": [{"min": b[0].tolist(), "max": b[1].tolist()} for b in room.boxes],
+        "textures": list(TEXTURE_IMAGES), "depth": "camera z, float32, metres",
+    }
+    (tmp / "synthetic.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _move_into_place(tmp: Path, out_dir: Path, config: SyntheticConfig) -> None:
+    """Rename the finished ``tmp`` to ``out_dir``, replacing an outdated synthetic dataset."""
+    old = None
+    if out_dir.exists():
+        if out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        else:
+            old = out_dir.with_name(f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}")
+            os.rename(out_dir, old)
+    try:
+        os.rename(tmp, out_dir)
+    except OSError:
+        if old is None and is_complete(out_dir, config):  # a concurrent run finished first
+            shutil.rmtree(tmp, ignore_errors=True)
+            return
+        if old is not None and not out_dir.exists():
+            os.rename(old, out_dir)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def generate(out_dir: str | os.PathLike,
+             config: SyntheticConfig = SyntheticConfig()) -> Path:
+    """Write the synthetic dataset of ``config`` to ``out_dir`` (see :mod:`stdloc.data.synthetic`).
+
+    The files are written into a hidden temporary sibling directory that is renamed into place
+    at the end, so an interrupted run never leaves a half-written ``out_dir``. If ``out_dir``
+    already holds a complete dataset of the same config it is returned untouched; a synthetic
+    dataset of another config (or format version) is replaced; any other non-empty ``out_dir``
+    raises ``FileExistsError``.
+
+    Returns:
+        ``out_dir`` as an absolute path.
+    """
+    out_dir = Path(out_dir).absolute()
+    if is_complete(out_dir, config):
+        logger.info("synthetic dataset %s is complete for this config; reusing it", out_dir)
+        return out_dir
+    if (out_dir.exists() and not (out_dir / "synthetic.json").is_file()
+            and (not out_dir.is_dir() or any(out_dir.iterdir()))):
+        raise FileExistsError(f"{out_dir} exists and is not a stdloc synthetic dataset; "
+                              "refusing to overwrite it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    stale = sorted(out_dir.parent.glob(f".{out_dir.name}.tmp-*"))
+    if stale:
+        logger.warning("ignoring leftover temporary directories of interrupted runs: %s",
+                       ", ".join(str(s) for s in stale))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    logger.info("generating synthetic dataset %s (%d train + %d test views at %dx%d)",
+                out_dir, config.num_train, config.num_test, config.width, config.height)
+    try:
+        _write_dataset(tmp, out_dir, config)
+        _move_into_place(tmp, out_dir, config)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def load_synthetic(root: str | os.PathLike) -> Scene:
+    """Read a dataset written by :func:`generate` (frames with depth paths, points, splits).
+
+    ``Scene.info["synthetic"]`` holds the parsed ``synthetic.json``.
+    """
+    root = Path(root)
+    meta_path = root / "synthetic.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"not a complete synthetic dataset: {meta_path} is missing")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{meta_path}: expected format {FORMAT_NAME!r} version {FORMAT_VERSION}, "
+                         f"got {meta.get('format')!r} version {meta.get('version')!r}")
+    scene = read_colmap(root)
+    return Scene(scene.root, scene.frames, scene.points, {**scene.info, "synthetic": meta})
