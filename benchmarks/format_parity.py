@@ -51,11 +51,12 @@ from typing import Any
 import numpy as np
 
 from stdloc.atomic import atomic_write_json
+from stdloc.cli.common import add_synthetic_args, synthetic_config
 from stdloc.data.export import default_alpha, export_blender
 from stdloc.data.formats import load_dataset
 from stdloc.data.frames import Scene
 from stdloc.data.preprocess import read_rgb
-from stdloc.data.synthetic import SyntheticConfig, generate, load_synthetic
+from stdloc.data.synthetic import generate, load_synthetic
 from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, write_evaluation
 from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
 from stdloc.mapping.pipeline import MapConfig, build_map, get_map_preset
@@ -169,16 +170,10 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line entry; see the module docstring."""
-    d = SyntheticConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("out", type=Path)
     p.add_argument("--data", type=Path, default=None, help="an existing synthetic room")
-    p.add_argument("--width", type=int, default=d.width)
-    p.add_argument("--height", type=int, default=d.height)
-    p.add_argument("--num-train", type=int, default=d.num_train)
-    p.add_argument("--num-test", type=int, default=d.num_test)
-    p.add_argument("--num-points", type=int, default=d.num_points)
-    p.add_argument("--seed", type=int, default=d.seed)
+    add_synthetic_args(p)
     p.add_argument("--variants", default="colmap,nerfstudio,blender",
                    help=f"comma-separated subset of {', '.join(VARIANTS)}")
     p.add_argument("--colmap-map", type=Path, default=None,
@@ -202,9 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
 
     args.out.mkdir(parents=True, exist_ok=True)
-    data = args.data or generate(args.out / "room", SyntheticConfig(
-        seed=args.seed, width=args.width, height=args.height, num_train=args.num_train,
-        num_test=args.num_test, num_points=args.num_points))
+    data = args.data or generate(args.out / "room", synthetic_config(args))
     room = load_synthetic(data)
     reference = load_dataset(data, "colmap")
     config = _map_config(args)

@@ -1,4 +1,4 @@
-"""Tests of :mod:`stdloc.report`: conversion, joint PCA, drawing, chart and HTML report."""
+"""Tests of :mod:`stdloc.report`: conversion, joint PCA, drawing, charts and HTML report."""
 
 from __future__ import annotations
 
@@ -10,19 +10,26 @@ import pytest
 import torch
 from PIL import Image
 
+from stdloc.geometry import look_at, rotmat_to_quat
 from stdloc.report import (
-    CURVE_COLORS,
     INLIER_COLOR,
     OUTLIER_COLOR,
     ReportFigure,
     blend,
     draw_keypoints,
     draw_matches,
-    line_plot,
     pca_rgb,
     to_uint8,
     upscale,
     write_report,
+)
+from stdloc.report.evaluation import pick_query
+from stdloc.report.plots import (
+    camera_centres,
+    cumulative_error_figure,
+    error_histogram_figure,
+    top_down_basis,
+    trajectory_figure,
 )
 
 # ----------------------------------------------------------------------------- conversion
@@ -226,38 +233,155 @@ def test_blend_size_mismatch() -> None:
         blend(np.zeros((4, 5, 3)), np.zeros((4, 5, 3)), mode="nope")
 
 
-# ----------------------------------------------------------------------------- line plot
+# ----------------------------------------------------------------------------- charts
 
 
-def _rows_with(img: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
-    return (img == np.array(color, np.uint8)).all(axis=-1).sum(axis=1)  # [H]
+def _rows(sparse_t: list[float], sparse_r: list[float], dense_t: list[float] | None = None,
+          dense_r: list[float] | None = None) -> list[dict]:
+    """Evaluation rows with the given errors (metres, degrees; inf: failed)."""
+    rows = []
+    for i, (ts, rs) in enumerate(zip(sparse_t, sparse_r, strict=True)):
+        row = {"name": f"q{i}", "success": bool(np.isfinite(ts)),
+               "sparse_translation_error": ts, "sparse_rotation_error_deg": rs,
+               "pose": [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(i)] if np.isfinite(ts) else None}
+        if dense_t is not None:
+            row.update(dense_translation_error=dense_t[i], dense_rotation_error_deg=dense_r[i],
+                       dense_refined=bool(np.isfinite(dense_t[i])))
+        rows.append(row)
+    return rows
 
 
-def test_line_plot_size_and_curve_colours() -> None:
-    x = np.linspace(0.0, 10.0, 50)
-    img = line_plot({"low": (x, np.full_like(x, 0.25)), "high": (x, np.full_like(x, 0.75))},
-                    xlabel="translation threshold (cm)", ylabel="recall", title="recall",
-                    size=(400, 300))
-    assert img.shape == (300, 400, 3) and img.dtype == np.uint8
-    low, high = _rows_with(img, CURVE_COLORS[0]), _rows_with(img, CURVE_COLORS[1])
-    assert low.max() > 250 and high.max() > 250  # long horizontal lines in both colours
-    assert CURVE_COLORS[0] != CURVE_COLORS[1]
-    # y grows upwards: the 0.25 line lies below the 0.75 line, about half the plot apart
-    assert np.argmax(low) - np.argmax(high) > 80
-    assert (img[0, 0] == 255).all()  # white background
-    assert (img.reshape(-1, 3) == 0).all(axis=1).sum() > 500  # black axes, ticks and text
+def _by_label(artists) -> dict:
+    return {a.get_label(): a for a in artists}
 
 
-def test_line_plot_log_axis_and_nan() -> None:
-    x = np.logspace(-1, 2, 40)
-    y = np.linspace(0, 1, 40)
-    y[10] = np.nan  # the polyline breaks there
-    img = line_plot({"a": (x, y)}, xlabel="cm", ylabel="recall", xlog=True)
-    assert img.shape == (360, 520, 3)
-    assert _rows_with(img, CURVE_COLORS[0]).sum() > 200
-    with pytest.raises(ValueError, match="positive"):
-        line_plot({"a": (np.array([-1.0, 0.0]), np.array([0.0, 1.0]))}, xlabel="x",
-                  ylabel="y", xlog=True)
+def test_cumulative_errors_are_the_recall_at_every_threshold() -> None:
+    inf = np.inf
+    rows = _rows([0.03, 0.01, inf, 0.0], [3.0, 1.0, inf, 0.5],
+                 [0.02, 0.005, inf, 0.001], [0.2, 0.1, inf, 0.4])
+    fig = cumulative_error_figure(rows)
+    ax_t, ax_r = fig.axes[:2]
+    lines = _by_label(ax_t.get_lines())
+    # sorted finite errors in cm (the exact 0 at the log floor), heights k / N with N = 4:
+    # the failed query keeps both curves below 1
+    np.testing.assert_allclose(lines["sparse"].get_xdata(), [1e-3, 1.0, 3.0])
+    np.testing.assert_allclose(lines["sparse"].get_ydata(), [0.25, 0.5, 0.75])
+    np.testing.assert_allclose(lines["dense"].get_xdata(), [0.1, 0.5, 2.0])
+    np.testing.assert_allclose(_by_label(ax_r.get_lines())["dense"].get_xdata(),
+                               [0.1, 0.2, 0.4])
+    assert lines["sparse"].get_drawstyle() == "steps-post"
+    assert ax_t.get_xscale() == "log" and ax_r.get_xscale() == "log"
+    # the recall thresholds (2 and 5 cm; 2, 5 and 10 deg) are marked
+    vertical = sorted(float(ln.get_xdata()[0]) for ln in ax_t.get_lines()
+                      if ln.get_label().startswith("_"))
+    assert vertical == [2.0, 5.0]
+    # a sparse-only evaluation (the SIFT baseline) has one curve per panel
+    only = cumulative_error_figure(_rows([0.01, 0.02], [1.0, 2.0]))
+    assert set(_by_label(only.axes[0].get_lines())) >= {"sparse"}
+    assert "dense" not in _by_label(only.axes[0].get_lines())
+
+
+def test_cumulative_errors_without_a_localized_query() -> None:
+    fig = cumulative_error_figure(_rows([np.inf, np.inf], [np.inf, np.inf]))
+    assert not [ln for ln in fig.axes[0].get_lines() if not ln.get_label().startswith("_")]
+    assert "no localized query" in [t.get_text() for t in fig.axes[0].texts]
+
+
+def test_error_histograms_count_finite_errors_and_name_the_failures() -> None:
+    rng = np.random.default_rng(0)
+    sparse_t = np.concatenate([rng.uniform(0.001, 0.5, 17), [np.inf] * 3])
+    dense_t = np.concatenate([rng.uniform(0.0005, 0.1, 19), [np.inf]])
+    rows = _rows(list(sparse_t), list(sparse_t * 10), list(dense_t), list(dense_t * 10))
+    fig = error_histogram_figure(rows, num_bins=12)
+    ax_t, ax_r = fig.axes[:2]
+    sparse_bars, dense_bars = ax_t.containers
+    assert sparse_bars.get_label() == "sparse (3 failed)"
+    assert dense_bars.get_label() == "dense (1 failed)"
+    assert sparse_bars.datavalues.sum() == 17 and dense_bars.datavalues.sum() == 19
+    assert len(sparse_bars.datavalues) == 12
+    # the counts are those of numpy's histogram on the shared log bins (cm)
+    finite_cm = sparse_t[np.isfinite(sparse_t)] * 100
+    edges = np.geomspace(min(finite_cm.min(), dense_t.min() * 100),
+                         max(finite_cm.max(), dense_t[np.isfinite(dense_t)].max() * 100)
+                         * 1.0001, 13)
+    np.testing.assert_array_equal(sparse_bars.datavalues, np.histogram(finite_cm, edges)[0])
+    assert ax_r.containers[0].datavalues.sum() == 17
+
+
+def _ring_cameras(n: int, radius: float, height: float, up: np.ndarray) -> np.ndarray:
+    """``n`` cameras on a horizontal circle (world up ``up``) looking at its centre."""
+    up = up / np.linalg.norm(up)
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    eyes = [radius * (np.cos(t) * a + 0.5 * np.sin(t) * b) + height * up for t in angles]
+    return np.stack([look_at(e, height * up, up) for e in eyes])
+
+
+def test_top_down_basis_looks_down_the_cameras_up_axis() -> None:
+    up = np.array([0.3, -0.5, 0.8])
+    up /= np.linalg.norm(up)
+    w2c = _ring_cameras(24, 2.0, 1.5, up)
+    origin, axes = top_down_basis(w2c)
+    np.testing.assert_allclose(origin, 1.5 * up, atol=1e-9)
+    np.testing.assert_allclose(axes @ up, 0.0, atol=1e-9)  # the plane is horizontal
+    np.testing.assert_allclose(axes @ axes.T, np.eye(2), atol=1e-9)
+    np.testing.assert_allclose(np.cross(axes[0], axes[1]), up, atol=1e-9)  # not mirrored
+    # the first axis is the wider spread of the (elliptic) ring
+    spread = (camera_centres(w2c) - origin) @ axes.T
+    assert np.ptp(spread[:, 0]) == pytest.approx(4.0, rel=1e-6)
+    assert np.ptp(spread[:, 1]) == pytest.approx(2.0, rel=0.02)
+    # cameras rolled by 90 degrees about their optical axes (up vectors in the ring's plane,
+    # as in the temple ring of ../shared/realdata): the ring's normal is still up
+    roll = np.eye(4)
+    roll[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    _, rolled = top_down_basis(roll @ w2c)
+    np.testing.assert_allclose(np.abs(np.cross(rolled[0], rolled[1]) @ up), 1.0, atol=1e-9)
+    # spread in 3D (not one plane): the cameras' mean up direction
+    tilted = w2c.copy()
+    tilted[::2, :3, 3] += tilted[::2, :3, :3] @ (0.8 * up)  # every other camera 0.8 lower
+    _, axes3d = top_down_basis(tilted)
+    np.testing.assert_allclose(np.cross(axes3d[0], axes3d[1]), up, atol=1e-9)
+
+
+def test_trajectory_figure_plots_projected_centres_and_errors() -> None:
+    w2c_map = _ring_cameras(16, 2.0, 0.0, np.array([0.0, 0.0, 1.0]))
+    gt = _ring_cameras(4, 1.0, 0.0, np.array([0.0, 0.0, 1.0]))
+    rows = []
+    for i, g in enumerate(gt):
+        est = g.copy()
+        est[:3, 3] -= est[:3, :3] @ np.array([0.01 * (i + 1), 0.0, 0.0])  # centre + 1..4 cm
+        rows.append({"name": f"q{i}", "success": i != 2, "sparse_translation_error": 0.05,
+                     "dense_translation_error": 0.01 * (i + 1) if i != 2 else np.inf,
+                     "pose": None if i == 2 else
+                     [*rotmat_to_quat(est[:3, :3]), *est[:3, 3]]})
+    fig = trajectory_figure(w2c_map, gt, rows)
+    ax = fig.axes[0]
+    art = _by_label(ax.collections)
+    origin, axes = top_down_basis(np.concatenate([w2c_map, gt]))
+    plane = lambda w2c: (camera_centres(w2c) - origin) @ axes.T  # noqa: E731
+    np.testing.assert_allclose(art["mapping cameras"].get_offsets(), plane(w2c_map), atol=1e-9)
+    np.testing.assert_allclose(art["query GT"].get_offsets(), plane(gt), atol=1e-9)
+    np.testing.assert_allclose(art["failed"].get_offsets(), plane(gt[[2]]), atol=1e-9)
+    est = art["query estimate"]
+    assert len(est.get_offsets()) == 3
+    # estimates are coloured by the final (dense) translation error in cm
+    np.testing.assert_allclose(est.get_array(), [1.0, 2.0, 4.0])
+    gaps = np.linalg.norm(est.get_offsets() - plane(gt[[0, 1, 3]]), axis=1)
+    np.testing.assert_allclose(gaps, [0.01, 0.02, 0.04], atol=1e-9)
+    with pytest.raises(ValueError, match="4 query poses but 3 rows"):
+        trajectory_figure(w2c_map, gt, rows[:3])
+
+
+def test_pick_query_prefers_a_dense_refinement() -> None:
+    rows = _rows([np.inf, 0.01, 0.02], [np.inf, 1.0, 1.0], [np.inf, 0.01, 0.005],
+                 [np.inf, 1.0, 1.0])
+    rows[1]["dense_refined"] = False
+    assert pick_query(rows) == "q2"
+    assert pick_query(_rows([np.inf, 0.01], [np.inf, 1.0])) == "q1"
+    assert pick_query(_rows([np.inf], [np.inf])) == "q0"
+    assert pick_query([]) is None
 
 
 # ----------------------------------------------------------------------------- report
@@ -292,3 +416,18 @@ def test_write_report(tmp_path: Path) -> None:
     assert not [p for p in out_dir.iterdir() if p.name.endswith(".tmp")]
     # without tables the defaults work
     assert write_report(tmp_path / "empty", "t", []).is_file()
+
+
+def test_write_report_saves_matplotlib_figures_at_their_size(tmp_path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.0, 2.5), dpi=100)
+    fig.subplots().plot([0, 1], [0, 1])
+    path = write_report(tmp_path, "charts", [ReportFigure("A chart", fig),
+                                             ReportFigure("A panel", np.zeros((4, 4, 3)))])
+    with Image.open(tmp_path / "fig_01_a-chart.png") as im:
+        assert im.size == (400, 250)
+    text = path.read_text(encoding="utf-8")
+    # charts are smoothed when scaled, pixel panels stay pixelated
+    assert '<img class="chart" src="fig_01_a-chart.png"' in text
+    assert '<img src="fig_02_a-panel.png"' in text

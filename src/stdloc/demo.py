@@ -9,7 +9,8 @@ Stages, each writing under ``OUTPUT/`` and skipped on a rerun when its artefact 
 3. ``map/``: the three mapping stages (:func:`stdloc.mapping.pipeline.build_map`, preset
    ``cpu-quick``).
 4. ``evaluation/``: every query localized sparse-to-dense (:mod:`stdloc.evaluate`).
-5. ``report/``: ``report.html`` and its PNGs (:mod:`stdloc.report`).
+5. ``report/``: ``report.html`` and its PNGs
+   (:func:`stdloc.report.evaluation.write_evaluation_report`).
 
 The result is ``OUTPUT/summary.json``: ``dataset``, ``render``, ``mapping``
 (``query_psnr_db``, ``query_feature_cosine``, ``num_gaussians``, ``train_seconds``, ...),
@@ -33,7 +34,6 @@ from tqdm import tqdm
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Scene
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
-from stdloc.demo_report import write_demo_report
 from stdloc.device import resolve_device
 from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, jsonable, write_evaluation
 from stdloc.gaussians import FeatureGaussians
@@ -44,6 +44,7 @@ from stdloc.mapdir import load_map
 from stdloc.mapping.losses import psnr
 from stdloc.mapping.pipeline import build_map
 from stdloc.render import render
+from stdloc.report.evaluation import write_evaluation_report
 
 __all__ = ["DemoConfig", "check_dataset", "format_table", "run_demo"]
 
@@ -203,12 +204,21 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     rows, loc_summary = evaluate_queries(localizer, queries, progress=config.progress)
     write_evaluation(out_dir / "evaluation", rows, loc_summary)
     summary["localization"] = loc_summary
-    summary["report"] = str(write_demo_report(out_dir / "report", localizer, queries, rows,
-                                              loc_summary, summary["mapping"]))
+    summary["report"] = str(write_evaluation_report(
+        out_dir / "report", rows, loc_summary, scene.split("train"), queries, localizer,
+        title="stdloc demo", intro=_report_intro(summary["mapping"], loc_summary)))
     summary["config"] = asdict(config)  # cleaned with the summary below
     atomic_write_text(out_dir / "summary.json", json.dumps(jsonable(summary), indent=2))
     log.info("summary written to %s", out_dir / "summary.json")
     return summary
+
+
+def _report_intro(mapping: dict, localization: dict) -> str:
+    """The report's first paragraph: the map and how many queries it localized."""
+    return (f"Synthetic room: {mapping['num_gaussians']} Feature Gaussians (query PSNR "
+            f"{mapping['query_psnr_db']:.2f} dB, feature cosine "
+            f"{mapping['query_feature_cosine']:.3f}), {mapping['num_landmarks']} landmarks; "
+            f"{localization['num_queries']} queries localized sparse-to-dense.")
 
 
 def format_table(summary: dict) -> str:

@@ -1,4 +1,4 @@
-"""The pictures of the ``stdloc demo`` report, drawn with Pillow and numpy only.
+"""Image panels of stdloc's reports: conversion, PCA feature colours, keypoints, matches, blends.
 
 Every image input is a float array in [0, 1], a ``uint8`` array or a torch tensor, shaped
 ``[H, W, 3]`` (``[H, W]`` and ``[H, W, 1]`` grey images are widened to RGB); every picture
@@ -6,49 +6,34 @@ returned is a ``uint8`` numpy array ``[H, W, 3]``. Pixel coordinates are continu
 centres at ``+0.5`` (pixel ``(i, j)`` covers ``[j, j + 1) x [i, i + 1)`` in ``(x, y)``).
 
 * :func:`to_uint8`, :func:`upscale`: conversion and nearest-neighbour enlargement (the demo's
-  160x120 images are shown 3x-4x).
+  160x120 images are shown 3x).
 * :func:`pca_rgb`: feature maps to RGB through one joint PCA basis, so the same feature has the
   same colour in every map (query feature map vs rendered feature map).
 * :func:`draw_keypoints`, :func:`draw_matches`, :func:`blend`: keypoints, match lines (inliers
   green, outliers red) and checkerboard / alpha composites.
-* :func:`line_plot`: a small chart (axes, ticks, one polyline per curve, legend), e.g. recall
-  vs translation threshold.
-* :func:`write_report`: the figures as PNGs plus a self-contained ``report.html``.
+
+The charts are matplotlib figures (:mod:`stdloc.report.plots`).
 """
 
 from __future__ import annotations
 
-import colorsys
-import html
-import io
 import math
-import os
-import re
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
-from types import MappingProxyType
+from collections.abc import Sequence
 
 import numpy as np
 import torch
-from PIL import Image, ImageDraw, ImageFont
-
-from stdloc.atomic import atomic_write_bytes, atomic_write_text
+from PIL import Image, ImageDraw
 
 __all__ = [
-    "CURVE_COLORS",
     "INLIER_COLOR",
     "MATCH_COLOR",
     "OUTLIER_COLOR",
-    "ReportFigure",
     "blend",
     "draw_keypoints",
     "draw_matches",
-    "line_plot",
     "pca_rgb",
     "to_uint8",
     "upscale",
-    "write_report",
 ]
 
 ImageLike = np.ndarray | torch.Tensor
@@ -60,13 +45,6 @@ INLIER_COLOR: Color = (0, 230, 0)
 OUTLIER_COLOR: Color = (230, 0, 0)
 #: Line colour in :func:`draw_matches` when no inlier mask is given.
 MATCH_COLOR: Color = (255, 215, 0)
-#: Curve colours of :func:`line_plot`, in order (more curves get evenly spread hues).
-CURVE_COLORS: tuple[Color, ...] = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
-)
-
-_NO_TABLES: Mapping[str, Sequence[Mapping[str, object]]] = MappingProxyType({})
 
 
 # --------------------------------------------------------------------------- conversion
@@ -423,344 +401,3 @@ def blend(query: ImageLike, render: ImageLike, mode: str = "checker",
     side = max(1, math.ceil(max(h, w) / tiles))
     parity = (np.arange(h)[:, None] // side + np.arange(w)[None, :] // side) % 2  # [H, W]
     return np.where(parity[:, :, None] == 0, q, r)
-
-
-# --------------------------------------------------------------------------- line plot
-
-
-def _curve_color(i: int) -> Color:
-    if i < len(CURVE_COLORS):
-        return CURVE_COLORS[i]
-    hue = (i - len(CURVE_COLORS)) * 0.618033988749895 % 1.0
-    r, g, b = colorsys.hsv_to_rgb(hue, 0.85, 0.8)
-    return int(r * 255), int(g * 255), int(b * 255)
-
-
-def _nice_ticks(lo: float, hi: float, target: int = 6) -> list[float]:
-    """Round-number ticks within ``[lo, hi]`` (steps 1, 2, 2.5, 5 x 10^k)."""
-    span = hi - lo
-    raw = span / max(target - 1, 1)
-    mag = 10.0 ** math.floor(math.log10(raw))
-    step = next(s * mag for s in (1.0, 2.0, 2.5, 5.0, 10.0) if s * mag >= raw * (1 - 1e-9))
-    first = math.ceil(lo / step - 1e-9)
-    ticks = []
-    k = first
-    while k * step <= hi + 1e-9 * step:
-        ticks.append(k * step)
-        k += 1
-    return ticks
-
-
-def _log_ticks(lo: float, hi: float) -> list[float]:
-    """Ticks at powers of ten in ``[lo, hi]`` (plus 2x and 5x when under three decades)."""
-    k0, k1 = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
-    mults = (1.0,) if k1 - k0 > 2 else (1.0, 2.0, 5.0)
-    ticks = [m * 10.0 ** k for k in range(k0, k1 + 1) for m in mults]
-    return [t for t in ticks if lo * (1 - 1e-9) <= t <= hi * (1 + 1e-9)]
-
-
-def _tick_label(v: float) -> str:
-    if abs(v) < 1e-12:
-        return "0"
-    return f"{v:.4g}"
-
-
-def _text_size(draw: ImageDraw.ImageDraw, text: str, font: ImageFont.ImageFont
-               ) -> tuple[int, int]:
-    x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
-    return int(x1 - x0), int(y1 - y0)
-
-
-def _text(draw: ImageDraw.ImageDraw, xy: tuple[float, float], text: str,
-          font: ImageFont.ImageFont, anchor: str = "lt", fill: Color = (0, 0, 0)) -> None:
-    """Draw ``text`` with its box anchored at ``xy`` (``anchor``: [lmr][tmb])."""
-    x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
-    w, h = x1 - x0, y1 - y0
-    x = xy[0] - {"l": 0.0, "m": w / 2, "r": w}[anchor[0]] - x0
-    y = xy[1] - {"t": 0.0, "m": h / 2, "b": h}[anchor[1]] - y0
-    draw.text((round(x), round(y)), text, fill=fill, font=font)
-
-
-def line_plot(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], *, xlabel: str,
-              ylabel: str, title: str = "", size: tuple[int, int] = (520, 360),
-              xlog: bool = False, ylim: tuple[float, float] = (0.0, 1.0)) -> np.ndarray:
-    """A simple line chart: axes with numeric ticks, one 2 px polyline per curve, a legend.
-
-    Curve ``i`` is drawn in ``CURVE_COLORS[i]`` (exact RGB, no anti-aliasing) in the given
-    point order, broken at non-finite points and clipped to the plot area; a one-point curve is
-    a dot. The x range is the data's (positive values only with ``xlog``); y is ``ylim``. The
-    legend goes into the plot corner that covers the fewest curve points.
-
-    Args:
-        curves: name -> ``(x [N], y [N])``.
-        xlabel: x axis label (e.g. ``"translation threshold (cm)"``).
-        ylabel: y axis label (drawn vertically).
-        title: title above the plot.
-        size: ``(width, height)`` in pixels.
-        xlog: logarithmic x axis.
-        ylim: y range ``(low, high)``.
-
-    Returns:
-        ``uint8`` image. # [size[1], size[0], 3]
-
-    Raises:
-        ValueError: on a too-small size, an empty ``ylim``, mismatched ``x``/``y`` lengths, or
-            ``xlog`` without positive x values.
-    """
-    width, height = int(size[0]), int(size[1])
-    if width < 160 or height < 120:
-        raise ValueError(f"line_plot size must be at least (160, 120), got {size}")
-    y_lo, y_hi = float(ylim[0]), float(ylim[1])
-    if not (math.isfinite(y_lo) and math.isfinite(y_hi) and y_hi > y_lo):
-        raise ValueError(f"ylim must be finite with low < high, got {ylim}")
-    data: list[tuple[str, np.ndarray, np.ndarray]] = []
-    for name, (x, y) in curves.items():
-        xa = _as_numpy(x).astype(np.float64).reshape(-1)
-        ya = _as_numpy(y).astype(np.float64).reshape(-1)
-        if len(xa) != len(ya):
-            raise ValueError(f"curve {name!r}: x has {len(xa)} values but y has {len(ya)}")
-        data.append((str(name), xa, ya))
-    xs = np.concatenate([d[1] for d in data]) if data else np.zeros(0)
-    xs = xs[np.isfinite(xs)]
-    if xlog:
-        xs = xs[xs > 0]
-        if data and len(xs) == 0 and any(len(d[1]) for d in data):
-            raise ValueError("xlog needs positive x values")
-    if len(xs) == 0:
-        x_lo, x_hi = (1.0, 10.0) if xlog else (0.0, 1.0)
-    else:
-        x_lo, x_hi = float(xs.min()), float(xs.max())
-    if x_hi <= x_lo:
-        if xlog:
-            x_lo, x_hi = x_lo / math.sqrt(10.0), x_hi * math.sqrt(10.0)
-        else:
-            pad = max(abs(x_lo) * 0.1, 0.5)
-            x_lo, x_hi = x_lo - pad, x_hi + pad
-
-    font = ImageFont.load_default()
-    im = Image.new("RGB", (width, height), (255, 255, 255))
-    draw = ImageDraw.Draw(im)
-
-    def fwd(v: np.ndarray | float) -> np.ndarray | float:
-        return np.log10(v) if xlog else v
-
-    t_lo, t_hi = float(fwd(x_lo)), float(fwd(x_hi))
-    x_ticks = _log_ticks(x_lo, x_hi) if xlog else _nice_ticks(x_lo, x_hi)
-    y_ticks = _nice_ticks(y_lo, y_hi)
-    y_labels = [_tick_label(v) for v in y_ticks]
-    x_labels = [_tick_label(v) for v in x_ticks]
-    _, line_h = _text_size(draw, "0123456789", font)
-    label_w = max([_text_size(draw, s, font)[0] for s in y_labels] + [0])
-    left = 8 + (line_h + 6 if ylabel else 0) + label_w + 8
-    right = 16
-    top = 10 + (line_h + 8 if title else 0)
-    bottom = 8 + line_h + 6 + (line_h + 8 if xlabel else 0)
-    px0, py0, px1, py1 = left, top, width - right, height - bottom  # plot area, inclusive
-    pw, ph = px1 - px0, py1 - py0
-
-    def to_px(xv: np.ndarray, yv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = (fwd(xv) - t_lo) / (t_hi - t_lo) * pw
-        v = (y_hi - yv) / (y_hi - y_lo) * ph
-        return u, v  # relative to the plot area's top-left
-
-    # plot area: grid and curves on their own image, so curves are clipped to it
-    area = Image.new("RGB", (pw + 1, ph + 1), (255, 255, 255))
-    adraw = ImageDraw.Draw(area)
-    grid = (225, 225, 225)
-    for t in x_ticks:
-        u = float(to_px(np.array([t]), np.array([y_lo]))[0][0])
-        adraw.line([(round(u), 0), (round(u), ph)], fill=grid)
-    for t in y_ticks:
-        v = float(to_px(np.array([x_lo]), np.array([t]))[1][0])
-        adraw.line([(0, round(v)), (pw, round(v))], fill=grid)
-    points_px = []
-    for i, (_, xa, ya) in enumerate(data):
-        color = _curve_color(i)
-        u, v = to_px(xa, ya)
-        ok = np.isfinite(u) & np.isfinite(v)
-        points_px.append(np.stack([u[ok], v[ok]], axis=1))
-        # split into runs of consecutive finite points
-        breaks = np.flatnonzero(~ok)
-        start = 0
-        for end in [*breaks.tolist(), len(ok)]:
-            run = list(zip(u[start:end].tolist(), v[start:end].tolist(), strict=True))
-            if len(run) == 1:
-                cx, cy = run[0]
-                adraw.ellipse([cx - 2, cy - 2, cx + 2, cy + 2], fill=color)
-            elif len(run) > 1:
-                adraw.line(run, fill=color, width=2)
-            start = end + 1
-    im.paste(area, (px0, py0))
-
-    # axes frame, ticks, tick labels
-    axis = (0, 0, 0)
-    draw.rectangle([px0, py0, px1, py1], outline=axis)
-    for t, s in zip(x_ticks, x_labels, strict=True):
-        u = px0 + round(float(to_px(np.array([t]), np.array([y_lo]))[0][0]))
-        draw.line([(u, py1), (u, py1 + 4)], fill=axis)
-        _text(draw, (u, py1 + 6), s, font, "mt")
-    for t, s in zip(y_ticks, y_labels, strict=True):
-        v = py0 + round(float(to_px(np.array([x_lo]), np.array([t]))[1][0]))
-        draw.line([(px0 - 4, v), (px0, v)], fill=axis)
-        _text(draw, (px0 - 6, v), s, font, "rm")
-    if title:
-        _text(draw, ((px0 + px1) / 2, 8), title, font, "mt")
-    if xlabel:
-        _text(draw, ((px0 + px1) / 2, height - 6), xlabel, font, "mb")
-    if ylabel:
-        tw, th = _text_size(draw, ylabel, font)
-        tmp = Image.new("RGB", (tw + 4, th + 4), (255, 255, 255))
-        _text(ImageDraw.Draw(tmp), (2, 2), ylabel, font, "lt")
-        rot = tmp.rotate(90, expand=True)
-        im.paste(rot, (6, max(0, round((py0 + py1) / 2 - rot.height / 2))))
-
-    # legend in the emptiest corner of the plot area
-    if data:
-        names = [d[0] for d in data]
-        sw, gap, pad = 22, 6, 6
-        text_w = max(_text_size(draw, n, font)[0] for n in names)
-        row_h = max(line_h, 10) + 4
-        lw, lh = pad + sw + gap + text_w + pad, pad * 2 + row_h * len(names) - 4
-        allp = np.concatenate(points_px) if points_px else np.zeros((0, 2))
-        corners = [(pw - lw - 6, ph - lh - 6), (pw - lw - 6, 6), (6, 6), (6, ph - lh - 6)]
-
-        def covered(c: tuple[float, float]) -> int:
-            inside = ((allp[:, 0] >= c[0]) & (allp[:, 0] <= c[0] + lw)
-                      & (allp[:, 1] >= c[1]) & (allp[:, 1] <= c[1] + lh))
-            return int(inside.sum())
-
-        cx, cy = min(corners, key=covered)  # first corner wins ties
-        lx, ly = px0 + max(cx, 1), py0 + max(cy, 1)
-        draw.rectangle([lx, ly, lx + lw, ly + lh], fill=(255, 255, 255), outline=(160, 160, 160))
-        for i, n in enumerate(names):
-            yc = ly + pad + row_h * i + (row_h - 4) / 2
-            draw.line([(lx + pad, round(yc)), (lx + pad + sw, round(yc))], fill=_curve_color(i),
-                      width=3)
-            _text(draw, (lx + pad + sw + gap, yc), n, font, "lm")
-    return np.array(im)
-
-
-# --------------------------------------------------------------------------- HTML report
-
-
-@dataclass(frozen=True)
-class ReportFigure:
-    """One picture of a report.
-
-    Attributes:
-        title: heading shown above the picture (plain text, escaped in the HTML).
-        image: the picture (see :func:`to_uint8`). # [H, W, 3]
-        caption: text below the picture.
-    """
-
-    title: str
-    image: np.ndarray
-    caption: str = ""
-
-
-def _slug(text: str, limit: int = 40) -> str:
-    s = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:limit].strip("-")
-    return s or "figure"
-
-
-def _format_cell(value: object) -> str:
-    """A table cell: floats to 3 significant digits (no exponent in [1e3, 1e7)), None empty."""
-    if value is None:
-        return ""
-    if isinstance(value, (bool, np.bool_)):
-        return str(bool(value))
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        if not math.isfinite(v):
-            return str(v)
-        if 1e3 <= abs(v) < 1e7:
-            return f"{v:.0f}"
-        return f"{v:.3g}"
-    return str(value)
-
-
-def _table_html(rows: Sequence[Mapping[str, object]]) -> str:
-    if not rows:
-        return "<p class=\"empty\">(no rows)</p>"
-    keys: list[str] = []
-    for row in rows:
-        keys.extend(k for k in row if k not in keys)
-    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in keys)
-    body = []
-    for row in rows:
-        cells = "".join(f"<td>{html.escape(_format_cell(row.get(k)))}</td>" for k in keys)
-        body.append(f"<tr>{cells}</tr>")
-    return (f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>\n" + "\n".join(body)
-            + "\n</tbody>\n</table>")
-
-
-_CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto;
-       max-width: 1100px; padding: 0 1em; color: #222; background: #fff; }
-h1 { font-size: 1.6em; border-bottom: 1px solid #ddd; padding-bottom: .3em; }
-h2 { font-size: 1.2em; margin-top: 1.6em; }
-table { border-collapse: collapse; margin: .5em 0 1em; font-size: .92em; }
-th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
-th { background: #f3f3f3; }
-td:first-child, th:first-child { text-align: left; }
-figure { margin: 1.2em 0 2em; }
-figure img { max-width: 100%; image-rendering: pixelated; border: 1px solid #ddd; }
-figcaption { color: #555; font-size: .92em; margin-top: .4em; }
-""".strip()
-
-
-def write_report(out_dir: str | os.PathLike[str], title: str, figures: Sequence[ReportFigure],
-                 tables: Mapping[str, Sequence[Mapping[str, object]]] = _NO_TABLES,
-                 intro: str = "") -> Path:
-    """Write the figures as PNGs and a self-contained ``report.html`` referencing them.
-
-    Figure ``i`` (from 1) goes to ``out_dir/fig_<ii>_<slug of its title>.png``; the HTML has
-    inline CSS, the intro (blank lines separate paragraphs), one table per ``tables`` entry (a
-    header from the union of the rows' keys in first-seen order, floats to 3 significant
-    digits) and the figures with titles and captions, linked by relative path. All text is
-    HTML-escaped; every file is written atomically.
-
-    Args:
-        out_dir: output folder (created if missing).
-        title: page title and heading.
-        figures: the pictures, in order.
-        tables: table name -> rows (each a mapping column -> value).
-        intro: text under the heading.
-
-    Returns:
-        the path of ``report.html``.
-    """
-    out = Path(out_dir)
-    parts = [
-        "<!DOCTYPE html>",
-        "<html lang=\"en\">",
-        "<head>",
-        "<meta charset=\"utf-8\">",
-        f"<title>{html.escape(title)}</title>",
-        f"<style>\n{_CSS}\n</style>",
-        "</head>",
-        "<body>",
-        f"<h1>{html.escape(title)}</h1>",
-    ]
-    for para in re.split(r"\n\s*\n", intro.strip()) if intro.strip() else []:
-        parts.append(f"<p>{html.escape(para.strip())}</p>")
-    for name, rows in tables.items():
-        parts.append(f"<h2>{html.escape(str(name))}</h2>")
-        parts.append(_table_html(rows))
-    if figures:
-        parts.append("<h2>Figures</h2>")
-    for i, fig in enumerate(figures, start=1):
-        fname = f"fig_{i:02d}_{_slug(fig.title)}.png"
-        buf = io.BytesIO()
-        Image.fromarray(to_uint8(fig.image)).save(buf, format="PNG")
-        atomic_write_bytes(out / fname, buf.getvalue())
-        t = html.escape(fig.title)
-        cap = f" {html.escape(fig.caption)}" if fig.caption else ""
-        parts.append(
-            f"<figure id=\"fig-{i}\">\n<img src=\"{html.escape(fname)}\" alt=\"{t}\">\n"
-            f"<figcaption><strong>Figure {i}. {t}</strong>{cap}</figcaption>\n</figure>")
-    parts += ["</body>", "</html>", ""]
-    return atomic_write_text(out / "report.html", "\n".join(parts))

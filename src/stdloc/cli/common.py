@@ -1,0 +1,123 @@
+"""Arguments and helpers several ``stdloc`` commands share (device, dataset, localizer, Ray)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+__all__ = ["add_dataset_args", "add_device_arg", "add_localizer_args", "add_ray_args",
+           "add_synthetic_args", "device_from_args", "localizer_config", "parse_floats",
+           "ray_options", "scene_from_args", "synthetic_config"]
+
+#: The :class:`~stdloc.data.synthetic.SyntheticConfig` fields :func:`add_synthetic_args` sets.
+SYNTHETIC_FIELDS = ("width", "height", "num_train", "num_test", "num_points", "seed")
+
+log = logging.getLogger("stdloc")
+
+
+def add_device_arg(p: argparse.ArgumentParser) -> None:
+    """``--device`` (auto, cpu, cuda, cuda:N)."""
+    from stdloc.device import DEVICE_HELP
+
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
+
+
+def device_from_args(args: argparse.Namespace):
+    """The torch device ``--device`` names (logged)."""
+    from stdloc.device import resolve_device
+
+    device = resolve_device(args.device)
+    log.info("device: %s", device)
+    return device
+
+
+def add_dataset_args(p: argparse.ArgumentParser) -> None:
+    """How a dataset folder is read: ``--format``, masks, CLAHE, undistortion."""
+    p.add_argument("--format", default="auto",
+                   choices=["auto", "colmap", "7scenes", "cambridge", "blender", "synthetic"],
+                   help="dataset format (default: detected)")
+    p.add_argument("--masks-dir", type=Path, default=None,
+                   help="validity masks (white = use the pixel), named like the images")
+    p.add_argument("--clahe", action="store_true", help="CLAHE-equalise every image")
+    p.add_argument("--undistort-dir", type=Path, default=None,
+                   help="undistort distorted cameras into this folder (else: an error)")
+
+
+def scene_from_args(args: argparse.Namespace):
+    """The :class:`~stdloc.data.frames.Scene` of ``args.data_dir``, read as the dataset
+    arguments say."""
+    from stdloc.data import load_dataset
+
+    return load_dataset(args.data_dir, args.format, masks_dir=args.masks_dir, clahe=args.clahe,
+                      undistort_dir=args.undistort_dir)
+
+
+def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    """``n`` comma-separated numbers; a ValueError naming ``what`` otherwise."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != n:
+        raise ValueError(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def add_localizer_args(p: argparse.ArgumentParser) -> None:
+    """The localizer settings a command line may change (dense stage, resolutions)."""
+    p.add_argument("--no-dense", action="store_true", help="sparse stage only")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="dense iterations (default: 4, the indoor preset)")
+    p.add_argument("--fine-longest-edge", type=int, default=None,
+                   help="dense fine resolution (default 640, capped at the image size)")
+    p.add_argument("--sparse-longest-edge", type=int, default=None,
+                   help="sparse query resolution (default: the map's training resolution)")
+
+
+def localizer_config(args: argparse.Namespace):
+    """The :class:`~stdloc.localize.LocalizerConfig` of the localizer arguments."""
+    from stdloc.localize import LocalizerConfig
+
+    return LocalizerConfig.from_options({
+        "dense": not args.no_dense, "iterations": args.iterations,
+        "fine_longest_edge": args.fine_longest_edge,
+        "sparse_longest_edge": args.sparse_longest_edge})
+
+
+def add_ray_args(p: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]``, ``--ray-cpus``, ``--ray-batch``."""
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run on Ray (needs stdloc[ray]): a local instance, or the cluster at "
+                        "ADDRESS (auto, ray://host:10001)")
+    p.add_argument("--ray-cpus", type=int, default=None,
+                   help="CPUs of a local Ray instance (default: all)")
+    p.add_argument("--ray-batch", type=int, default=4, help="queries per actor call")
+
+
+def ray_options(args: argparse.Namespace, threads: int | None = None):
+    """The :class:`~stdloc.parallel.RayOptions` of the Ray arguments (None without ``--ray``)."""
+    from stdloc.parallel import RayOptions, default_threads
+
+    if args.ray is None:
+        return None
+    return RayOptions(address=None if args.ray == "local" else args.ray,
+                      num_cpus=args.ray_cpus, threads=threads or default_threads(),
+                      batch_size=args.ray_batch)
+
+
+def add_synthetic_args(p: argparse.ArgumentParser) -> None:
+    """The synthetic room's size and seed (``--width``, ``--height``, ``--num-train``,
+    ``--num-test``, ``--num-points``, ``--seed``), defaults from ``SyntheticConfig``."""
+    from stdloc.data.synthetic import SyntheticConfig
+
+    d = SyntheticConfig()
+    for name in SYNTHETIC_FIELDS:
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
+
+
+def synthetic_config(args: argparse.Namespace, **fields):
+    """The ``SyntheticConfig`` of the :func:`add_synthetic_args` arguments (and ``fields``)."""
+    from stdloc.data.synthetic import SyntheticConfig
+
+    return SyntheticConfig(**{name: getattr(args, name) for name in SYNTHETIC_FIELDS}, **fields)
