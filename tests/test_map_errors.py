@@ -13,8 +13,11 @@ from conftest import small_map_config  # noqa: I001
 from stdloc.cli import main
 from stdloc.data import load_dataset
 from stdloc.data.frames import Scene
+from stdloc.mapping.checkpoint import load_checkpoint
 from stdloc.mapping.pipeline import clear_map
-from stdloc.mapping.train import _load_checkpoint, scene_fingerprint, train_gaussians
+from stdloc.mapping.result import scene_fingerprint
+from stdloc.mapping.strategy import NoDensification
+from stdloc.mapping.train import train_gaussians
 
 
 @pytest.fixture()
@@ -70,7 +73,8 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     ckpt.parent.mkdir()
     ckpt.write_bytes(b"PK\x03\x04 truncated")
     with pytest.raises(ValueError, match="corrupt or truncated checkpoint.*delete it"):
-        _load_checkpoint(ckpt, small_map_config().gaussians, "key", 1.0, "cpu")
+        load_checkpoint(ckpt, small_map_config().gaussians, "key", 1.0, "cpu",
+                        NoDensification())
 
 
 def test_map_of_another_version_says_so(map_copy: Path, caplog: pytest.LogCaptureFixture

@@ -1,4 +1,8 @@
-"""Mapping: Feature Gaussian training (stage 1 of ``stdloc map``).
+"""Mapping: the three stages of ``stdloc map`` (Feature Gaussians, landmarks, detector).
+
+Stage 1 (:mod:`~stdloc.mapping.train`) trains the Feature Gaussians, densified by a
+:class:`~stdloc.mapping.strategy.DensificationStrategy`; :mod:`~stdloc.mapping.pipeline`
+runs all three stages (:func:`~stdloc.mapping.pipeline.build_map`).
 
 Example::
 
@@ -25,6 +29,12 @@ from stdloc.mapping.densify import (
     reset_opacity,
 )
 from stdloc.mapping.losses import feature_gs_loss, psnr, ssim
+from stdloc.mapping.strategy import (
+    DefaultDensification,
+    DensificationStrategy,
+    NoDensification,
+    StepInfo,
+)
 from stdloc.mapping.train import (
     evaluate_gaussians,
     train_gaussians,
@@ -34,9 +44,13 @@ from stdloc.mapping.train import (
 __all__ = [
     "PRESETS",
     "RUNTIME_FIELDS",
+    "DefaultDensification",
+    "DensificationStrategy",
     "DensifyReport",
     "DensifyStats",
     "GaussianTrainConfig",
+    "NoDensification",
+    "StepInfo",
     "TrainableGaussians",
     "available_presets",
     "densify_and_prune",

@@ -33,6 +33,7 @@ __all__ = [
     "GaussianTrainConfig",
     "available_presets",
     "get_preset",
+    "learning_rates",
 ]
 
 
@@ -359,3 +360,16 @@ def get_preset(name: str, **overrides: Any) -> GaussianTrainConfig:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
     check_keys(GaussianTrainConfig, overrides, "GaussianTrainConfig override")
     return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def learning_rates(config: GaussianTrainConfig, extent: float, step: int = 1) -> dict[str, float]:
+    """Learning rate of every parameter group at ``step`` (means scaled by ``extent``)."""
+    return {
+        "means": config.position_lr(step, extent),
+        "quats": config.rotation_lr,
+        "log_scales": config.scaling_lr,
+        "opacity_logits": config.opacity_lr,
+        "sh_dc": config.sh_dc_lr,
+        "sh_rest": config.sh_rest_lr,
+        "features": config.feature_lr,
+    }

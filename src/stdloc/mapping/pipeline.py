@@ -45,6 +45,7 @@ from stdloc.mapdir import (
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
 from stdloc.mapping.sample_landmarks import LandmarkConfig, build_landmarks
+from stdloc.mapping.strategy import DensificationStrategy
 from stdloc.mapping.train import train_gaussians
 from stdloc.mapping.train_detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
@@ -124,7 +125,8 @@ def clear_map(map_dir: str | os.PathLike[str]) -> None:
 
 def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig | str = "cpu-quick",
               *, stages: tuple[str, ...] = STAGES, progress: bool = True,
-              device: torch.device | str = "cpu", force: bool = False) -> Path:
+              device: torch.device | str = "cpu", force: bool = False,
+              strategy: DensificationStrategy | None = None) -> Path:
     """Run the mapping stages on ``scene`` into ``map_dir`` (resumable per stage).
 
     Args:
@@ -136,6 +138,9 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
         device: where to train.
         force: rebuild from scratch (:func:`clear_map` first) instead of resuming, e.g. a
             map directory of another scene.
+        strategy: the densification of the Gaussian stage
+            (:class:`~stdloc.mapping.strategy.DensificationStrategy`; None: the config's
+            :class:`~stdloc.mapping.strategy.DefaultDensification`).
 
     Returns:
         ``map_dir`` as a :class:`~pathlib.Path`.
@@ -153,7 +158,7 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
         clear_map(map_dir)
     if "gaussians" in stages:
         train_gaussians(scene, map_dir, config.gaussians, keep_feature_cache=True,
-                        progress=progress, device=device)
+                        progress=progress, device=device, strategy=strategy)
     later = [s for s in stages if s != "gaussians"]
     if later:
         _later_stages(scene, map_dir, config, later, progress, torch.device(device))

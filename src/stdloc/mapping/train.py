@@ -22,14 +22,17 @@ What happens, in order:
    :meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
 4. Each step renders one training view (views in a random order, a new permutation per pass,
    as 3DGS) and minimises ``1.0 [(1 - 0.2) L1 + 0.2 D-SSIM](rgb) + 1.0 L1(features)``
-   (:func:`~stdloc.mapping.losses.feature_gs_loss`) with Adam and the 3DGS schedules; then
-   densification and opacity resets run at their steps (:mod:`stdloc.mapping.densify`).
+   (:func:`~stdloc.mapping.losses.feature_gs_loss`) with Adam and the 3DGS schedules. The
+   Gaussians change only through the hooks of a densification strategy
+   (:mod:`stdloc.mapping.strategy`; default: :class:`DefaultDensification`, 3DGS's
+   densification and opacity resets at the config's steps, :mod:`stdloc.mapping.densify`).
    Unlike 3DGS, the Adam step of a densification step is taken before densifying (3DGS
    densifies first and so skips that step's update of the replaced tensors).
 5. Held-out (test split) views are rendered at the working resolution for the metrics
-   (:func:`evaluate_gaussians`).
+   (:mod:`stdloc.mapping.evaluate`).
 6. ``gaussians.ply`` is written (atomically), then ``map.json`` (atomically, last: its
-   presence marks a complete map), then the checkpoints (and feature cache) are removed.
+   presence marks a complete map), then the checkpoints (and feature cache) are removed
+   (:mod:`stdloc.mapping.result`).
 
 Determinism: one ``torch.Generator`` seeded with :attr:`GaussianTrainConfig.seed` drives the
 feature initialisation, the view order and the split samples, so the same inputs and config
@@ -39,26 +42,22 @@ may change the last bits of gradient sums).
 
 Checkpoints (``MAP_DIR/checkpoints/step_XXXXXXX.pt``, every
 :attr:`GaussianTrainConfig.checkpoint_every` steps, written atomically, only the latest kept)
-hold the parameters, the Adam state, the densification statistics, the generator state, the
-remaining view order, the step and the config. Running the same call again on a map directory
+hold the parameters, the Adam state, the strategy's state (densification statistics), the
+generator state, the remaining view order, the step and the config
+(:mod:`stdloc.mapping.checkpoint`). Running the same call again on a map directory
 with a checkpoint resumes from it and ends with the same Gaussians as an uninterrupted run; a
-checkpoint written with a different config (other than :data:`RUNTIME_FIELDS`) is an error.
-Running it on a complete map with the same config returns at once.
+checkpoint written with a different config (other than :data:`RUNTIME_FIELDS`) or strategy is
+an error. Running it on a complete map with the same config and strategy returns at once.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import logging
-import math
 import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -66,40 +65,31 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
-from stdloc.data.frames import Frame, Scene, frames_sha256
+from stdloc.data.frames import Scene
 from stdloc.features import DenseExtractor, create_extractor
-from stdloc.gaussians import FeatureGaussians, save_ply
-from stdloc.mapdir import (
-    CACHE_DIR,
-    CHECKPOINTS_DIR,
-    GAUSSIANS_PLY,
-    MAP_JSON,
-    STAGE_COMPLETE,
-    file_sha256,
-    new_map_meta,
-    read_map_json,
-    save_map_json,
+from stdloc.gaussians import FeatureGaussians
+from stdloc.mapdir import CACHE_DIR
+from stdloc.mapping.checkpoint import (
+    CHECKPOINT_FORMAT,
+    TrainState,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+    scene_key,
 )
-from stdloc.mapping.config import RUNTIME_FIELDS, GaussianTrainConfig, get_preset
-from stdloc.mapping.densify import (
-    DensifyStats,
-    TrainableGaussians,
-    densify_and_prune,
-    reset_opacity,
-)
+from stdloc.mapping.config import GaussianTrainConfig, get_preset, learning_rates
+from stdloc.mapping.densify import TrainableGaussians
+from stdloc.mapping.evaluate import evaluate_gaussians, map_metrics
 from stdloc.mapping.initialize import initial_points
-from stdloc.mapping.losses import (
-    feature_cosine,
-    feature_gs_loss,
-    match_feature_resolution,
-    psnr,
-)
+from stdloc.mapping.losses import feature_gs_loss, match_feature_resolution, psnr
+from stdloc.mapping.result import existing_result, scene_fingerprint, write_map
+from stdloc.mapping.strategy import DefaultDensification, DensificationStrategy, StepInfo
 from stdloc.mapping.views import (
     TrainView,
     check_memory,
     compute_feature_targets,
+    evenly_spaced,
     load_views,
     mapping_memory,
     masked_prediction,
@@ -115,17 +105,13 @@ __all__ = [
     "learning_rates",
     "masked_prediction",
     "load_views",
+    "scene_fingerprint",
     "train_gaussians",
     "train_gaussians_from_dir",
 ]
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "stdloc-gaussians-checkpoint"
-_CHECKPOINT_VERSION = 1
-_STAGE = "gaussians"
-#: Train views whose PSNR is reported in the metrics (evenly spaced), to spot overfitting.
-_TRAIN_EVAL_VIEWS = 10
 #: Held-out views the metrics render at most (evenly spaced): bounded time and memory on
 #: scenes with thousands of test images.
 _QUERY_EVAL_VIEWS = 50
@@ -134,13 +120,6 @@ StepCallback = Callable[[int, TrainableGaussians], None]
 
 
 # -- scene-level quantities -----------------------------------------------------------------------
-
-
-def _evenly_spaced(frames: Sequence[Frame], num: int) -> list[Frame]:
-    """At most ``num`` of ``frames``, evenly spaced, in order."""
-    if len(frames) <= num:
-        return list(frames)
-    return [frames[i] for i in np.linspace(0, len(frames) - 1, num).round().astype(int)]
 
 
 def camera_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
@@ -158,189 +137,13 @@ def camera_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
     return center, radius
 
 
-def learning_rates(config: GaussianTrainConfig, extent: float, step: int = 1) -> dict[str, float]:
-    """Learning rate of every parameter group at ``step`` (means scaled by ``extent``)."""
-    return {
-        "means": config.position_lr(step, extent),
-        "quats": config.rotation_lr,
-        "log_scales": config.scaling_lr,
-        "opacity_logits": config.opacity_lr,
-        "sh_dc": config.sh_dc_lr,
-        "sh_rest": config.sh_rest_lr,
-        "features": config.feature_lr,
-    }
-
-
-# -- evaluation ----------------------------------------------------------------------------------
-
-
-def _coverage(alpha: torch.Tensor, stride: int) -> torch.Tensor:
-    """Alpha averaged over each feature pixel's footprint. # [H, W] -> # [h, w]"""
-    if stride == 1:
-        return alpha
-    pooled = torch.nn.functional.avg_pool2d(alpha[None, None], stride, stride, ceil_mode=True)
-    return pooled[0, 0]
-
-
-@torch.no_grad()
-def evaluate_gaussians(
-    gaussians: FeatureGaussians,
-    views: Sequence[TrainView],
-    targets: Sequence[torch.Tensor],
-    *,
-    stride: int = 1,
-    backend: str = "auto",
-    background: Sequence[float] = (0.0, 0.0, 0.0),
-    alpha_threshold: float = 0.5,
-) -> dict[str, Any]:
-    """Render views at their working resolution; PSNR and feature cosine against the images.
-
-    PSNR uses the rendered colour clamped to [0, 1] (as 3DGS's evaluation) and is averaged
-    over views. ``feature_cosine`` is the mean cosine similarity between rendered and extracted
-    features over the pixels with rendered ``alpha > alpha_threshold`` (pixels the map
-    covers), averaged over views; ``feature_cosine_all`` uses every pixel.
-
-    Args:
-        gaussians: the map.
-        views: views to render.
-        targets: their extracted features. # [h, w, D] each
-        stride: the extractor's stride.
-        backend: render backend.
-        background: RGB background.
-        alpha_threshold: coverage threshold of ``feature_cosine``.
-
-    Returns:
-        ``{"psnr", "feature_cosine", "feature_cosine_all", "num_views"}`` (None without views).
-    """
-    psnrs, cos_masked, cos_all = [], [], []
-    for view, target in zip(views, targets, strict=True):
-        out = render(gaussians, view.camera, backend=backend, background=background)
-        target = target.to(out.rgb.device)
-        psnrs.append(float(psnr(out.rgb.clamp(0.0, 1.0), view.image_on(out.rgb.device))))
-        feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
-        mask = _coverage(out.alpha, stride) > alpha_threshold
-        cos_masked.append(feature_cosine(feats, target, mask))
-        cos_all.append(feature_cosine(feats, target))
-
-    def mean(values: list[float]) -> float | None:
-        finite = [v for v in values if math.isfinite(v)]
-        return float(np.mean(finite)) if finite else None
-
-    return {"psnr": mean(psnrs), "feature_cosine": mean(cos_masked),
-            "feature_cosine_all": mean(cos_all), "num_views": len(psnrs)}
-
-
-# -- checkpoints ---------------------------------------------------------------------------------
-
-
-@dataclass
-class _TrainState:
-    """Everything a step changes (what a checkpoint holds)."""
-
-    step: int
-    model: TrainableGaussians
-    stats: DensifyStats
-    generator: torch.Generator
-    view_queue: list[int]
-    elapsed: float  # seconds spent in earlier (interrupted) runs of the loop
-    init: dict[str, Any] = dataclasses.field(default_factory=dict)  # how it was initialised
-
-
-def _scene_key(views: Sequence[TrainView]) -> str:
-    """Fingerprint of the training views (names, sizes, intrinsics, poses)."""
-    h = hashlib.sha256()
-    for v in views:
-        h.update(v.name.encode())
-        h.update(np.asarray([v.camera.width, v.camera.height], np.int64).tobytes())
-        h.update(v.camera.K.tobytes())
-        h.update(v.camera.w2c.tobytes())
-    return h.hexdigest()
-
-
-def _checkpoint_dir(map_dir: Path) -> Path:
-    return map_dir / CHECKPOINTS_DIR
-
-
-def _latest_checkpoint(map_dir: Path) -> Path | None:
-    """The checkpoint with the highest step, if any."""
-    paths = sorted(_checkpoint_dir(map_dir).glob("step_*.pt"))
-    return paths[-1] if paths else None
-
-
-def _save_checkpoint(map_dir: Path, state: _TrainState, config: GaussianTrainConfig,
-                     scene_key: str, elapsed: float) -> Path:
-    """Write the state atomically as ``checkpoints/step_XXXXXXX.pt``; drop older ones."""
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "version": _CHECKPOINT_VERSION,
-        "step": state.step,
-        "config": config.to_dict(),
-        "scene_key": scene_key,
-        "model": state.model.state_dict(),
-        "stats": state.stats.state_dict(),
-        "generator": state.generator.get_state(),
-        "view_queue": list(state.view_queue),
-        "elapsed": float(elapsed),
-        "init": json.dumps(state.init),
-    }
-    path = _checkpoint_dir(map_dir) / f"step_{state.step:07d}.pt"
-    atomic_write(path, lambda f: torch.save(payload, f))
-    for old in _checkpoint_dir(map_dir).glob("step_*.pt"):
-        if old != path:
-            old.unlink(missing_ok=True)
-    logger.info("checkpoint at step %d: %s", state.step, path)
-    return path
-
-
-def _config_mismatch(saved: dict[str, Any], config: GaussianTrainConfig) -> list[str]:
-    """``field: saved vs now`` for every result-affecting field that differs."""
-    now = config.to_dict()
-    keys = sorted((set(saved) | set(now)) - RUNTIME_FIELDS)
-    return [f"{k}: {saved.get(k, '<absent>')!r} vs {now.get(k, '<absent>')!r}"
-            for k in keys if saved.get(k, "<absent>") != now.get(k, "<absent>")]
-
-
-def _load_checkpoint(path: Path, config: GaussianTrainConfig, scene_key: str,
-                     extent: float, device: torch.device) -> _TrainState:
-    """Read a checkpoint and check it belongs to this config and scene."""
-    try:
-        payload = torch.load(path, map_location=device, weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds on corrupt files
-        raise ValueError(f"{path}: corrupt or truncated checkpoint ({type(err).__name__}); "
-                         "delete it to resume from the previous checkpoint, or delete "
-                         f"{path.parent} to start over") from err
-    if not isinstance(payload, dict):
-        raise ValueError(f"{path}: not a stdloc Gaussian checkpoint; delete it")
-    if payload.get("format") != CHECKPOINT_FORMAT or payload.get("version") != \
-            _CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a stdloc Gaussian checkpoint of version "
-                         f"{_CHECKPOINT_VERSION} (format {payload.get('format')!r}, version "
-                         f"{payload.get('version')!r}); delete it to start over")
-    diff = _config_mismatch(payload["config"], config)
-    if diff:
-        raise ValueError(
-            f"{path} was written with a different training config ({'; '.join(diff)}: "
-            "checkpoint vs now). Rerun with the checkpoint's config to resume, or delete "
-            f"{path.parent} (or use another map directory) to start over")
-    if payload["scene_key"] != scene_key:
-        raise ValueError(f"{path} was written for other training views (names, sizes or "
-                         f"poses differ); delete {path.parent} to start over")
-    lrs = learning_rates(config, extent, payload["step"])
-    model = TrainableGaussians.from_state_dict(payload["model"], lrs)
-    gen = torch.Generator()
-    gen.set_state(payload["generator"].cpu())
-    return _TrainState(payload["step"], model, DensifyStats.from_state_dict(payload["stats"]),
-                       gen, list(payload["view_queue"]), float(payload["elapsed"]),
-                       json.loads(payload.get("init", "{}")))
-
-
 # -- the training loop ---------------------------------------------------------------------------
 
 
 def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
                    extent: float, device: torch.device, work_dir: Path,
-                   progress: bool = True) -> _TrainState:
-    """Gaussians from the initial points, a fresh optimizer and generator."""
+                   strategy: DensificationStrategy, progress: bool = True) -> TrainState:
+    """Gaussians from the initial points, a fresh optimizer, generator and strategy state."""
     points, record = initial_points(scene, config.init, work_dir, seed=config.seed,
                                     num_random=config.num_random_points, progress=progress)
     shutil.rmtree(work_dir, ignore_errors=True)  # the SIFT database is not needed any more
@@ -350,19 +153,20 @@ def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
                                           init_opacity=config.init_opacity,
                                           seed=feature_seed).to(device)
     model = TrainableGaussians(g, learning_rates(config, extent))
-    return _TrainState(0, model, DensifyStats.zeros(len(g), device), gen, [], 0.0, record)
+    strategy.initialize_state(model)
+    return TrainState(0, model, strategy, gen, [], 0.0, record)
 
 
-def _next_view(state: _TrainState, num_views: int) -> int:
+def _next_view(state: TrainState, num_views: int) -> int:
     """Index of the next training view: a fresh random permutation each pass (3DGS)."""
     if not state.view_queue:
         state.view_queue = torch.randperm(num_views, generator=state.generator).tolist()
     return state.view_queue.pop(0)
 
 
-def _train_step(state: _TrainState, view: TrainView, target: torch.Tensor, stride: int,
+def _train_step(state: TrainState, view: TrainView, target: torch.Tensor, stride: int,
                 config: GaussianTrainConfig, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """One optimisation step (render, loss, backward, Adam, densify, reset).
+    """One optimisation step (render, loss, backward, Adam; the strategy's hooks around them).
 
     Returns:
         ``(loss, rendered rgb)``, detached (the caller computes PSNR when it logs).
@@ -372,6 +176,8 @@ def _train_step(state: _TrainState, view: TrainView, target: torch.Tensor, strid
     model.set_lr("means", config.position_lr(step, extent))
     out = render(model.gaussians(), view.camera, backend=config.backend,
                  sh_degree=config.active_sh_degree(step), background=config.background)
+    info = StepInfo(out, view.camera, extent, state.generator)
+    state.strategy.step_pre_backward(model, step, info)
     image = view.image_on(out.rgb.device)  # only this step's view moves to the device
     target = target.to(out.rgb.device, non_blocking=True)
     feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
@@ -380,32 +186,19 @@ def _train_step(state: _TrainState, view: TrainView, target: torch.Tensor, strid
     terms = feature_gs_loss(rgb, image, feats, target, lambda_dssim=config.lambda_dssim,
                             rgb_weight=config.rgb_weight, feature_weight=config.feature_weight)
     terms.total.backward()
-    if config.gathers_densify_stats(step):
-        state.stats.accumulate(out.means2d.grad, out.radii, out.visible, view.camera.width,
-                               view.camera.height)
     model.optimizer.step()
     model.optimizer.zero_grad(set_to_none=True)
-    if config.is_densify_step(step):
-        state.stats, report = densify_and_prune(
-            model, state.stats, grad_threshold=config.densify_grad_threshold,
-            percent_dense=config.percent_dense, extent=extent,
-            prune_opacity=config.prune_opacity, generator=state.generator,
-            max_world_size=(config.prune_world_size * extent if config.prunes_big(step)
-                            else None),
-            max_screen_size=config.max_screen_size if config.prunes_big(step) else None)
-        logger.debug("step %d: %s", step, report)
-    if config.is_opacity_reset_step(step):
-        reset_opacity(model, config.opacity_reset_value)
-        logger.debug("step %d: opacity reset", step)
+    state.strategy.step_post_backward(model, step, info)
     state.step = step
     return terms.total.detach(), out.rgb.detach()
 
 
-def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[torch.Tensor],
+def _run_loop(state: TrainState, views: Sequence[TrainView], targets: Sequence[torch.Tensor],
               stride: int, config: GaussianTrainConfig, extent: float, map_dir: Path,
-              scene_key: str, progress: bool, callback: StepCallback | None) -> float:
+              key: str, progress: bool, callback: StepCallback | None) -> float:
     """Train from ``state.step`` to ``config.steps``; returns the total loop seconds."""
     t0 = time.perf_counter()
+    state.strategy.check_sanity(state.model)
     bar = tqdm(total=config.steps, initial=state.step, desc="gaussians", disable=not progress,
                dynamic_ncols=True)
     try:
@@ -422,7 +215,7 @@ def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[
             if (config.checkpoint_every and state.step % config.checkpoint_every == 0
                     and state.step < config.steps):
                 elapsed = state.elapsed + time.perf_counter() - t0
-                _save_checkpoint(map_dir, state, config, scene_key, elapsed)
+                save_checkpoint(map_dir, state, config, key, elapsed)
             if callback is not None:
                 callback(state.step, state.model)
     finally:
@@ -431,80 +224,6 @@ def _run_loop(state: _TrainState, views: Sequence[TrainView], targets: Sequence[
 
 
 # -- the stage -----------------------------------------------------------------------------------
-
-
-def scene_fingerprint(scene: Scene) -> dict[str, Any]:
-    """What a map was built from: SHA-256 over the mapping frames' names, native sizes,
-    intrinsics and poses, their count, and the preprocessing applied (``scene.info``)."""
-    frames = scene.split("train")
-    preprocess = list(scene.info.get("preprocess", []))
-    return {"sha256": frames_sha256(frames, preprocess), "num_mapping_frames": len(frames),
-            "preprocess": preprocess, "root": str(scene.root)}
-
-
-def _existing_result(map_dir: Path, config: GaussianTrainConfig,
-                     fingerprint: dict[str, Any]) -> bool:
-    """True if ``map_dir`` already holds this stage done with ``config`` from this scene;
-    error if from another config or scene."""
-    if not (map_dir / MAP_JSON).is_file():
-        return False
-    meta = read_map_json(map_dir)
-    built = meta.get("scene", {})
-    if built.get("sha256") not in (None, fingerprint["sha256"]):
-        raise ValueError(
-            f"{map_dir} holds a map of another scene (built from {built.get('root')!r}, "
-            f"{built.get('num_mapping_frames')} mapping frames, preprocessing "
-            f"{built.get('preprocess')}; now {fingerprint['root']!r}, "
-            f"{fingerprint['num_mapping_frames']} frames, {fingerprint['preprocess']}: names, "
-            "sizes, intrinsics, poses or preprocessing differ); use another map directory, or "
-            "`stdloc map --force` to rebuild it")
-    stage = meta["stages"].get(_STAGE)
-    if stage is None or stage.get("status") != STAGE_COMPLETE:
-        return False
-    diff = _config_mismatch(stage.get("config", {}), config)
-    if diff:
-        raise ValueError(
-            f"{map_dir} already holds Feature Gaussians trained with another config "
-            f"({'; '.join(diff)}: existing vs requested); use another map directory or "
-            "delete this one")
-    return True
-
-
-def _scene_bounds(gaussians: FeatureGaussians, center: np.ndarray,
-                  extent: float) -> dict[str, Any]:
-    """Axis-aligned bounds of the Gaussian means, camera centre and camera extent."""
-    means = gaussians.means.detach().double().cpu().numpy()
-    lo = means.min(axis=0) if len(means) else center
-    hi = means.max(axis=0) if len(means) else center
-    return {"min": lo.tolist(), "max": hi.tolist(), "center": center.tolist(),
-            "camera_extent": extent}
-
-
-def _write_map(map_dir: Path, gaussians: FeatureGaussians, extractor: DenseExtractor,
-               config: GaussianTrainConfig, views: Sequence[TrainView], center: np.ndarray,
-               extent: float, metrics: dict[str, Any], fingerprint: dict[str, Any]) -> None:
-    """gaussians.ply, then map.json (the completion marker), then drop the checkpoints."""
-    json_path = map_dir / MAP_JSON
-    json_path.unlink(missing_ok=True)  # never let an old map.json describe a new PLY
-    ply_path = save_ply(gaussians, map_dir / GAUSSIANS_PLY)
-    sizes = sorted({(v.camera.width, v.camera.height) for v in views})
-    meta = new_map_meta(extractor_name=extractor.name, feature_dim=extractor.descriptor_dim,
-                        extractor_stride=extractor.stride, longest_edge=config.longest_edge,
-                        sizes=sizes, scene_bounds=_scene_bounds(gaussians, center, extent))
-    meta["scene"] = fingerprint
-    meta["stages"][_STAGE] = {
-        "status": STAGE_COMPLETE,
-        "file": GAUSSIANS_PLY,
-        "num_gaussians": len(gaussians),
-        "sh_degree": gaussians.sh_degree,
-        "feature_dim": gaussians.feature_dim,
-        "sha256": file_sha256(ply_path),
-        "config": config.to_dict(),
-        "metrics": metrics,
-        "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
-    save_map_json(map_dir, meta)
-    shutil.rmtree(_checkpoint_dir(map_dir), ignore_errors=True)
 
 
 def _resolve_extractor(config: GaussianTrainConfig, extractor: DenseExtractor | None,
@@ -529,6 +248,7 @@ def train_gaussians(
     progress: bool = True,
     callback: StepCallback | None = None,
     device: torch.device | str = "cpu",
+    strategy: DensificationStrategy | None = None,
 ) -> Path:
     """Train Feature Gaussians on a scene and write the map directory (stage ``gaussians``).
 
@@ -556,18 +276,24 @@ def train_gaussians(
         device: where training runs (Gaussians, optimizer, each step's image and target);
             the random generator stays on the CPU so results do not depend on the device's
             RNG.
+        strategy: how the Gaussians are densified (:mod:`stdloc.mapping.strategy`; its hooks
+            are the only changes made to the set). None: :class:`DefaultDensification` of
+            ``config`` (3DGS); :class:`~stdloc.mapping.strategy.NoDensification` keeps the
+            initial Gaussians. Its :attr:`~DensificationStrategy.name` is recorded in the
+            checkpoints and ``map.json``: resuming, or finding a complete map, needs the same.
 
     Returns:
         ``map_dir`` as a :class:`~pathlib.Path`.
 
     Raises:
         ValueError: no training frames or SfM points, a checkpoint or complete map with a
-            different config, or an extractor that does not match the config.
+            different config or strategy, or an extractor that does not match the config.
     """
     map_dir = Path(map_dir)
     config = config.with_scene_background(scene.info.get("background"))
+    strategy = DefaultDensification(config) if strategy is None else strategy
     fingerprint = scene_fingerprint(scene)
-    if _existing_result(map_dir, config, fingerprint):
+    if existing_result(map_dir, config, fingerprint, strategy):
         logger.info("%s already holds Feature Gaussians trained with this config; skipping",
                     map_dir)
         return map_dir
@@ -580,7 +306,7 @@ def train_gaussians(
     extractor = _resolve_extractor(config, extractor, device)
     cache_dir = map_dir / CACHE_DIR if cache_features else None
     views = load_views(train_frames, config.longest_edge, cache_dir)
-    test_views = load_views(_evenly_spaced(test_frames, _QUERY_EVAL_VIEWS), config.longest_edge,
+    test_views = load_views(evenly_spaced(test_frames, _QUERY_EVAL_VIEWS), config.longest_edge,
                             cache_dir)
     center, extent = camera_extent([v.camera for v in views])
     logger.info("%d train / %d test views at %s, camera extent %.3f, %d SfM points", len(views),
@@ -594,34 +320,23 @@ def train_gaussians(
     targets = compute_feature_targets(extractor, views, cache_dir, progress)
     feature_seconds = time.perf_counter() - t_feat
 
-    scene_key = _scene_key(views)
-    ckpt = _latest_checkpoint(map_dir)
+    key = scene_key(views)
+    ckpt = latest_checkpoint(map_dir)
     if ckpt is not None:
-        state = _load_checkpoint(ckpt, config, scene_key, extent, device)
+        state = load_checkpoint(ckpt, config, key, extent, device, strategy)
         logger.info("resuming from %s (step %d of %d)", ckpt, state.step, config.steps)
     else:
         state = _initial_state(scene, config, extractor.descriptor_dim, extent, device,
-                               map_dir / CACHE_DIR / "triangulation", progress)
+                               map_dir / CACHE_DIR / "triangulation", strategy, progress)
     loop_seconds = _run_loop(state, views, targets, extractor.stride, config, extent, map_dir,
-                             scene_key, progress, callback)
+                             key, progress, callback)
 
     gaussians = state.model.detached()
     t_eval = time.perf_counter()
     test_targets = compute_feature_targets(extractor, test_views, cache_dir, False)
-    metrics = evaluate_gaussians(gaussians, test_views, test_targets, stride=extractor.stride,
-                                 backend=config.backend, background=config.background)
-    every = max(1, len(views) // _TRAIN_EVAL_VIEWS)
-    train_metrics = evaluate_gaussians(gaussians, views[::every], targets[::every],
-                                       stride=extractor.stride, backend=config.backend,
-                                       background=config.background)
     metrics = {
-        "query_psnr": metrics["psnr"],
-        "query_feature_cosine": metrics["feature_cosine"],
-        "query_feature_cosine_all_pixels": metrics["feature_cosine_all"],
-        "num_query_views": metrics["num_views"],
-        "feature_cosine_alpha_threshold": 0.5,
-        "train_psnr": train_metrics["psnr"],
-        "train_feature_cosine": train_metrics["feature_cosine"],
+        **map_metrics(gaussians, views, targets, test_views, test_targets, extractor.stride,
+                      config),
         "num_gaussians": len(gaussians),
         "steps": config.steps,
         "train_seconds": loop_seconds,
@@ -630,8 +345,8 @@ def train_gaussians(
         "total_seconds": time.perf_counter() - t_start,
         "init": state.init,
     }
-    _write_map(map_dir, gaussians, extractor, config, views, center, extent, metrics,
-               fingerprint)
+    write_map(map_dir, gaussians, extractor, config, strategy, views, center, extent, metrics,
+              fingerprint)
     if cache_dir is not None and not keep_feature_cache:
         shutil.rmtree(cache_dir, ignore_errors=True)
     logger.info("Feature Gaussians done: %s", json.dumps(metrics))
@@ -645,6 +360,7 @@ def train_gaussians_from_dir(
     *,
     longest_edge: int | None = None,
     progress: bool = True,
+    strategy: DensificationStrategy | None = None,
     **overrides: Any,
 ) -> Path:
     """:func:`train_gaussians` on a dataset folder (``stdloc map DATA MAP --stage gaussians``).
@@ -655,6 +371,7 @@ def train_gaussians_from_dir(
         config: a config, or the name of a preset (:func:`~stdloc.mapping.config.get_preset`).
         longest_edge: override of the working resolution (None: the config's).
         progress: show progress bars.
+        strategy: the densification strategy (None: the config's 3DGS default).
         **overrides: further config field overrides.
 
     Returns:
@@ -668,7 +385,8 @@ def train_gaussians_from_dir(
         config = _with_overrides(config, **overrides)
     from stdloc.data import load_dataset
 
-    return train_gaussians(load_dataset(data_dir), map_dir, config, progress=progress)
+    return train_gaussians(load_dataset(data_dir), map_dir, config, progress=progress,
+                           strategy=strategy)
 
 
 def _with_overrides(config: GaussianTrainConfig, **overrides: Any) -> GaussianTrainConfig:

@@ -38,8 +38,8 @@ from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor
 
 __all__ = ["FeatureTargets", "PerViewMaps", "TrainView", "check_memory",
-           "compute_feature_targets", "load_views", "mapping_memory", "masked_prediction",
-           "target_sizes"]
+           "compute_feature_targets", "evenly_spaced", "load_views", "mapping_memory",
+           "masked_prediction", "target_sizes"]
 
 logger = logging.getLogger(__name__)
 
@@ -111,6 +111,13 @@ def _cached_pixels(frame: Frame, camera: Camera, cache_dir: Path) -> Path:
     if not _npy_matches(path, np.uint8, (camera.height, camera.width, 3)):
         _write_npy(path, _load_pixels(frame, camera).numpy())
     return path
+
+
+def evenly_spaced(frames: Sequence[Frame], num: int) -> list[Frame]:
+    """At most ``num`` of ``frames``, evenly spaced, in order (views to evaluate)."""
+    if len(frames) <= num:
+        return list(frames)
+    return [frames[i] for i in np.linspace(0, len(frames) - 1, num).round().astype(int)]
 
 
 def load_views(frames: Sequence[Frame], longest_edge: int | None,
