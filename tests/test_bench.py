@@ -218,10 +218,15 @@ def test_recipe_paths_resolve_against_the_recipe_folder(tmp_path: Path) -> None:
     assert recipe.methods[0].kind == "stdloc"  # the kind defaults to the name
 
 
-def test_bad_mapping_override_fails_before_any_work(tmp_path: Path) -> None:
+def test_bad_mapping_override_fails_before_any_work(tmp_path: Path,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
     path = tmp_path / "x.toml"
     path.write_text(_SCENE + "[scenes.map]\ngaussians = {stepz = 3}\n" + _METHOD)
     assert main(["bench", str(path), "--output", str(tmp_path / "out")]) == 2
+    # the message names the recipe, the cell, the bad key and what is accepted
+    assert f"{path}: scene 'a', method 'stdloc': mapping settings" in caplog.text
+    assert "unknown GaussianTrainConfig override keys ['stepz']; valid keys: [" in caplog.text
+    assert "'steps'" in caplog.text
     assert not (tmp_path / "out" / "maps").exists()
 
 

@@ -29,7 +29,6 @@ from stdloc.localize.dense import (
     DENSE_PAPER_INDOOR,
     DENSE_PAPER_OUTDOOR,
     DENSE_PRESETS,
-    TUNED_DENSE_RANSAC,
     DenseConfig,
     dense_matches,
     refine_dense,
@@ -44,7 +43,7 @@ from stdloc.render import render
 
 FINE = 160
 # the threshold is rescaled from 640 to the fine resolution: 4 px at 640 is 1 px at 160
-CONFIG = DenseConfig(fine_longest_edge=FINE)
+CONFIG = dataclasses.replace(DENSE_INDOOR, fine_longest_edge=FINE)
 FEATURE_DIM = 32
 
 
@@ -246,20 +245,15 @@ def test_input_validation(field_scenes: dict[int, FieldScene]) -> None:
 
 
 def test_config_validation_and_presets() -> None:
-    assert DENSE_PRESETS["indoor"].iterations == 4 and DENSE_PRESETS["outdoor"].iterations == 1
-    assert DENSE_INDOOR.fine_longest_edge == 640 and DENSE_INDOOR.coarse_factor == 8
-    assert DENSE_INDOOR.temperature == 0.1 and DENSE_INDOOR.ransac == TUNED_DENSE_RANSAC
-    assert dataclasses.replace(DENSE_RANSAC, max_reproj_error=4.0,
-                               max_sample_points=2000) == TUNED_DENSE_RANSAC
-    assert DENSE_RANSAC.max_sample_points is None  # the paper's: RANSAC on every match
-    # the paper's settings as written
-    assert DENSE_PRESETS["paper-indoor"] is DENSE_PAPER_INDOOR
-    assert DENSE_PRESETS["paper-outdoor"] is DENSE_PAPER_OUTDOOR
-    assert DENSE_PAPER_INDOOR.iterations == 4 and DENSE_PAPER_OUTDOOR.iterations == 1
-    assert DENSE_PAPER_INDOOR.ransac == DENSE_RANSAC
-    assert DENSE_PAPER_INDOOR.reference_longest_edge is None
-    assert DENSE_PAPER_INDOOR.rendered_window_margin == 0 and DENSE_PAPER_INDOOR.window == 8
-    assert not (DENSE_PAPER_INDOOR.subpixel or DENSE_PAPER_INDOOR.coarse_antialias)
+    # What each preset does is tested by running it: indoor's 4 iterations in
+    # test_refinement_converges, outdoor's one in test_outdoor_preset_runs_one_iteration, the
+    # paper's in test_paper_preset_converges, its matching in
+    # test_dense_matches_identity_and_shift, the thresholds and RANSAC subsets in
+    # test_refine_dense_uses_the_threshold_of_the_camera_resolution.
+    presets = {"indoor": DENSE_INDOOR, "outdoor": DENSE_OUTDOOR,
+               "paper-indoor": DENSE_PAPER_INDOOR, "paper-outdoor": DENSE_PAPER_OUTDOOR}
+    assert DENSE_PRESETS.keys() == presets.keys()
+    assert all(DENSE_PRESETS[name] is preset for name, preset in presets.items())
     with pytest.raises(ValueError, match="temperature=0"):
         DenseConfig(temperature=0)
     with pytest.raises(ValueError, match="reference_longest_edge=0"):
@@ -314,7 +308,7 @@ def test_refine_dense_uses_the_threshold_of_the_camera_resolution(
     real = dense_module.estimate_absolute_pose
 
     def spy(points2d, points3d, camera, config):
-        seen.append(config.max_reproj_error)
+        seen.append((config.max_reproj_error, config.max_sample_points))
         return real(points2d, points3d, camera, config)
 
     monkeypatch.setattr(dense_module, "estimate_absolute_pose", spy)
@@ -325,7 +319,8 @@ def test_refine_dense_uses_the_threshold_of_the_camera_resolution(
     paper = dataclasses.replace(DENSE_PAPER_OUTDOOR, ransac=dataclasses.replace(
         DENSE_RANSAC, max_reproj_error=3.0))
     assert refine_dense(s.gaussians, s.query_features, s.camera, init, paper).refined
-    assert seen == [1.0, 3.0]
+    # stdloc's RANSAC runs on a subset of 2,000 matches, the paper's on every match
+    assert seen == [(1.0, 2000), (3.0, None)]
 
 
 # ------------------------------------------------------------------------- building blocks
@@ -359,9 +354,12 @@ def test_dense_matches_identity_and_shift() -> None:
     q2, r2 = dense_matches(fmap, shifted, valid, point)
     correct2 = ((r2 - q2) == torch.tensor([3, 2])).all(1)
     assert correct2.sum() < 0.6 * correct.sum()
-    # with equal 8x8 windows only the overlap can match correctly; a rendered-side margin of
-    # 4 px holds the counterpart of every query pixel of the window
-    assert DENSE_INDOOR.rendered_window_margin == 4
+    # the paper's preset: point sampling and equal windows (no margin), worse than either
+    q_p, r_p = dense_matches(fmap, shifted, valid, DENSE_PAPER_INDOOR)
+    correct_p = ((r_p - q_p) == torch.tensor([3, 2])).all(1)
+    assert correct_p.sum() < 0.6 * correct2.sum()  # measured 509 vs 1,084 (default 4,812)
+    # with equal 8x8 windows only the overlap can match correctly; DENSE_INDOOR's
+    # rendered-side margin (half a cell) holds the counterpart of every query pixel of the window
     q3, r3 = dense_matches(fmap, shifted, valid, equal)
     correct3 = ((r3 - q3) == torch.tensor([3, 2])).all(1)
     assert len(q3) < 0.55 * 64 * 96 and correct.sum() > 1.5 * correct3.sum()

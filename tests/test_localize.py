@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +27,16 @@ from stdloc.detector import load_detector
 from stdloc.evaluate import evaluate_queries, write_evaluation
 from stdloc.geometry import pose_errors
 from stdloc.landmarks import load_landmarks
-from stdloc.localize import Localizer, LocalizerConfig
+from stdloc.localize import TIMING_KEYS, Localizer, LocalizerConfig
 from stdloc.mapdir import MapFormatError, load_map
 
 
 @pytest.fixture(scope="module")
 def evaluation(localizer: Localizer, queries):
-    return evaluate_queries(localizer, queries, progress=False)
+    """``(rows, summary, wall_ms)``: the evaluation of the queries and its wall time."""
+    t0 = time.perf_counter()
+    rows, summary = evaluate_queries(localizer, queries, progress=False)
+    return rows, summary, 1e3 * (time.perf_counter() - t0)
 
 
 def test_map_has_all_stages_with_configs(small_map: Path) -> None:
@@ -65,12 +69,15 @@ def test_rebuilding_a_complete_map_skips_every_stage(small_map: Path, small_room
 
 
 def test_sparse_and_dense_accuracy(evaluation) -> None:
-    rows, summary = evaluation
+    rows, summary, wall_ms = evaluation
     assert summary["num_queries"] == SMALL_ROOM.num_test
     sparse, dense = summary["sparse"], summary["dense"]
     assert sparse["recall"]["5cm_5deg"] >= 0.85, summary
     assert sparse["median_translation_error"] < 0.04, summary
     assert dense["recall"]["2cm_2deg"] >= 0.80, summary
+    assert dense["recall"]["5cm_5deg"] >= 0.95, summary  # measured 1.0 (sparse 0.95)
+    assert dense["median_translation_error"] < 0.02, summary  # measured 1.12 cm
+    assert dense["median_rotation_error_deg"] < 1.0, summary  # measured 0.273 deg
     assert dense["recall"]["5cm_5deg"] >= sparse["recall"]["5cm_5deg"], summary
     assert dense["recall"]["2cm_2deg"] >= sparse["recall"]["2cm_2deg"], summary
     assert dense["median_rotation_error_deg"] <= sparse["median_rotation_error_deg"], summary
@@ -79,14 +86,21 @@ def test_sparse_and_dense_accuracy(evaluation) -> None:
     # about a millimetre; the dense stage is not allowed to be worse than that.
     assert (dense["median_translation_error"]
             <= sparse["median_translation_error"] + 0.002), summary
-    for key in ("feature_extraction", "detector", "sparse_matching", "sparse_pnp",
-                "rasterization", "dense_matching", "dense_pnp", "total"):
-        assert summary["timing_ms"][key] >= 0.0
-    assert summary["timing_ms"]["total"] >= summary["timing_ms"]["sparse_pnp"]
+
+    # every stage ran for every query and took time (measured: 27 ms at the least); the stages
+    # are disjoint parts of the query's total, and the totals are parts of the evaluation's
+    # wall time (measured: 155,284 of 155,327 ms)
+    assert summary["timing_ms"].keys() == set(TIMING_KEYS)
+    for row in rows:
+        parts = [row[f"ms_{key}"] for key in TIMING_KEYS[:-1]]
+        assert all(math.isfinite(ms) and ms > 0.0 for ms in parts), row
+        assert sum(parts) <= row["ms_total"] + 1e-6, row
+    assert all(summary["timing_ms"][key] > 0.0 for key in TIMING_KEYS), summary["timing_ms"]
+    assert sum(row["ms_total"] for row in rows) <= wall_ms
 
 
 def test_evaluation_files(evaluation, tmp_path: Path) -> None:
-    rows, summary = evaluation
+    rows, summary, _ = evaluation
     out = write_evaluation(tmp_path / "eval", rows, summary)
     loaded = json.loads((out / "summary.json").read_text())
     assert loaded["sparse"]["recall"].keys() == {"5m_10deg", "2m_5deg", "5cm_5deg",
@@ -198,27 +212,42 @@ def test_cli_localize_with_intrinsics(small_map: Path, queries, tmp_path: Path,
     result = json.loads(out.read_text())[str(frame.image_path)]
     w2c = np.array(result["w2c"])
     rot, trans = pose_errors(w2c, c.w2c)
-    assert rot < 5 and trans < 0.1
+    assert rot < 1.0 and trans < 0.02  # measured 0.116 deg, 0.36 cm
     assert len(result["quaternion_wxyz"]) == 4 and math.isclose(
         np.linalg.norm(result["quaternion_wxyz"]), 1.0, rel_tol=1e-6)
     assert set(result["timing_ms"]) >= {"feature_extraction", "dense_pnp", "total"}
     assert result["num_inliers"] >= 12
 
 
-def test_cli_localize_bad_intrinsics(small_map: Path, queries) -> None:
+def test_cli_localize_bad_intrinsics(small_map: Path, queries,
+                                     caplog: pytest.LogCaptureFixture) -> None:
     rc = main(["localize", str(small_map), str(queries[0].image_path), "--intrinsics", "1,2"])
     assert rc == 2
+    assert ("--intrinsics (fx,fy,cx,cy): expected 4 comma-separated numbers, got '1,2'"
+            in caplog.text)
 
 
 def test_cli_evaluate_writes_summary(small_map: Path, small_room: Path, tmp_path: Path) -> None:
     rc = main(["evaluate", str(small_map), str(small_room), "--output", str(tmp_path / "ev"),
-               "--no-dense", "--no-progress"])
+               "--no-dense", "--no-progress", "--report"])
     assert rc == 0
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert summary["num_queries"] == SMALL_ROOM.num_test and "dense" not in summary
     assert set(summary["timing_ms"]) == {"feature_extraction", "detector", "sparse_matching",
                                          "sparse_pnp", "verification", "total"}
     assert summary["sparse"]["success_rate"] == 1.0 and summary["scene_radius"] > 1.0
+    # --report: the sparse-only run has the keypoint and match panels (no dense feature map,
+    # the pose is the sparse one, so also the overlay) and the three charts
+    html = (tmp_path / "ev" / "report" / "report.html").read_text()
+    pngs = sorted(p.name for p in (tmp_path / "ev" / "report").glob("fig_*.png"))
+    assert [n.split("_", 2)[2] for n in pngs] == [
+        "scene-specific-detector-keypoints.png", "sparse-matches-query-map-rendered-at-the.png",
+        "query-feature-map-feature-map-rendered-a.png",
+        "query-blended-with-the-map-rendered-at-t.png",
+        "cumulative-error-distribution.png", "error-histograms.png",
+        "mapping-and-query-cameras-from-above.png"]
+    assert all(name in html for name in pngs)
+    assert f"{SMALL_ROOM.num_test} queries of {small_room}" in html
 
 
 def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
@@ -245,6 +274,8 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     assert (out / "evaluation" / "queries.csv").is_file()
     html = (out / "report" / "report.html").read_text()
     pngs = sorted(p.name for p in (out / "report").glob("fig_*.png"))
-    assert len(pngs) == 5 and all(name in html for name in pngs)
+    # four panels of one query, then the cumulative errors, histograms and cameras from above
+    assert len(pngs) == 7 and all(name in html for name in pngs)
+    assert pngs[-1] == "fig_07_mapping-and-query-cameras-from-above.png"
     table = format_table(summary)
     assert "sparse" in table and "dense" in table and "5cm_5deg" in table

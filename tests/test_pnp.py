@@ -83,7 +83,14 @@ def test_dense_preset_recovers_pose() -> None:
     est = estimate_absolute_pose(uv, xyz, cam, DENSE_RANSAC)
     assert est.success and np.abs(est.w2c - w2c).max() < 1e-6
     assert est.iterations <= DENSE_RANSAC.max_iterations
-    assert DENSE_RANSAC.max_reproj_error == 8.0
+    # the paper's 8 px inlier threshold: points moved 6 px away are inliers, 11 px are not
+    rng = np.random.default_rng(3)
+    angle = rng.uniform(0.0, 2 * np.pi, 20)
+    moved = uv.copy()
+    moved[:20] += np.stack([np.cos(angle), np.sin(angle)], 1) * np.repeat([6.0, 11.0], 10)[:, None]
+    est = estimate_absolute_pose(moved, xyz, cam, DENSE_RANSAC)
+    assert est.success and est.inliers[:10].all() and not est.inliers[10:20].any()
+    assert est.inliers[20:].all() and est.num_inliers == 90
 
 
 def test_torch_inputs_accepted() -> None:

@@ -58,7 +58,8 @@ def test_tracking_input_errors(small_map: Path, localizer: Localizer, queries) -
         sparse_only.localize(frame.image_path, frame.camera, prior_w2c=frame.camera.w2c)
 
 
-def test_cli_track_and_visloc_poses(small_map: Path, queries, tmp_path: Path) -> None:
+def test_cli_track_and_visloc_poses(small_map: Path, queries, tmp_path: Path,
+                                    caplog: pytest.LogCaptureFixture) -> None:
     from stdloc.geometry import rotmat_to_quat
 
     frames = queries[:3]
@@ -85,6 +86,7 @@ def test_cli_track_and_visloc_poses(small_map: Path, queries, tmp_path: Path) ->
         assert trans < 0.03 and rot < 1.5
     assert main(["localize", str(small_map), str(frames[0].image_path), "--intrinsics",
                  f"{c.fx},{c.fy},{c.cx},{c.cy}", "--track"]) == 2
+    assert "--track needs --prior (the first image's pose prior)" in caplog.text
 
 
 def test_unreadable_query_is_a_failed_row(localizer: Localizer, queries, tmp_path: Path

@@ -24,7 +24,8 @@ from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians
 from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, GAUSSIANS_PLY, MAP_JSON, MapFormatError
 from stdloc.mapdir import load_map as load_map_dir
-from stdloc.mapping import train as train_mod
+from stdloc.mapping import densify as densify_mod
+from stdloc.mapping import result as result_mod
 from stdloc.mapping.config import (
     PRESETS,
     GaussianTrainConfig,
@@ -477,8 +478,34 @@ def test_reference_map_is_complete_and_loadable(reference_map: Path) -> None:
                 "train_seconds"):
         assert key in metrics
     assert metrics["steps"] == 12 and metrics["num_query_views"] == 6
-    assert 5.0 < metrics["query_psnr"] < 60.0
+    # The run ends 4 steps after the opacity reset at step 8, so the map is still nearly
+    # transparent: measured 7.05 dB (black images: 6.84 dB; the same run without the reset:
+    # 10.19 dB). That colours are learned is test_training_learns_colours_and_features.
+    assert 6.0 < metrics["query_psnr"] < 8.5  # measured 7.05 dB
     assert not (reference_map / CHECKPOINTS_DIR).exists()  # removed once complete
+
+
+def test_training_learns_colours_and_features(tiny_synthetic_dataset: Path, map_dir: Path,
+                                              alike_t: DenseExtractor) -> None:
+    """30 steps without densification or opacity reset against the map after one step (the
+    initial points): the query PSNR and feature cosine must rise well above it. Colours or
+    features not learned, or renders from the wrong side of the camera, stay at or below it."""
+    scene = load_synthetic(tiny_synthetic_dataset)
+
+    def metrics_after(steps: int, out: Path) -> dict:
+        config = tiny_config(steps=steps, densify_until=0, opacity_reset_interval=0)
+        train_gaussians(scene, out, config, extractor=alike_t, progress=False)
+        return load_map_dir(out).stage("gaussians")["metrics"]
+
+    initial_dir = map_dir.parent / "initial"
+    shutil.copytree(map_dir / CACHE_DIR, initial_dir / CACHE_DIR)
+    initial, trained = metrics_after(1, initial_dir), metrics_after(30, map_dir)
+    assert initial["query_psnr"] < 12.0  # measured 10.56 dB (black images: 6.84 dB)
+    assert initial["query_feature_cosine"] < 0.2  # measured 0.033
+    assert trained["query_psnr"] > 12.5  # measured 14.56 dB
+    assert trained["query_psnr"] > initial["query_psnr"] + 3.0  # measured +4.00 dB
+    assert trained["query_feature_cosine"] > 0.6  # measured 0.710
+    assert trained["train_psnr"] > initial["train_psnr"] + 3.0  # measured 15.00 vs 10.99 dB
 
 
 def test_feature_targets_are_cached_on_disk(reference_map: Path, tiny_synthetic_dataset: Path,
@@ -646,7 +673,7 @@ def test_failure_while_writing_the_map_leaves_no_map_json(
     def broken(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(train_mod, "save_map_json", broken)
+    monkeypatch.setattr(result_mod, "save_map_json", broken)
     scene = load_synthetic(tiny_synthetic_dataset)
     with pytest.raises(OSError, match="disk full"):
         train_gaussians(scene, out, tiny_config(steps=2), extractor=alike_t, progress=False)
@@ -660,7 +687,7 @@ def test_densify_and_reset_run_at_their_steps_in_the_loop(
         tiny_synthetic_dataset: Path, alike_t: DenseExtractor, map_dir: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[str] = []
-    real_densify, real_reset = train_mod.densify_and_prune, train_mod.reset_opacity
+    real_densify, real_reset = densify_mod.densify_and_prune, densify_mod.reset_opacity
 
     def spy_densify(*args, **kwargs):
         calls.append("densify")
@@ -670,8 +697,8 @@ def test_densify_and_reset_run_at_their_steps_in_the_loop(
         calls.append("reset")
         return real_reset(*args, **kwargs)
 
-    monkeypatch.setattr(train_mod, "densify_and_prune", spy_densify)
-    monkeypatch.setattr(train_mod, "reset_opacity", spy_reset)
+    monkeypatch.setattr(densify_mod, "densify_and_prune", spy_densify)
+    monkeypatch.setattr(densify_mod, "reset_opacity", spy_reset)
     events: dict[int, list[str]] = {}
     max_opacity: dict[int, float] = {}
 

@@ -17,7 +17,9 @@ The whole file runs in about a minute.
 from __future__ import annotations
 
 import json
+import math
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -209,7 +211,9 @@ def test_triangulation_is_deterministic(triangulated: TriangulationResult,
 
 
 def test_baseline_localizes_the_queries(baseline: SiftPnPLocalizer, room) -> None:
+    t0 = time.perf_counter()
     rows, summary = evaluate_sift_pnp(baseline, room.split("test"), progress=False)
+    wall_ms = 1e3 * (time.perf_counter() - t0)
     assert len(rows) == summary["num_queries"] == 6
     assert all(r["success"] and r["reason"] == "" for r in rows)
     sparse = summary["sparse"]
@@ -220,9 +224,17 @@ def test_baseline_localizes_the_queries(baseline: SiftPnPLocalizer, room) -> Non
     assert sparse["recall"]["5cm_5deg"] == 1.0
     assert min(r["sparse_inliers"] for r in rows) >= SiftPnPConfig().min_inliers
     assert all(r["sparse_matches"] >= r["sparse_inliers"] for r in rows)
-    for key in ("feature_extraction", "sparse_matching", "sparse_pnp", "total"):
-        assert summary["timing_ms"][key] >= 0.0
-        assert all(f"ms_{key}" in r for r in rows)
+    # the three stages the baseline has ran for every query and took time, the others (the
+    # detector, the dense stage, verification) did not run; the stages are disjoint parts
+    # of the query's total, and the totals parts of the evaluation's wall time (measured: the
+    # smallest stage time 4.2 ms (PnP), each total about 1 s, 6.9 s of wall time for the six)
+    ran = ("feature_extraction", "sparse_matching", "sparse_pnp")
+    for r in rows:
+        assert all(math.isfinite(r[f"ms_{key}"]) and r[f"ms_{key}"] > 0.0 for key in ran), r
+        assert all(r[f"ms_{key}"] == 0.0 for key in TIMING_KEYS[:-1] if key not in ran), r
+        assert sum(r[f"ms_{key}"] for key in ran) <= r["ms_total"] + 1e-6, r
+    assert all(summary["timing_ms"][key] > 0.0 for key in (*ran, "total")), summary
+    assert sum(r["ms_total"] for r in rows) <= wall_ms
 
 
 def test_localize_returns_the_localizer_result_shape(baseline: SiftPnPLocalizer, room) -> None:
@@ -314,12 +326,18 @@ def test_cli_evaluates_the_baseline(room, tmp_path: Path) -> None:
 
     out = tmp_path / "eval"
     assert main(["evaluate", str(tmp_path / "work"), str(room.root), "--method", "sift-pnp",
-                 "--output", str(out), "--no-progress"]) == 0
+                 "--output", str(out), "--no-progress", "--report"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "sift-pnp" and summary["num_queries"] == ROOM.num_test
     assert summary["sparse"]["success_rate"] == 1.0
     assert summary["sparse"]["median_translation_error"] < 0.01
     assert "dense" not in summary
+    # the baseline's report: its tables and the three charts (no stdloc query panels)
+    html = (out / "report" / "report.html").read_text()
+    pngs = sorted(p.name for p in (out / "report").glob("fig_*.png"))
+    assert pngs == ["fig_01_cumulative-error-distribution.png", "fig_02_error-histograms.png",
+                    "fig_03_mapping-and-query-cameras-from-above.png"]
+    assert "by sift-pnp" in html and "<td>sparse</td>" in html and "<td>dense</td>" not in html
 
 
 def test_mapping_without_points_triangulates_them(room, tmp_path: Path) -> None:
