@@ -52,7 +52,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_evaluate)
 
 
-def _journal(args: argparse.Namespace, localizer_config):
+def _journal(args: argparse.Namespace, config):
     """The resumable row journal of an evaluation (``OUTPUT/queries.jsonl``)."""
     import dataclasses
 
@@ -66,7 +66,7 @@ def _journal(args: argparse.Namespace, localizer_config):
     key = {"method": args.method, "data_dir": str(args.data_dir.resolve()),
            "split": args.split, "scene_radius": args.scene_radius,
            "map": file_sha256(map_json) if map_json.is_file() else str(args.map_dir.resolve()),
-           "config": dataclasses.asdict(localizer_config) if localizer_config else None}
+           "config": dataclasses.asdict(config) if config else None}
     return Journal(path, key)
 
 

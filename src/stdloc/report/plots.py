@@ -272,7 +272,7 @@ def trajectory_figure(mapping_w2c: np.ndarray, query_w2c: np.ndarray,
                label="mapping cameras", zorder=1)
     gt = plane(camera_centres(query_w2c))
     est_rows = [i for i, r in enumerate(rows) if r.get("pose") is not None]
-    failed = [i for i in range(len(rows)) if i not in set(est_rows)]
+    failed = [i for i, r in enumerate(rows) if r.get("pose") is None]
     ax.scatter(*gt.T, s=36, facecolors="none", edgecolors="black", linewidths=1.0,
                label="query GT", zorder=2)
     if est_rows:
