@@ -59,13 +59,12 @@ def pick_query(rows: Sequence[Mapping[str, Any]]) -> str | None:
     return None
 
 
-def _display(frame: Frame) -> tuple[np.ndarray, Camera, int]:
-    """The query image and camera at display size, and the enlargement factor for panels."""
+def _display(frame: Frame, image: np.ndarray) -> tuple[np.ndarray, Camera, int]:
+    """The query image # [H, W, 3] and camera at display size, and the panels' enlargement."""
     cam = frame.camera
     longest = max(cam.width, cam.height)
     if longest > DISPLAY_LONGEST_EDGE:
         cam = cam.with_longest_edge(DISPLAY_LONGEST_EDGE)
-    image = load_image(frame.image_path).numpy()  # [H, W, 3]
     if (image.shape[1], image.shape[0]) != (cam.width, cam.height):
         pil = Image.fromarray(np.rint(image * 255).astype(np.uint8))
         image = np.asarray(pil.resize((cam.width, cam.height), Image.BILINEAR)) / 255.0
@@ -81,11 +80,16 @@ def _feature_camera(localizer: Localizer, camera: Camera) -> Camera:
 
 
 @torch.no_grad()
-def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
-                  ) -> list[ReportFigure]:
+def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult,
+                  image: torch.Tensor | None = None) -> list[ReportFigure]:
     """The panels of one localized query (keypoints, sparse matches, feature maps, blend);
-    fewer when a stage did not run or found no pose."""
-    image, cam, scale = _display(frame)
+    fewer when a stage did not run or found no pose.
+
+    ``image`` is the query as :func:`~stdloc.localize.load_image` reads ``frame.image_path``
+    (read here when None). # [H, W, 3]
+    """
+    full = load_image(frame.image_path) if image is None else image
+    image, cam, scale = _display(frame, full.numpy())
     sp = result.sparse
     if sp is None:  # tracking mode: no sparse stage to draw
         return []
@@ -113,7 +117,7 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     if not result.success:
         return figures
     fcam = _feature_camera(localizer, frame.camera)
-    qdesc, _, fcam = localizer.query_features(frame.image_path, frame.camera,
+    qdesc, _, fcam = localizer.query_features(full, frame.camera,
                                               max(fcam.width, fcam.height))
     final = render(localizer.gaussians, fcam.with_pose(result.w2c))
     q_rgb, r_rgb = pca_rgb([qdesc.permute(1, 2, 0).numpy(), final.features.numpy()],
@@ -198,8 +202,9 @@ def write_evaluation_report(out_dir: str | os.PathLike[str], rows: Sequence[Mapp
     name = pick_query(rows)
     frame = next((f for f in query_frames if f.name == name), None)
     if localizer is not None and frame is not None:
-        result = localizer.localize(frame.image_path, frame.camera)
-        figures += query_figures(localizer, frame, result)
+        image = load_image(frame.image_path)  # read once for the localizer and the panels
+        result = localizer.localize(image, frame.camera)
+        figures += query_figures(localizer, frame, result, image)
     figures += evaluation_figures(rows, mapping_frames, query_frames)
     path = write_report(out_dir, title, figures, summary_tables(summary), intro)
     log.info("report written to %s", path)
