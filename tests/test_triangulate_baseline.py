@@ -160,7 +160,11 @@ def test_points_lie_on_the_room_surfaces(triangulated: TriangulationResult) -> N
 def test_reprojection_error_and_stats(triangulated: TriangulationResult, room) -> None:
     stats = triangulated.stats
     assert set(stats) == {"num_images", "num_pairs", "num_verified_pairs", "num_points",
-                          "mean_track_length", "mean_reprojection_error_px", "seconds"}
+                          "mean_track_length", "mean_reprojection_error_px", "pose_check",
+                          "seconds"}
+    # true poses: no pair contradicts them, and all frames form one group
+    assert stats["pose_check"]["num_inconsistent_pairs"] == 0
+    assert stats["pose_check"]["group_sizes"] == [24] and stats["pose_check"]["groups"] == []
     assert stats["num_images"] == 24 and 0 < stats["num_verified_pairs"] <= stats["num_pairs"]
     assert stats["mean_reprojection_error_px"] < 2.0  # measured 0.13
     assert stats["mean_track_length"] >= 2.0
@@ -196,6 +200,42 @@ def test_reconstruction_keeps_poses_ids_and_tracks(triangulated: TriangulationRe
         track = {(e.image_id, e.point2D_idx) for e in rec.points3D[int(ids[k])].track.elements}
         assert (1, int(k)) in track
     assert (triangulated.database_path.parent / "sparse" / "points3D.bin").is_file()
+
+
+def _moved(frame: Frame, degrees: float, shift: np.ndarray) -> Frame:
+    """``frame`` with its pose wrong by a rigid motion of the world about the x axis (the
+    cameras look horizontally: an error that moves points vertically, across the epipolar
+    lines; one along them would be invisible to any two-view check)."""
+    a = math.radians(degrees)
+    motion = np.eye(4)
+    motion[:3, :3] = [[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]]
+    motion[:3, 3] = shift
+    return Frame(frame.name, frame.image_path, frame.camera.with_pose(frame.camera.w2c @ motion),
+                 frame.split)
+
+
+def test_poses_that_contradict_the_images_are_reported(room, tmp_path: Path, caplog) -> None:
+    # a second "session": the last 12 frames' poses off by 15 degrees and 20 cm (temple-ring's
+    # second session is off by 180-370 px; smaller errors hide along some pairs' epipolar
+    # lines: at 4 degrees a few pairs across the halves still fit and join the groups)
+    train = room.split("train")
+    frames = [_moved(f, 15.0, np.array([0.0, 0.2, 0.0])) if k >= 12 else f
+              for k, f in enumerate(train)]
+    with caplog.at_level("WARNING", logger="stdloc.mapping.pose_check"):
+        result = triangulate_frames(frames, tmp_path, TriangulationConfig(), progress=False)
+    check = result.stats["pose_check"]
+    session = {f.name: k >= 12 for k, f in enumerate(frames)}
+    # measured: 38 of the 43 across the halves
+    across = [p for p in check["inconsistent_pairs"]
+              if session[p["images"][0]] != session[p["images"][1]]]
+    assert len(across) >= 20 and len(across) >= 0.8 * check["num_inconsistent_pairs"]
+    for pair in across:
+        assert pair["model_inliers"] >= 0.5 * pair["matches"] > pair["pose_inliers"]
+    # every group lies within one session (measured: 11 and 10 frames, and 2 weakly linked)
+    assert len(check["groups"]) >= 2 and check["group_sizes"][0] >= 8
+    assert all(len({session[n] for n in g}) == 1 for g in check["groups"])
+    assert "the given poses contradict the images" in caplog.text
+    assert check["groups"][0][0] in caplog.text and check["groups"][1][0] in caplog.text
 
 
 def test_triangulation_is_deterministic(triangulated: TriangulationResult,
@@ -316,6 +356,15 @@ def test_temple_ring_points_lie_in_the_object_box(tmp_path: Path) -> None:
     assert inside(0.01) >= 0.88  # measured 0.906
     assert inside(0.03) >= 0.95  # measured 0.979
     assert result.stats["mean_reprojection_error_px"] < 1.0  # measured 0.56
+    # the dataset's two capture sessions (images 1-31 and 32-47) disagree: measured 29 pairs
+    # across them with matches 180-370 px off the poses' epipolar lines, none within one
+    check = result.stats["pose_check"]
+    session = {f.name: int(f.name[len("templeR"):-len(".png")]) > 31 for f in train}
+    assert check["num_inconsistent_pairs"] >= 15
+    assert all({session[n] for n in p["images"]} == {False, True}
+               for p in check["inconsistent_pairs"])
+    assert sorted(check["groups"][0]) == sorted(n for n, s in session.items() if not s)
+    assert all(session[n] for g in check["groups"][1:] for n in g)
 
 
 # -- wired into stdloc map / stdloc evaluate ------------------------------------------------------

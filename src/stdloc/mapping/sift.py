@@ -24,6 +24,7 @@ from stdloc.parallel import torch_threads
 __all__ = [
     "SiftFeatures",
     "descriptor_tensor",
+    "epipolar_distances",
     "extract_sift",
     "match_descriptors",
     "select_pairs",
@@ -225,20 +226,18 @@ def select_pairs(cameras: Sequence[Camera], pairs_per_image: int,
     return sorted(pairs)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _epipolar_inliers(cam1: Camera, cam2: Camera, xy1: np.ndarray, xy2: np.ndarray,
-                      max_error: float) -> np.ndarray:
-    """Matches within ``max_error`` px of both epipolar lines of the known poses. -> # [K]"""
+def epipolar_distances(cam1: Camera, cam2: Camera, xy1: np.ndarray, xy2: np.ndarray
+                       ) -> np.ndarray:
+    """The larger of the two point-to-epipolar-line distances (px) of matched pixels under
+    the cameras' poses and intrinsics. ``xy1``, ``xy2``: # [K, 2] -> # [K]"""
     rel = cam2.w2c @ cam1.c2w  # cam1 -> cam2
-    E = _skew(rel[:3, 3]) @ rel[:3, :3]
-    F = np.linalg.inv(cam2.K).T @ E @ np.linalg.inv(cam1.K)
+    t = rel[:3, 3]
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    fund = np.linalg.inv(cam2.K).T @ (skew @ rel[:3, :3]) @ np.linalg.inv(cam1.K)
     h1 = np.concatenate([xy1, np.ones((len(xy1), 1))], axis=1)  # [K, 3]
     h2 = np.concatenate([xy2, np.ones((len(xy2), 1))], axis=1)
-    l2 = h1 @ F.T  # lines in image 2
-    l1 = h2 @ F  # lines in image 1
-    e2 = np.abs(np.sum(l2 * h2, axis=1)) / np.maximum(np.linalg.norm(l2[:, :2], axis=1), 1e-12)
-    e1 = np.abs(np.sum(l1 * h1, axis=1)) / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
-    return (e1 <= max_error) & (e2 <= max_error)
+    l2, l1 = h1 @ fund.T, h2 @ fund  # lines in image 2, in image 1
+    alg = np.abs(np.sum(l2 * h2, axis=1))
+    e2 = alg / np.maximum(np.linalg.norm(l2[:, :2], axis=1), 1e-12)
+    e1 = alg / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
+    return np.maximum(e1, e2)

@@ -29,6 +29,11 @@ Steps and their choices (features, pairs, matching and verification are in
   triangulation, ``geometric_verification``): a match is kept when both keypoints lie within
   ``max_reproj_error_px`` of the epipolar lines the poses predict; pairs keeping fewer than
   ``min_num_matches`` are dropped.
+* Pose check (:mod:`stdloc.mapping.pose_check`): a pair whose matches mostly miss the poses'
+  epipolar lines gets an essential matrix estimated from its matches; when that explains
+  them and the poses do not, the poses are inconsistent. The frames are grouped by the pairs
+  that do fit their poses, and a warning names the groups (e.g. two capture sessions
+  registered differently). Recorded in ``stats["pose_check"]``.
 * Triangulation: ``pycolmap.triangulate_points`` on a ``Reconstruction`` with the given
   ``PINHOLE`` cameras and poses (image ids equal the database's), intrinsics and poses held
   fixed (its bundle adjustment moves only points). Then every point whose largest
@@ -59,10 +64,18 @@ from tqdm import tqdm
 
 from stdloc.configs import ConfigDict
 from stdloc.data.frames import Frame, PointCloud
+from stdloc.mapping.pose_check import (
+    PairCheck,
+    PoseCheck,
+    check_pair,
+    log_pose_check,
+    pose_groups,
+    summarize_pose_check,
+)
 from stdloc.mapping.sift import (
     SiftFeatures,
-    _epipolar_inliers,
     descriptor_tensor,
+    epipolar_distances,
     extract_sift,
     match_descriptors,
     select_pairs,
@@ -156,7 +169,10 @@ class TriangulationResult:
         database_path: the COLMAP database (same image ids, keypoints and descriptors).
         pairs: the matched image pairs as 0-based frame indices ``(i, j)``, ``i < j``.
         stats: ``num_images``, ``num_pairs``, ``num_verified_pairs``, ``num_points``,
-            ``mean_track_length``, ``mean_reprojection_error_px``, ``seconds``.
+            ``mean_track_length``, ``mean_reprojection_error_px``, ``pose_check``
+            (:func:`~stdloc.mapping.pose_check.summarize_pose_check`: pairs whose matches
+            contradict their poses, and the groups of frames whose poses agree),
+            ``seconds``.
     """
 
     points: PointCloud
@@ -215,22 +231,27 @@ def _write_database(path: Path, rec: pycolmap.Reconstruction,
 
 def _match_pairs(db_path: Path, frames: Sequence[Frame], features: Sequence[SiftFeatures],
                  pairs: Sequence[tuple[int, int]], config: TriangulationConfig,
-                 progress: bool) -> tuple[int, list[int]]:
-    """Match and verify ``pairs``; writes matches and two-view geometries.
+                 progress: bool) -> tuple[list[tuple[int, int]], list[int], PoseCheck]:
+    """Match and verify ``pairs``; writes matches and two-view geometries, and checks the
+    poses of pairs whose matches mostly miss them (:mod:`stdloc.mapping.pose_check`).
 
     Returns:
-        ``(number of verified pairs, verified matches per pair)``.
+        ``(verified pairs, verified matches per pair, the pose check)``.
     """
     desc = [descriptor_tensor(f.descriptors) for f in features]
-    verified, counts = 0, []
+    verified: list[tuple[int, int]] = []
+    counts: list[int] = []
+    checks: list[PairCheck] = []
     with pycolmap.Database.open(db_path) as db:
         for i, j in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
             matches = match_descriptors(desc[i], desc[j], config.max_ratio, config.max_distance)
             db.write_matches(i + 1, j + 1, matches.astype(np.uint32))
-            ok = _epipolar_inliers(frames[i].camera, frames[j].camera,
-                                   features[i].xy[matches[:, 0]], features[j].xy[matches[:, 1]],
-                                   config.max_reproj_error_px)
-            inliers = matches[ok]
+            xy1, xy2 = features[i].xy[matches[:, 0]], features[j].xy[matches[:, 1]]
+            dist = epipolar_distances(frames[i].camera, frames[j].camera, xy1, xy2)
+            check = check_pair(i, j, frames[i].camera, frames[j].camera, xy1, xy2,
+                               config.max_reproj_error_px, dist=dist, seed=config.seed)
+            checks.append(check)
+            inliers = matches[dist <= config.max_reproj_error_px]
             counts.append(len(inliers))
             if len(inliers) < config.min_num_matches:
                 continue
@@ -238,8 +259,9 @@ def _match_pairs(db_path: Path, frames: Sequence[Frame], features: Sequence[Sift
             geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
             geometry.inlier_matches = inliers.astype(np.uint32)
             db.write_two_view_geometry(i + 1, j + 1, geometry)
-            verified += 1
-    return verified, counts
+            verified.append((i, j))
+    agreeing = [(c.i, c.j) for c in checks if c.agrees(config.min_num_matches)]
+    return verified, counts, PoseCheck(checks, pose_groups(len(frames), agreeing))
 
 
 @contextlib.contextmanager
@@ -431,7 +453,11 @@ def triangulate_frames(frames: Sequence[Frame], work_dir: str | Path,
     rec = _build_reconstruction(frames)
     _write_database(db_path, rec, features)
     pairs = select_pairs([f.camera for f in frames], config.pairs_per_image)
-    num_verified, counts = _match_pairs(db_path, frames, features, pairs, config, progress)
+    verified, counts, pose_check = _match_pairs(db_path, frames, features, pairs, config,
+                                                progress)
+    num_verified = len(verified)
+    names = [f.name for f in frames]
+    log_pose_check(pose_check, names)
     logger.info("matched %d pairs (%d images x %d neighbours): %d verified, median %d "
                 "verified matches", len(pairs), len(frames), config.pairs_per_image,
                 num_verified, int(np.median(counts)) if counts else 0)
@@ -462,6 +488,7 @@ def triangulate_frames(frames: Sequence[Frame], work_dir: str | Path,
         "num_points": len(ids),
         "mean_track_length": float(len(pidx) / len(ids)),
         "mean_reprojection_error_px": float(np.mean(err)),
+        "pose_check": summarize_pose_check(pose_check, names),
         "seconds": time.perf_counter() - t0,
     }
     logger.info("triangulated %d points (mean track length %.2f, mean reprojection error "
