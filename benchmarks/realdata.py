@@ -14,7 +14,7 @@ Scenes (``--scenes``, default all that are present):
 * ``temple-ring-s1``: temple-ring's first session only (``templeR0001``-``templeR0031``: 25
   mapping images, 6 queries, the same every-5th split), written under ``--work`` as a COLMAP
   text dataset whose images link to the originals. The dataset's second session
-  (``templeR0032``-``templeR0047``) disagrees with the first by 230-290 px of epipolar error
+  (``templeR0032``-``templeR0047``) disagrees with the first by 180-370 px of epipolar error
   for SIFT matches between overlapping views of the two sessions (0.1 px within the first,
   about 1 px within the second; ``stdloc map`` reports it, see
   :mod:`stdloc.mapping.pose_check`), so a map of all 47 images holds two copies of the

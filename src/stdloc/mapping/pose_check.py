@@ -25,8 +25,9 @@ them: the poses of each group agree among themselves but not across, which
 
 Measured (temple-ring, 38 mapping images, ``benchmarks/realdata.py``): pairs within its first
 session (``templeR0001``-``0031``) fit the poses at a median of 0.1 px, within its second
-(``templeR0032``-``0047``) at about 1 px, and pairs across the sessions at 230-290 px while
-an estimated geometry explains most of their matches: two groups of 25 and 13 images.
+(``templeR0032``-``0047``) at about 1 px, and 29 pairs across the sessions at a median of
+180-370 px while an estimated geometry explains 77-99 % of their matches: groups of 25, 11
+and 2 images (the last two are the second session, which no agreeing pair joins).
 """
 
 from __future__ import annotations
