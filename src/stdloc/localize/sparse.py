@@ -55,7 +55,13 @@ class SparseConfig:
         max_keypoints: keypoints used, by score (None: the detector's own setting, 2,048).
         nms_radius: NMS radius for ``keypoints="extractor"`` (the scene detector uses its own).
         ransac: PnP-RANSAC settings (paper: 12 px, 0.99999, 1,000-100,000 iterations; stdloc
-            also asks for 12 inliers, since 6 random matches in 12 px happen by chance).
+            also asks for 8 inliers). The floor only saves work: chance poses get 8-15
+            inliers on noise and foreign photos, and the Localizer's verification
+            (:mod:`stdloc.localize.verify`) is what rejects them. 12 (the earlier floor)
+            stopped 2 of 20 object-on-white queries with ALIKE-t at 9 and 11 inliers of
+            41-49 matches (8 localized them within 1 cm); with 8 no negative of 100 per
+            map was accepted on the demo room, the object and the temple-ring and
+            herz-jesus-p25 maps beyond the mirrored views (docs/tuning.md).
         reference_longest_edge: image size the pixel settings are meant for (module
             docstring); None: no scaling.
         refine_radius: move each matched keypoint to the best-fitting pixel for its
@@ -70,7 +76,7 @@ class SparseConfig:
     min_similarity: float | None = None
     max_keypoints: int | None = None
     nms_radius: int = 4
-    ransac: RansacConfig = field(default_factory=lambda: RansacConfig(min_inliers=12))
+    ransac: RansacConfig = field(default_factory=lambda: RansacConfig(min_inliers=8))
     reference_longest_edge: int | None = 640
     refine_radius: int = 2
 
