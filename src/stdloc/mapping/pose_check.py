@@ -76,7 +76,9 @@ class PairCheck:
 
     @property
     def estimated(self) -> bool:
-        """A geometry was estimated (fewer than :data:`CHECK_BELOW_RATIO` fit the poses)."""
+        """Fewer than :data:`CHECK_BELOW_RATIO` of the matches fit the poses: the pair was
+        checked (a geometry is estimated only when it also has ``min_matches`` matches;
+        with fewer, ``model_inliers`` is 0)."""
         return self.pose_inliers < CHECK_BELOW_RATIO * self.num_matches
 
     def agrees(self, min_inliers: int) -> bool:
@@ -175,6 +177,7 @@ def summarize_pose_check(check: PoseCheck, names: Sequence[str]) -> dict[str, An
     """JSON-ready record (saved in map.json with the triangulation's stats)."""
     bad = check.inconsistent_pairs
     return {
+        # pairs with fewer than CHECK_BELOW_RATIO of their matches on the poses
         "num_checked_pairs": sum(p.estimated for p in check.pairs),
         "num_ambiguous_pairs": len(check.ambiguous_pairs),
         "num_inconsistent_pairs": len(bad),
