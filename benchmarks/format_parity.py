@@ -55,9 +55,9 @@ from stdloc.cli.common import add_synthetic_args, synthetic_config
 from stdloc.data.export import default_alpha, export_blender
 from stdloc.data.formats import load_dataset
 from stdloc.data.frames import Scene
-from stdloc.data.preprocess import read_rgb
 from stdloc.data.synthetic import generate, load_synthetic
 from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, write_evaluation
+from stdloc.imageio import read_rgb
 from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
 from stdloc.mapping.pipeline import MapConfig, build_map, get_map_preset
 

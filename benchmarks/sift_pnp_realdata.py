@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -30,15 +29,11 @@ import numpy as np
 from stdloc.baselines import SiftPnPConfig, SiftPnPLocalizer, evaluate_sift_pnp
 from stdloc.data import load_dataset
 from stdloc.evaluate import write_json
+from stdloc.paths import realdata_dir
 
 log = logging.getLogger("sift_pnp_realdata")
 
 SCENES = ("temple-ring", "herz-jesus-p25")
-
-
-def _default_data() -> Path:
-    env = os.environ.get("STDLOC_REALDATA_DIR", "").strip()
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
 
 def run_scene(root: Path, work: Path, config: SiftPnPConfig, progress: bool) -> dict[str, Any]:
@@ -64,7 +59,7 @@ def main() -> None:
     p.add_argument("--progress", action="store_true")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    data = args.data or _default_data()
+    data = args.data or realdata_dir()
     config = SiftPnPConfig()
     records = []
     with tempfile.TemporaryDirectory(prefix="sift_pnp_") as tmp:

@@ -84,13 +84,18 @@ def test_table_has_every_scene_and_method(serial: Path) -> None:
     assert room_stdloc["stage"] == "dense" and room_sift["stage"] == "sparse"
     # the room map localizes: the demo room's accuracy, not just "ran"
     assert room_stdloc["success_rate"] == 1.0 and room_stdloc["median_translation_error"] < 0.03
-    assert room_sift["success_rate"] >= 0.5 and room_sift["median_inliers"] >= 20
+    # SIFT + PnP localizes all 6 room queries (measured median 3.2 mm, 124 inliers)
+    assert room_sift["success_rate"] == 1.0 and room_sift["median_translation_error"] < 0.01
+    assert room_sift["median_inliers"] >= 40
     for r in summary["rows"]:
         assert r["map_mb"] > 0 and r["mapping_s"] > 0 and r["ms_per_query"] > 0
     ratio = summary["ratios"][0]
     assert ratio["baseline"] == "sift-pnp" and ratio["scene"] == "room"
-    assert ratio["median_translation_error"] == pytest.approx(
-        room_stdloc["median_translation_error"] / room_sift["median_translation_error"])
+    # stdloc's error over SIFT's on this room at 160x120 (measured 2.9x / 2.8x, one dense
+    # iteration at 320 px): a regression of either method moves it out of this range
+    assert 0.2 < ratio["median_translation_error"] < 6.0, ratio
+    assert 0.2 < ratio["median_rotation_error_deg"] < 6.0, ratio
+    assert f"{ratio['median_translation_error']:.2f}" in (serial / "summary.md").read_text()
     # the cells' own evaluation files are those of `stdloc evaluate`
     cell = json.loads((serial / "cells/room/stdloc/summary.json").read_text())
     assert cell["dense"]["median_translation_error"] == room_stdloc["median_translation_error"]
@@ -225,7 +230,7 @@ def test_bad_mapping_override_fails_before_any_work(tmp_path: Path,
     assert main(["bench", str(path), "--output", str(tmp_path / "out")]) == 2
     # the message names the recipe, the cell, the bad key and what is accepted
     assert f"{path}: scene 'a', method 'stdloc': mapping settings" in caplog.text
-    assert "unknown GaussianTrainConfig override keys ['stepz']; valid keys: [" in caplog.text
+    assert "unknown gaussians setting keys ['stepz']; valid keys: [" in caplog.text
     assert "'steps'" in caplog.text
     assert not (tmp_path / "out" / "maps").exists()
 

@@ -45,10 +45,11 @@ from stdloc.data.nvm import (
     read_nvm,
     write_nvm,
 )
-from stdloc.data.preprocess import apply_clahe, attach_masks, clahe_rgb, read_rgb
+from stdloc.data.preprocess import apply_clahe, attach_masks, clahe_rgb
 from stdloc.data.sevenscenes import PSEUDO_GT_URL, read_7scenes
 from stdloc.data.synthetic import load_synthetic
 from stdloc.geometry import lift_pixels, project_points, rotmat_to_quat
+from stdloc.imageio import read_rgb
 
 # ---------------------------------------------------------------------------------------------
 # helpers

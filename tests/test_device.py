@@ -42,7 +42,12 @@ def test_localizer_on_each_device(small_map: Path, queries, device: torch.device
 
     config = LocalizerConfig.from_options({"iterations": 1, "fine_longest_edge": 320})
     loc = Localizer.from_map(small_map, config, device=device)
-    assert loc.gaussians.means.device.type == device.type
+    # every component of the localizer lives on the one device
+    tensors = {"gaussians": loc.gaussians.means, "landmark features": loc._landmark_features,
+               **{f"extractor {n}": p for n, p in loc.extractor.named_parameters()},
+               **({f"detector {n}": p for n, p in loc.detector.named_parameters()}
+                  if loc.detector is not None else {})}
+    assert {n: t.device.type for n, t in tensors.items()} == dict.fromkeys(tensors, device.type)
     for frame in queries[:3]:
         result = loc.localize(frame.image_path, frame.camera)
         assert result.success, result.reason

@@ -33,6 +33,7 @@ from stdloc.features import (
     resolve_weights,
 )
 from stdloc.features import weights as weights_mod
+from stdloc.hashing import file_sha256
 
 ALIKE_NAMES = ("alike-t", "alike-s", "alike-n", "alike-l")
 REFERENCE_FILE = "alike_reference_outputs.npz"
@@ -230,11 +231,22 @@ def test_invalid_inputs_raise(image: object, match: str) -> None:
 
 
 def test_float64_input_is_cast_and_tolerance_allows_overshoot() -> None:
+    """Resampling overshoot up to IMAGE_RANGE_TOLERANCE (0.05) outside [0, 1] is accepted and
+    gives the float32 model's output for the same pixels; beyond it the image is refused."""
+    from stdloc.features.base import IMAGE_RANGE_TOLERANCE
+
     model = create_extractor("alike-t", pretrained=False)
     image = torch.rand(1, 3, 9, 9, dtype=torch.float64) * 1.02 - 0.01
+    image[0, 0, 0, 0], image[0, 1, 0, 0] = -0.04, 1.04  # inside the tolerance
     with torch.inference_mode():
         feats = model(image)
+        same = model(image.float())
     assert feats.descriptors.dtype == torch.float32
+    assert torch.isfinite(feats.descriptors).all()
+    torch.testing.assert_close(feats.descriptors, same.descriptors)
+    image[0, 2, 0, 0] = 1.0 + 2 * IMAGE_RANGE_TOLERANCE
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        model(image)
 
 
 def test_dense_features_validation() -> None:
@@ -270,7 +282,7 @@ def test_known_weights_table() -> None:
 
 def test_shared_weights_match_known_checksums(shared_weights_dir: Path) -> None:
     for name in ALIKE_NAMES:
-        digest = weights_mod.file_sha256(shared_weights_dir / f"{name}.pth")
+        digest = file_sha256(shared_weights_dir / f"{name}.pth")
         assert digest == KNOWN_WEIGHTS[name].sha256
 
 

@@ -78,8 +78,24 @@ def temp_files(directory: Path) -> list[str]:
 # -- SH colour helpers -----------------------------------------------------------------------
 
 
-def test_sh_c0_value() -> None:
-    assert math.isclose(SH_C0, 0.5 / math.sqrt(math.pi), rel_tol=1e-15)
+def test_the_sh_basis_is_orthonormal_on_the_sphere() -> None:
+    """The 16 real SH basis functions the renderer evaluates (``SH_C0`` and the higher
+    degrees' constants) integrate to the identity over the sphere: a wrong constant or sign
+    convention would not."""
+    from stdloc.render.sh import _basis
+
+    # Gauss-Legendre in cos(theta) x uniform in phi: exact for these polynomials
+    x, w = np.polynomial.legendre.leggauss(12)
+    phi = np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
+    ct, ph = np.meshgrid(x, phi, indexing="ij")
+    st = np.sqrt(1 - ct**2)
+    dirs = torch.from_numpy(np.stack([st * np.cos(ph), st * np.sin(ph), ct], -1).reshape(-1, 3))
+    weights = torch.from_numpy((w[:, None] * np.full(len(phi), 2 * np.pi / len(phi)))
+                               .reshape(-1))
+    Y = torch.stack(_basis(dirs, 3), -1)  # [P, 16]
+    gram = Y.T @ (Y * weights[:, None])
+    torch.testing.assert_close(gram, torch.eye(16, dtype=gram.dtype), atol=1e-12, rtol=0)
+    assert Y[0, 0].item() == SH_C0
 
 
 def test_rgb_sh_round_trip_tensor_and_array() -> None:
@@ -312,11 +328,15 @@ def test_load_without_normals_shuffled_order_and_ascii(tmp_path: Path) -> None:
         torch.testing.assert_close(getattr(ascii_g, name), getattr(g, name))
 
 
-def test_load_dtype_and_device(tmp_path: Path) -> None:
-    g = load_ply(save_ply(random_gaussians(2, 0, 1), tmp_path / "m.ply"), dtype=torch.float64,
-                 device="cpu")
-    assert all(t.dtype == torch.float64 and t.device.type == "cpu"
+def test_load_dtype_and_device(tmp_path: Path, device: torch.device) -> None:
+    g0 = random_gaussians(2, 0, 1)
+    g = load_ply(save_ply(g0, tmp_path / "m.ply"), dtype=torch.float64, device=device)
+    assert all(t.dtype == torch.float64 and t.device.type == device.type
                for t in g.tensors().values())
+    # and from that device back to a file: the same float32 values
+    again = load_ply(save_ply(g, tmp_path / "again.ply"))
+    for name in FeatureGaussians.field_names():
+        torch.testing.assert_close(getattr(again, name), getattr(g0, name), atol=0, rtol=0)
 
 
 # -- atomic writes ----------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from stdloc.geometry import pose_errors
 from stdloc.landmarks import load_landmarks
 from stdloc.localize import TIMING_KEYS, Localizer, LocalizerConfig
 from stdloc.mapdir import MapFormatError, load_map
+from stdloc.paths import realdata_dir
 
 
 @pytest.fixture(scope="module")
@@ -143,8 +144,7 @@ def test_unlocalizable_query_is_a_failure_with_a_reason(localizer: Localizer, qu
 
 
 def _realdata_images() -> list[Path]:
-    root = Path(__file__).resolve().parents[2] / "shared" / "realdata"
-    return sorted(p for p in root.glob("*/images") if p.is_dir())
+    return sorted(p for p in realdata_dir().glob("*/images") if p.is_dir())
 
 
 def test_no_false_positives_and_every_query_accepted(localizer: Localizer, queries,

@@ -14,8 +14,8 @@ from stdloc.cli import main
 from stdloc.data import load_dataset
 from stdloc.data.frames import Scene
 from stdloc.mapping.checkpoint import load_checkpoint
+from stdloc.mapping.gaussians_record import scene_fingerprint
 from stdloc.mapping.pipeline import clear_map
-from stdloc.mapping.result import scene_fingerprint
 from stdloc.mapping.strategy import NoDensification
 from stdloc.mapping.train import train_gaussians
 
@@ -115,7 +115,7 @@ def test_exif_orientation_is_applied_everywhere(tmp_path: Path) -> None:
     import numpy as np
     from PIL import Image
 
-    from stdloc.data.preprocess import image_size, read_rgb
+    from stdloc.imageio import image_size, read_rgb
     from stdloc.localize.localizer import load_image
     from stdloc.service.inputs import decode_image
 
@@ -131,6 +131,35 @@ def test_exif_orientation_is_applied_everywhere(tmp_path: Path) -> None:
     assert np.abs(read_rgb(path).astype(float) - shown).mean() < 5
     assert np.allclose(load_image(path).numpy(), read_rgb(path) / 255.0)
     assert np.allclose(decode_image(path.read_bytes(), max_pixels=10**6), read_rgb(path) / 255.0)
+    # the SIFT paths (triangulation and the baseline's queries) see the displayed image too
+    from stdloc.cameras import Camera
+    from stdloc.data.frames import Frame
+    from stdloc.mapping.sift import extract_sift
+    from stdloc.mapping.triangulate import _check_frames, _point_colors
+
+    texture = np.random.default_rng(0).integers(0, 256, (40, 60), dtype=np.uint8)
+    textured = np.repeat(np.kron(texture[::4, ::4], np.ones((4, 4), np.uint8))[..., None], 3, 2)
+    sift_path = tmp_path / "sift.png"
+    Image.fromarray(np.ascontiguousarray(np.rot90(textured, k=1))).save(
+        sift_path, exif=exif.tobytes())
+    from_file, from_pixels = extract_sift(sift_path), extract_sift(textured)
+    assert len(from_file.xy) > 10
+    np.testing.assert_allclose(from_file.xy, from_pixels.xy, atol=1e-3)
+    cam = Camera.from_params(50.0, 50.0, 30.0, 20.0, 60, 40)
+    frames = [Frame(f"{k}.png", sift_path, cam, "train") for k in range(2)]
+    _check_frames(frames)  # 60x40 as displayed: no size error
+    xy = np.array([[5.5, 3.5], [50.5, 30.5]])
+    colors = _point_colors(frames, 2, np.array([0, 1]), np.array([1, 1]), xy)
+    np.testing.assert_allclose(colors, textured[[3, 30], [5, 50]] / 255.0)
+
+
+def test_only_the_image_module_opens_image_files() -> None:
+    """Every reader goes through stdloc.imageio, which applies the EXIF orientation."""
+    src = Path(__file__).resolve().parents[1] / "src" / "stdloc"
+    offenders = [str(p.relative_to(src)) for p in src.rglob("*.py")
+                 if p.name != "imageio.py"
+                 and ("Image.open(" in p.read_text() or "exif_transpose" in p.read_text())]
+    assert offenders == []
 
 
 def test_cli_refuses_a_principal_point_outside_the_image(small_map: Path, queries,
@@ -141,3 +170,74 @@ def test_cli_refuses_a_principal_point_outside_the_image(small_map: Path, querie
         rc = main(["localize", str(small_map), str(queries[0].image_path), "--intrinsics",
                    f"{c.fx},{c.fy},{10 * c.width},{c.cy}"])
     assert rc == 2 and "principal point" in caplog.text and "outside" in caplog.text
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every entry below ``root``: file -> SHA-256, folder -> "dir"."""
+    import hashlib
+
+    return {str(p.relative_to(root)): ("dir" if p.is_dir()
+                                       else hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in sorted(root.rglob("*"))}
+
+
+def test_map_and_evaluate_leave_the_dataset_untouched(tiny_synthetic_dataset: Path,
+                                                      tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A Blender RGBA dataset mapped with CLAHE (two kinds of derived images) and evaluated:
+    the dataset folder's tree and hashes do not change; the derived images live in the user
+    cache (here a temporary $XDG_CACHE_HOME)."""
+    from stdloc.data import load_dataset
+    from stdloc.data.export import export_blender
+    from stdloc.mapping.config import get_preset
+    from stdloc.mapping.pipeline import MapConfig, build_map
+    from stdloc.mapping.sample_landmarks import LandmarkConfig
+    from stdloc.mapping.train_detector import DetectorTrainConfig
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    root = tmp_path / "blender"
+    export_blender(load_dataset(tiny_synthetic_dataset), root)
+    before = _tree(root)
+    config = MapConfig(get_preset("cpu-quick", steps=20, checkpoint_every=0),
+                       LandmarkConfig(), DetectorTrainConfig(steps=5, batch_size=1,
+                                                             hidden=(8, 8, 8)))
+    build_map(load_dataset(root, clahe=True), tmp_path / "map", config, progress=False)
+    rc = main(["evaluate", str(tmp_path / "map"), str(root), "--output",
+               str(tmp_path / "eval"), "--no-progress"])
+    assert rc == 0 and (tmp_path / "eval" / "summary.json").is_file()
+    assert _tree(root) == before
+    derived = list((tmp_path / "xdg" / "stdloc" / "derived").rglob("*.png"))
+    assert len(derived) >= 2 * len(load_dataset(root).frames)  # composited and equalised
+
+
+def test_cli_map_settings_from_set_and_config(tiny_synthetic_dataset: Path, tmp_path: Path,
+                                              caplog: pytest.LogCaptureFixture) -> None:
+    """``stdloc map --config FILE.toml --set KEY=VALUE``: the bench recipes' [scenes.map]
+    keys, checked strictly, applied in order (preset < file < --set < flags) and recorded
+    in map.json with the build's time."""
+    config = tmp_path / "quick.toml"
+    config.write_text('longest_edge = 64\n[gaussians]\nsteps = 40\n[detector]\nsteps = 9\n'
+                      'hidden = [8, 8, 8]\n')
+    out = tmp_path / "map"
+    rc = main(["map", str(tiny_synthetic_dataset), str(out), "--config", str(config),
+               "--set", "steps=15", "--set", "checkpoint_every=0", "--set",
+               "landmarks.num_anchors=512", "--longest-edge", "72", "--no-progress"])
+    assert rc == 0
+    meta = json.loads((out / "map.json").read_text())
+    gs = meta["stages"]["gaussians"]["config"]
+    assert (gs["steps"], gs["checkpoint_every"], gs["longest_edge"]) == (15, 0, 72)
+    assert meta["stages"]["detector"]["config"]["steps"] == 9
+    assert meta["stages"]["detector"]["config"]["hidden"] == [8, 8, 8]
+    assert meta["stages"]["landmarks"]["config"]["num_anchors"] == 512
+    build = meta["build"]
+    assert build["settings"]["gaussians"] == {"steps": 15, "checkpoint_every": 0}
+    assert build["settings"]["longest_edge"] == 72 and build["seconds"] > 0
+    assert build["total_seconds"] >= build["seconds"]
+    for bad, message in [(["--set", "stepz=3"], "--set stepz: no such mapping setting"),
+                         (["--set", "detector.stepz=3"], "unknown detector setting keys"),
+                         (["--set", "steps"], "expected KEY=VALUE"),
+                         (["--set", "steps=many"], "steps")]:
+        caplog.clear()
+        assert main(["map", str(tiny_synthetic_dataset), str(tmp_path / "bad"), *bad]) == 2
+        assert message in caplog.text, caplog.text
+    assert not (tmp_path / "bad").exists()

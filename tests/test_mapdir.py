@@ -6,11 +6,13 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 import stdloc
 from stdloc.gaussians import FeatureGaussians, save_ply
+from stdloc.hashing import file_sha256
 from stdloc.mapdir import (
     FORMAT_VERSION,
     GAUSSIANS_PLY,
@@ -20,7 +22,6 @@ from stdloc.mapdir import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
-    file_sha256,
     load_map,
     new_map_meta,
     read_map_json,
@@ -74,9 +75,10 @@ def test_atomic_writes_round_trip(tmp_path: Path) -> None:
     assert atomic_write_text(tmp_path / "t.txt", "héllo").read_text(encoding="utf-8") == "héllo"
     atomic_write_json(tmp_path / "j.json", {"x": [1, 2]})
     assert json.loads((tmp_path / "j.json").read_text()) == {"x": [1, 2]}
-    with pytest.raises(ValueError):
-        atomic_write_json(tmp_path / "nan.json", {"x": float("nan")})
-    assert not (tmp_path / "nan.json").exists()
+    # the one JSON policy (stdloc.jsonio): strict JSON, non-finite values as null
+    atomic_write_json(tmp_path / "nan.json", {"x": float("nan"), "y": (np.float32(2.5),)})
+    assert json.loads((tmp_path / "nan.json").read_text()) == {"x": None, "y": [2.5]}
+    assert "NaN" not in (tmp_path / "nan.json").read_text()
 
 
 def test_failed_atomic_write_keeps_the_old_file_and_leaves_no_temp(tmp_path: Path) -> None:

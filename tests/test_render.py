@@ -199,6 +199,40 @@ def test_auto_backend_on_cpu_is_native():
     assert resolve_backend("auto", torch.device("cpu")) == "cpu"
 
 
+_NO_COMPILER_SCRIPT = """
+import logging, sys, warnings
+logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format="%(levelname)s %(message)s")
+import torch
+from stdloc.render import render, resolve_backend
+sys.path.insert(0, sys.argv[1])
+from test_render import camera, random_gaussians
+gs, cam = random_gaussians(20, 4, dtype=torch.float32), camera()
+outs = [render(gs, cam) for _ in range(3)]
+ref = render(gs, cam, backend="torch")
+print("backend", resolve_backend("auto", torch.device("cpu")), outs[-1].backend)
+print("equal", all(torch.equal(o.features, ref.features) for o in outs))
+"""
+
+
+def test_no_compiler_falls_back_to_torch_with_one_warning(tmp_path) -> None:
+    """Without a C++ compiler (none on the PATH, an empty extension cache) rendering on the
+    CPU uses the torch rasterizer, and says so once, not on every render."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "CXX"}
+    env.update(PATH=str(tmp_path / "empty-bin"), TORCH_EXTENSIONS_DIR=str(tmp_path / "ext"))
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILER_SCRIPT,
+                          str(Path(__file__).parent)], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "backend torch torch" in out.stdout and "equal True" in out.stdout
+    warnings = [ln for ln in out.stdout.splitlines() if ln.startswith("WARNING")]
+    assert len(warnings) == 1 and "needs a C++ compiler" in warnings[0], out.stdout
+
+
 def test_backend_errors():
     gs, cam = random_gaussians(5, 2), camera()
     with pytest.raises(ValueError, match="unknown render backend 'vulkan'"):
@@ -302,7 +336,7 @@ def test_native_tile_binning_equals_torch(dtype):
 
 
 def test_fused_normalize_matches_functional_normalize():
-    from stdloc.render.ops import normalize_last_dim
+    from stdloc.render.fused import normalize_last_dim
 
     x = torch.randn(5, 7, 6, dtype=torch.float64)
     x[0, 0] = 0.0  # a pixel nothing was composited into

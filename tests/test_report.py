@@ -431,3 +431,19 @@ def test_write_report_saves_matplotlib_figures_at_their_size(tmp_path: Path) -> 
     # charts are smoothed when scaled, pixel panels stay pixelated
     assert '<img class="chart" src="fig_01_a-chart.png"' in text
     assert '<img src="fig_02_a-panel.png"' in text
+
+
+def test_report_modules_convert_tensors_through_to_numpy() -> None:
+    """``.numpy()`` raises on a CUDA tensor: the report code converts every tensor through
+    :func:`stdloc.device.to_numpy`, which moves it to the CPU first."""
+    import re
+
+    import torch
+
+    from stdloc.device import to_numpy
+
+    src = Path(__file__).resolve().parents[1] / "src" / "stdloc" / "report"
+    calls = {p.name: len(re.findall(r"\.numpy\(\)", p.read_text())) for p in src.glob("*.py")}
+    assert calls == dict.fromkeys(calls, 0)
+    t = torch.ones(2, 3, dtype=torch.bfloat16, requires_grad=True)
+    assert to_numpy(t).dtype == np.float32 and to_numpy(t).shape == (2, 3)

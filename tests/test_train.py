@@ -21,11 +21,12 @@ import torch
 from stdloc.data.frames import PointCloud
 from stdloc.data.synthetic import load_synthetic
 from stdloc.features import DenseExtractor, create_extractor
+from stdloc.features.base import match_feature_resolution
 from stdloc.gaussians import FeatureGaussians
 from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, GAUSSIANS_PLY, MAP_JSON, MapFormatError
 from stdloc.mapdir import load_map as load_map_dir
 from stdloc.mapping import densify as densify_mod
-from stdloc.mapping import result as result_mod
+from stdloc.mapping import gaussians_record as result_mod
 from stdloc.mapping.config import (
     PRESETS,
     GaussianTrainConfig,
@@ -46,7 +47,6 @@ from stdloc.mapping.losses import (
     feature_gs_loss,
     gaussian_window,
     l1_loss,
-    match_feature_resolution,
     psnr,
     ssim,
 )

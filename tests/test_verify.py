@@ -63,7 +63,8 @@ def test_disabled_verification_keeps_the_papers_rule(small_map: Path, queries) -
 
 
 def test_fine_resolution_is_bounded_by_the_map(small_map: Path, queries) -> None:
-    """A query 4x the map's size is matched at 2x the map's side, not at its own."""
+    """A query 4x the map's size is matched at ``max_fine_factor`` (1.0) times the map's
+    side, not at its own."""
     from conftest import SMALL_ROOM
     from stdloc.data.synthetic import SyntheticRoom
 
@@ -74,8 +75,12 @@ def test_fine_resolution_is_bounded_by_the_map(small_map: Path, queries) -> None
     r = loc.localize(rgb, big)
     assert r.success
     assert r.dense is not None and r.dense.matches is not None
-    side = 2 * loc.map_longest_edge
-    assert np.all(r.dense.matches.query_uv <= side + 1), "dense stage ran above 2x the map"
+    assert loc.config.max_fine_factor == 1.0
+    side = round(loc.config.max_fine_factor * loc.map_longest_edge)
+    fine = loc.dense_camera(big)
+    assert max(fine.width, fine.height) == side == 160
+    assert np.all(r.dense.matches.query_uv <= (fine.width, fine.height)), "above the map's side"
+    assert r.dense.matches.query_uv[:, 0].max() > 0.75 * fine.width  # and it used the width
 
 
 def test_initial_points_methods(tiny_synthetic_dataset: Path, tmp_path: Path) -> None:

@@ -14,15 +14,8 @@ import torch
 
 from stdloc.gaussians import SH_C0, FeatureGaussians
 from stdloc.geometry import rotmat_to_quat
+from stdloc.service.serve import free_loopback_port
 from stdloc.viewer import build_scene, error_colors, query_rows, serve, splat_arrays
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -100,7 +93,7 @@ def test_viewer_serves_the_map_cameras_and_queries(small_map: Path, small_room: 
     from stdloc.landmarks import load_landmarks
     from stdloc.mapdir import load_map
 
-    port = _free_port()
+    port = free_loopback_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     try:
         scene = load_dataset(small_room)
@@ -147,7 +140,7 @@ def test_viewer_serves_the_map_cameras_and_queries(small_map: Path, small_room: 
 
 
 def test_serve_loads_the_dataset_from_the_map_and_stops(small_map: Path) -> None:
-    port = _free_port()
+    port = free_loopback_port()
     result = {}
 
     def run() -> None:
@@ -181,6 +174,6 @@ def test_cli_view_needs_the_dataset_for_an_evaluation(small_map: Path, evaluatio
     meta["scene"]["root"] = str(tmp_path / "gone")
     (moved / "map.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"an evaluation needs the dataset \(--data\)"):
-        serve(moved, eval_dir=evaluation, port=_free_port(), seconds=0.1)
+        serve(moved, eval_dir=evaluation, port=free_loopback_port(), seconds=0.1)
     assert main(["view", str(moved), "--eval", str(evaluation), "--port",
-                 str(_free_port())]) == 2
+                 str(free_loopback_port())]) == 2

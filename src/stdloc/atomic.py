@@ -1,9 +1,7 @@
-"""Atomic file writes (a reader never sees a half-written file: temp file, fsync, rename) and
-file hashes."""
+"""Atomic file writes: a reader never sees a half-written file (temp file, fsync, rename)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import uuid
@@ -11,8 +9,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
-           "file_sha256"]
+from stdloc.jsonio import jsonable
+
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
@@ -57,15 +56,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "
 
 
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
-    """Atomically write ``obj`` as indented JSON (NaN/inf rejected: not valid JSON)."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True,
+    """Atomically write ``obj`` as indented strict JSON (:func:`stdloc.jsonio.jsonable`:
+    NaN/inf written as null)."""
+    return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, sort_keys=True,
                                               allow_nan=False) + "\n")
-
-
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """Lowercase hex SHA-256 of a file (read in 1 MiB chunks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()

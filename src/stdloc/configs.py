@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-__all__ = ["ConfigDict", "check_choice", "check_keys"]
+__all__ = ["ConfigDict", "check_choice", "check_keys", "check_override_types", "toml_tuples"]
 
 
 class ConfigDict:
@@ -49,3 +49,31 @@ def check_choice(what: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         names = " or ".join(repr(c) for c in choices)
         raise ValueError(f"{what}: expected {names}, got {value!r}")
+
+
+def check_override_types(current: Any, overrides: Mapping[str, Any], what: str) -> None:
+    """Raise ``ValueError`` naming an override whose value is not of the type of the field
+    it replaces in the dataclass instance ``current`` (ints are accepted for floats, lists
+    for tuples; a field that is None now takes any value)."""
+    for key, value in overrides.items():
+        now = getattr(current, key)
+        if now is None or value is None:
+            continue
+        if isinstance(now, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(now, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(now, float):
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+        elif isinstance(now, tuple | list):
+            ok = isinstance(value, tuple | list)
+        else:
+            ok = isinstance(value, type(now))
+        if not ok:
+            raise ValueError(f"{what} {key!r}: expected a value like {now!r} "
+                             f"({type(now).__name__}), got {value!r}")
+
+
+def toml_tuples(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A TOML table's arrays as tuples (the configs' sequence fields are tuples)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}

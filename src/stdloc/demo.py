@@ -35,9 +35,10 @@ from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Scene
 from stdloc.data.synthetic import SyntheticConfig, generate, is_complete, load_synthetic
 from stdloc.device import resolve_device
-from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, jsonable, write_evaluation
+from stdloc.evaluate import RECALL_THRESHOLDS, evaluate_queries, write_evaluation
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
+from stdloc.jsonio import jsonable
 from stdloc.localize import DENSE_INDOOR, Localizer, LocalizerConfig
 from stdloc.localize.localizer import load_image
 from stdloc.mapdir import load_map

@@ -32,7 +32,7 @@ from torch import nn
 
 from stdloc.atomic import atomic_write
 from stdloc.configs import ConfigDict
-from stdloc.ops import as_batch
+from stdloc.tensor_ops import as_batch
 
 __all__ = [
     "DETECTOR_FORMAT",

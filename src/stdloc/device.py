@@ -1,12 +1,15 @@
-"""Device choice (``--device {auto,cpu,cuda[:N]}``) and timing on asynchronous devices."""
+"""Device choice (``--device {auto,cpu,cuda[:N]}``), timing on asynchronous devices, and
+tensors of any device as numpy arrays."""
 
 from __future__ import annotations
 
 import re
+from typing import Any
 
+import numpy as np
 import torch
 
-__all__ = ["DEVICE_HELP", "resolve_device", "synchronize"]
+__all__ = ["DEVICE_HELP", "resolve_device", "synchronize", "to_numpy"]
 
 #: The help text of every command's ``--device``.
 DEVICE_HELP = ("where to compute: auto (CUDA when available, else the CPU; default), cpu, "
@@ -44,3 +47,14 @@ def synchronize(device: torch.device | str) -> None:
     device = torch.device(device)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """A torch tensor on any device (any dtype, grad or not) or an array-like as a numpy
+    array; half-precision tensors become float32 (numpy has no bfloat16)."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+        if x.dtype in (torch.bfloat16, torch.float16):
+            x = x.float()
+        return x.numpy()
+    return np.asarray(x)

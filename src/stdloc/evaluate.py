@@ -47,11 +47,12 @@ from tqdm import tqdm
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Frame
 from stdloc.geometry import pose_errors, rotmat_to_quat
+from stdloc.jsonio import jsonable
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 from stdloc.localize.timing import DENSE_TIMING_KEYS
 
 __all__ = ["Journal", "RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries",
-           "evaluate_rows", "jsonable", "localize_row", "pose_lines", "recall_curve",
+           "evaluate_rows", "localize_row", "pose_lines", "recall_curve",
            "scene_radius", "stage_summary", "summarize", "write_evaluation", "write_json"]
 
 logger = logging.getLogger(__name__)
@@ -274,7 +275,7 @@ def evaluate_rows(frames: Sequence[Frame],
 
     ``localize_rows`` yields one row (:func:`localize_row`) per frame it is given, in any
     order (rows are matched by name): a loop in this process, or batches on workers
-    (:mod:`stdloc.parallel`). Rows already in ``journal`` are reused and each new row is
+    (:mod:`stdloc.ray_engine`). Rows already in ``journal`` are reused and each new row is
     recorded there as it arrives.
     """
     done = {} if journal is None else journal.rows
@@ -326,19 +327,6 @@ def summarize(rows: Sequence[dict[str, Any]], dense: bool,
     summary["timing_ms"] = {k: float(np.median([r[f"ms_{k}"] for r in rows])) if rows else None
                             for k in keys}
     return summary
-
-
-def jsonable(x: Any) -> Any:
-    """Strict-JSON values, recursively: inf/NaN -> None, tuples -> lists, paths -> strings."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    return x
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> Path:

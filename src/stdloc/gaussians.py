@@ -26,13 +26,14 @@ import math
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar, TypeVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from stdloc.ply import PlyFormatError, load_ply, ply_property_names, save_ply
+from stdloc.ply import PlyArrays, PlyFormatError, ply_property_names, read_ply, write_ply
+from stdloc.spherical_harmonics import SH_C0, num_sh_coeffs, rgb_to_sh, sh_to_rgb
 
 if TYPE_CHECKING:
     from stdloc.data.frames import PointCloud
@@ -50,43 +51,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-#: Zeroth-order real spherical harmonic, ``1 / (2 sqrt(pi))``.
-SH_C0 = 0.28209479177387814
-
-_ArrayT = TypeVar("_ArrayT", torch.Tensor, np.ndarray, float)
-
-
-def num_sh_coeffs(degree: int) -> int:
-    """Number of SH coefficients per colour channel for ``degree`` in 0..3."""
-    if degree not in (0, 1, 2, 3):
-        raise ValueError(f"SH degree must be 0, 1, 2 or 3, got {degree}")
-    return (degree + 1) ** 2
-
-
-def rgb_to_sh(rgb: _ArrayT) -> _ArrayT:
-    """DC spherical-harmonic coefficient whose colour is ``rgb`` (3DGS ``RGB2SH``).
-
-    Args:
-        rgb: colours in [0, 1], any shape (tensor, array or scalar).
-
-    Returns:
-        ``(rgb - 0.5) / SH_C0``, same shape and type as ``rgb``.
-    """
-    return (rgb - 0.5) / SH_C0
-
-
-def sh_to_rgb(sh_dc: _ArrayT) -> _ArrayT:
-    """Colour of a DC spherical-harmonic coefficient (3DGS ``SH2RGB``); not clamped.
-
-    Args:
-        sh_dc: DC coefficients, any shape (tensor, array or scalar).
-
-    Returns:
-        ``sh_dc * SH_C0 + 0.5``, same shape and type as ``sh_dc``.
-    """
-    return sh_dc * SH_C0 + 0.5
-
 
 def _inverse_sigmoid(p: float) -> float:
     """Logit of a probability ``p`` in (0, 1)."""
@@ -213,7 +177,7 @@ class FeatureGaussians:
             features=feats.to(dtype),
         )
 
-    # -- PLY I/O (see save_ply / load_ply in stdloc.ply) ------------------------------------
+    # -- PLY I/O (see save_ply / load_ply below; the format is stdloc.ply's) -----------------
     def save_ply(self, path: str | os.PathLike[str]) -> Path:
         """Write these Gaussians as a 3DGS PLY; see :func:`save_ply`."""
         return save_ply(self, path)
@@ -317,3 +281,37 @@ class UnitFeatureGaussians(FeatureGaussians):
     """
 
     features_normalized: ClassVar[bool] = True
+
+
+def _f32(t: torch.Tensor) -> np.ndarray:
+    """CPU float32 numpy copy of a tensor (any device / dtype)."""
+    return t.detach().to("cpu", torch.float32).numpy()
+
+
+def save_ply(gaussians: FeatureGaussians, path: str | os.PathLike[str]) -> Path:
+    """Write Gaussians as a binary little-endian float32 PLY in the 3DGS vertex layout
+    (:func:`stdloc.ply.write_ply`: ``feat_*`` appended, atomic, opens in 3DGS viewers;
+    float32 tensors round-trip bitwise through :func:`load_ply`)."""
+    g = gaussians
+    return write_ply(path, PlyArrays(_f32(g.means), _f32(g.quats), _f32(g.log_scales),
+                                     _f32(g.opacity_logits), _f32(g.sh), _f32(g.features)))
+
+
+def load_ply(path: str | os.PathLike[str], dtype: torch.dtype = torch.float32,
+             device: torch.device | str = "cpu") -> FeatureGaussians:
+    """Read a PLY written by :func:`save_ply`, or a plain 3DGS PLY (features then [N, 0]),
+    as ``dtype`` tensors on ``device`` (:func:`stdloc.ply.read_ply` says what is checked).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        PlyFormatError: (a ``ValueError``) the file is not a readable 3DGS PLY.
+    """
+    arrays = read_ply(path)
+
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
+
+    return FeatureGaussians(means=t(arrays.means), quats=t(arrays.quats),
+                            log_scales=t(arrays.log_scales),
+                            opacity_logits=t(arrays.opacity_logits), sh=t(arrays.sh),
+                            features=t(arrays.features))

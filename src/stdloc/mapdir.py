@@ -55,9 +55,9 @@ from stdloc.atomic import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
-    file_sha256,
 )
 from stdloc.gaussians import FeatureGaussians, load_ply
+from stdloc.hashing import file_sha256
 
 __all__ = [
     "CACHE_DIR",
@@ -74,7 +74,6 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
-    "file_sha256",
     "load_map",
     "new_map_meta",
     "read_map_json",

@@ -1,9 +1,10 @@
 """PLY I/O of Feature Gaussians: the standard 3DGS vertex layout with ``feat_*`` fields appended.
 
-:func:`save_ply` writes a :class:`~stdloc.gaussians.FeatureGaussians` set as a binary
-little-endian float32 PLY that ordinary 3DGS viewers open; :func:`load_ply` reads it back (or a
-plain 3DGS PLY). :mod:`stdloc.gaussians` re-exports every public name here; this module imports
-it only inside the functions that need it, as it imports this one.
+:func:`write_ply` writes :class:`PlyArrays` (plain numpy arrays of the Gaussians' raw
+parameters) as a binary little-endian float32 PLY that ordinary 3DGS viewers open;
+:func:`read_ply` reads one back (or a plain 3DGS PLY). :func:`stdloc.gaussians.save_ply` and
+:func:`stdloc.gaussians.load_ply` wrap them for :class:`~stdloc.gaussians.FeatureGaussians`;
+this module knows nothing of that class (the import arrow runs one way).
 """
 
 from __future__ import annotations
@@ -14,18 +15,15 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import NamedTuple
 
 import numpy as np
 import plyfile
-import torch
 
 from stdloc.atomic import atomic_write
+from stdloc.spherical_harmonics import num_sh_coeffs
 
-if TYPE_CHECKING:
-    from stdloc.gaussians import FeatureGaussians
-
-__all__ = ["PlyFormatError", "load_ply", "ply_property_names", "save_ply"]
+__all__ = ["PlyArrays", "PlyFormatError", "ply_property_names", "read_ply", "write_ply"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +34,30 @@ _REQUIRED_SCALARS = (
 )
 _REST_PREFIX = "f_rest_"
 _FEAT_PREFIX = "feat_"
+
+
+class PlyArrays(NamedTuple):
+    """The raw parameters of N Gaussians as float32 arrays (:mod:`stdloc.gaussians` names).
+
+    Attributes:
+        means: # [N, 3]
+        quats: ``(w, x, y, z)``. # [N, 4]
+        log_scales: # [N, 3]
+        opacity_logits: # [N]
+        sh: DC term first. # [N, K, 3]
+        features: # [N, D]
+    """
+
+    means: np.ndarray
+    quats: np.ndarray
+    log_scales: np.ndarray
+    opacity_logits: np.ndarray
+    sh: np.ndarray
+    features: np.ndarray
+
+    @property
+    def sh_degree(self) -> int:
+        return int(round(self.sh.shape[1] ** 0.5)) - 1
 
 
 class PlyFormatError(ValueError):
@@ -52,8 +74,6 @@ def ply_property_names(sh_degree: int, feature_dim: int) -> list[str]:
         sh_degree: SH degree in 0..3.
         feature_dim: feature dimension D >= 0.
     """
-    from stdloc.gaussians import num_sh_coeffs
-
     n_rest = 3 * (num_sh_coeffs(sh_degree) - 1)
     return [
         "x", "y", "z", "nx", "ny", "nz",
@@ -66,45 +86,38 @@ def ply_property_names(sh_degree: int, feature_dim: int) -> list[str]:
     ]
 
 
-def _f32(t: torch.Tensor) -> np.ndarray:
-    """CPU float32 numpy copy of a tensor, rows first. # [N, ...] -> [N, -1]"""
-    width = math.prod(t.shape[1:])
-    return t.detach().to("cpu", torch.float32).reshape(t.shape[0], width).numpy()
+def _rows(a: np.ndarray) -> np.ndarray:
+    """float32 rows of ``a``. # [N, ...] -> [N, -1]"""
+    a = np.asarray(a, dtype=np.float32)
+    return a.reshape(a.shape[0], math.prod(a.shape[1:]))
 
 
-def _vertex_matrix(g: FeatureGaussians) -> np.ndarray:
+def _vertex_matrix(g: PlyArrays) -> np.ndarray:
     """All vertex properties as columns, in :func:`ply_property_names` order. # [N, P] float32"""
-    n = len(g)
-    sh = g.sh.detach()
-    rest = sh[:, 1:].transpose(1, 2)  # [N, 3, K-1]: channel-major, as 3DGS stores f_rest
-    cols = [
-        _f32(g.means), np.zeros((n, 3), np.float32), _f32(sh[:, 0]), _f32(rest),
-        _f32(g.opacity_logits), _f32(g.log_scales), _f32(g.quats), _f32(g.features),
-    ]
+    n = len(g.means)
+    rest = np.swapaxes(g.sh[:, 1:], 1, 2)  # [N, 3, K-1]: channel-major, as 3DGS stores f_rest
+    cols = [_rows(g.means), np.zeros((n, 3), np.float32), _rows(g.sh[:, 0]), _rows(rest),
+            _rows(g.opacity_logits), _rows(g.log_scales), _rows(g.quats), _rows(g.features)]
     return np.ascontiguousarray(np.concatenate(cols, axis=1))
 
 
-def _vertex_element(g: FeatureGaussians) -> plyfile.PlyElement:
+def _vertex_element(g: PlyArrays) -> plyfile.PlyElement:
     """The ``vertex`` element (little-endian float32 properties) of ``g``."""
-    names = ply_property_names(g.sh_degree, g.feature_dim)
+    names = ply_property_names(g.sh_degree, g.features.shape[1])
     mat = _vertex_matrix(g)  # [N, P]
     dtype = np.dtype([(name, "<f4") for name in names])
     records = mat.astype("<f4", copy=False).view(dtype).reshape(-1)  # [N]
     return plyfile.PlyElement.describe(records, _PLY_ELEMENT)
 
 
-def save_ply(gaussians: FeatureGaussians, path: str | os.PathLike[str]) -> Path:
+def write_ply(path: str | os.PathLike[str], gaussians: PlyArrays) -> Path:
     """Write Gaussians as a binary little-endian float32 PLY in the 3DGS vertex layout.
 
     Property order is :func:`ply_property_names` (normals written as zeros, ``feat_*`` appended
-    after ``rot_3``), so the file opens in ordinary 3DGS viewers. Tensors are written as
-    float32; float32 tensors round-trip bitwise through :func:`load_ply`. The write is
-    atomic: a temp file in the same directory is ``os.replace``-d onto ``path``, so a failed
-    write leaves any existing file untouched. Missing parent directories are created.
-
-    Args:
-        gaussians: the Gaussians (any device / floating dtype).
-        path: destination ``.ply`` file.
+    after ``rot_3``), so the file opens in ordinary 3DGS viewers; float32 arrays round-trip
+    bitwise through :func:`read_ply`. The write is atomic: a temp file in the same directory
+    is ``os.replace``-d onto ``path``, so a failed write leaves any existing file untouched.
+    Missing parent directories are created.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
@@ -113,8 +126,8 @@ def save_ply(gaussians: FeatureGaussians, path: str | os.PathLike[str]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = plyfile.PlyData([_vertex_element(gaussians)], text=False, byte_order="<")
     atomic_write(path, data.write)
-    logger.debug("wrote %d Gaussians (SH %d, D=%d) to %s", len(gaussians),
-                 gaussians.sh_degree, gaussians.feature_dim, path)
+    logger.debug("wrote %d Gaussians (SH %d, D=%d) to %s", len(gaussians.means),
+                 gaussians.sh_degree, gaussians.features.shape[1], path)
     return path
 
 
@@ -179,24 +192,16 @@ def _columns(vertex: plyfile.PlyElement, names: Sequence[str]) -> np.ndarray:
     return out
 
 
-def load_ply(
-    path: str | os.PathLike[str],
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str = "cpu",
-) -> FeatureGaussians:
-    """Read a PLY written by :func:`save_ply`, or a plain 3DGS PLY (features then [N, 0]).
+def read_ply(path: str | os.PathLike[str]) -> PlyArrays:
+    """Read a PLY written by :func:`write_ply`, or a plain 3DGS PLY (features then [N, 0]).
 
     Properties are looked up by name (their order in the file does not matter, normals are
     optional and ignored, other extra properties and elements are ignored); values are read
-    as float32 and then cast to ``dtype``.
-
-    Args:
-        path: the ``.ply`` file (binary or ASCII).
-        dtype: floating dtype of the returned tensors.
-        device: device of the returned tensors.
+    as float32.
 
     Returns:
-        The Gaussians; SH degree from the ``f_rest_*`` count, D from the ``feat_*`` count.
+        The Gaussians' arrays; SH degree from the ``f_rest_*`` count, D from the ``feat_*``
+        count.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
@@ -204,27 +209,16 @@ def load_ply(
             required property missing, non-contiguous ``f_rest_*`` / ``feat_*`` numbering,
             or an ``f_rest_*`` count that is not 3 * (K - 1) for K in 1, 4, 9, 16.
     """
-    from stdloc.gaussians import FeatureGaussians
-
     path = Path(path)
     vertex = _read_vertex_element(path)
     rest, feat = _check_properties(path, vertex)
     n, k = vertex.count, len(rest) // 3 + 1
     mat = _columns(vertex, [*_REQUIRED_SCALARS, *rest, *feat])  # [N, 14 + 3(K-1) + D]
     del vertex
-
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
-
     dc = mat[:, 3:6]  # [N, 3]
     sh_rest = mat[:, 14:14 + 3 * (k - 1)].reshape(n, 3, k - 1).transpose(0, 2, 1)  # [N, K-1, 3]
-    g = FeatureGaussians(
-        means=t(mat[:, 0:3]),
-        quats=t(mat[:, 10:14]),
-        log_scales=t(mat[:, 7:10]),
-        opacity_logits=t(mat[:, 6]),
-        sh=t(np.concatenate([dc[:, None, :], sh_rest], axis=1)),
-        features=t(mat[:, 14 + 3 * (k - 1):]),
-    )
-    logger.debug("read %d Gaussians (SH %d, D=%d) from %s", n, g.sh_degree, g.feature_dim, path)
-    return g
+    out = PlyArrays(means=mat[:, 0:3], quats=mat[:, 10:14], log_scales=mat[:, 7:10],
+                    opacity_logits=mat[:, 6], sh=np.concatenate([dc[:, None, :], sh_rest], 1),
+                    features=mat[:, 14 + 3 * (k - 1):])
+    logger.debug("read %d Gaussians (SH %d, D=%d) from %s", n, out.sh_degree, len(feat), path)
+    return out

@@ -3,7 +3,9 @@
 A relocalizer's false positives are the failures users cannot see: a confident pose for an
 image of somewhere else. :func:`negative_images` makes a seeded set of such images at a query
 camera's size (uniform noise, smooth noise, blank frames of any grey, photos of other scenes,
-and mirrored views of the map's own scene, which no rigid pose explains);
+and mirrored views of the map's own scene, which no rigid pose explains unless the scene is
+near mirror-symmetric: then a mirrored view is a real view from the mirrored position, and
+the verification accepts it, see docs/tuning.md);
 :func:`rejection_report` localizes them and the true queries and tells how many of each were
 accepted, with the verification statistics that decided it (see
 :mod:`stdloc.localize.verify`).
@@ -22,6 +24,7 @@ from PIL import Image, ImageFilter
 from tqdm import tqdm
 
 from stdloc.cameras import Camera
+from stdloc.imageio import opened
 
 __all__ = ["NEGATIVE_KINDS", "NegativeImage", "negative_images", "rejection_report"]
 
@@ -107,7 +110,7 @@ def negative_images(camera: Camera, num: int, *, seed: int = 0,
             label = f"blank-{i}"
         else:
             path = pools[kind][int(rng.integers(len(pools[kind])))]
-            with Image.open(path) as im:
+            with opened(path) as im:
                 img = _fit(im, W, H)
             if kind == "flipped":
                 img = np.ascontiguousarray(img[:, ::-1])

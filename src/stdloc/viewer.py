@@ -152,7 +152,7 @@ def _show_query(server: Any, panel: dict[str, Any], query: dict[str, Any],
         lines.append(f"reason: {row['reason']}")
     panel["text"].content = "  \n".join(lines)
     if image_path is not None and image_path.is_file():
-        from stdloc.data.preprocess import read_rgb
+        from stdloc.imageio import read_rgb
 
         panel["image"].image = read_rgb(image_path)
 

@@ -2,7 +2,7 @@
 
 * :mod:`stdloc.bench.recipe`: the recipe format and its validation.
 * :mod:`stdloc.bench.run`: mapping each scene once, evaluating every method on the same
-  queries, resumable, serially or on Ray (:mod:`stdloc.parallel`).
+  queries, resumable, serially or on Ray (:mod:`stdloc.ray_engine`).
 * :mod:`stdloc.bench.table`: the Markdown table and the recall-curve plot.
 """
 

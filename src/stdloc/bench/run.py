@@ -17,9 +17,9 @@ resumes from its journal. **Same queries**: every method of a scene localizes th
 frames, and its relative recalls use one scene radius (the recipe's, else that of the scene's
 stdloc map, else of the first baseline's points).
 
-With a :class:`~stdloc.parallel.RayOptions`, mapping jobs run as Ray tasks (all scenes at
+With a :class:`~stdloc.ray_engine.RayOptions`, mapping jobs run as Ray tasks (all scenes at
 once, each requesting the scene's ``gpus``) and each cell's queries as batches on an actor
-pool (:class:`~stdloc.parallel.RayEngine`); the rows are those of the serial run.
+pool (:class:`~stdloc.ray_engine.RayEngine`); the rows are those of the serial run.
 """
 
 from __future__ import annotations
@@ -40,18 +40,21 @@ import numpy as np
 from stdloc.atomic import atomic_write_text
 from stdloc.bench.recipe import MethodSpec, Recipe, RecipeError, SceneSpec
 from stdloc.bench.table import summary_markdown, write_recall_plot
+from stdloc.configs import toml_tuples
 from stdloc.data.frames import Frame, Scene
 from stdloc.evaluate import (
     Journal,
     evaluate_rows,
-    jsonable,
     localize_row,
     scene_radius,
     write_evaluation,
     write_json,
 )
-from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, MAP_JSON, file_sha256
-from stdloc.parallel import RayEngine, RayOptions, default_threads, torch_threads
+from stdloc.hashing import file_sha256
+from stdloc.jsonio import jsonable
+from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, MAP_JSON
+from stdloc.ray_engine import RayEngine, RayOptions
+from stdloc.threads import default_threads, torch_threads
 
 __all__ = ["BenchOptions", "map_config", "run_bench"]
 
@@ -103,23 +106,12 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _tuples(d: dict[str, Any]) -> dict[str, Any]:
-    """TOML arrays as tuples (the configs' sequence fields are tuples)."""
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 def map_config(table: dict[str, Any]):
-    """The :class:`~stdloc.mapping.pipeline.MapConfig` of a recipe's mapping table."""
-    from stdloc.mapping.pipeline import MapConfig, get_map_preset
+    """The :class:`~stdloc.mapping.pipeline.MapConfig` of a recipe's mapping table
+    (:func:`~stdloc.mapping.pipeline.map_config_from_table`)."""
+    from stdloc.mapping.pipeline import map_config_from_table
 
-    g = _tuples(dict(table.get("gaussians", {})))
-    for key in ("longest_edge", "init", "background"):
-        if key in table:
-            g[key] = tuple(table[key]) if key == "background" else table[key]
-    base = get_map_preset(table.get("preset", "cpu-quick"), **g)
-    return MapConfig(base.gaussians,
-                     dataclasses.replace(base.landmarks, **_tuples(table.get("landmarks", {}))),
-                     dataclasses.replace(base.detector, **_tuples(table.get("detector", {}))))
+    return map_config_from_table(table)
 
 
 def _check_map_config(recipe: Recipe, scene: SceneSpec, method: MethodSpec,
@@ -140,7 +132,7 @@ def _prepare_scene(spec: SceneSpec, output: Path, progress: bool,
 
     path = spec.path
     if spec.synthetic is not None:
-        opts = _tuples({k: v for k, v in spec.synthetic.items() if k != "kind"})
+        opts = toml_tuples({k: v for k, v in spec.synthetic.items() if k != "kind"})
         path = output / "data" / spec.name
         if spec.synthetic["kind"] == "room":
             from stdloc.data.synthetic import SyntheticConfig, generate
@@ -285,8 +277,10 @@ def _mapping_record(cell: _Cell) -> dict[str, Any]:
     if cell.method.kind == "stdloc":
         meta = json.loads((cell.map_dir / MAP_JSON).read_text(encoding="utf-8"))
         st = meta["stages"]
-        seconds = (st["gaussians"]["metrics"]["total_seconds"]
-                   + st["landmarks"]["metrics"]["seconds"] + st["detector"]["metrics"]["seconds"])
+        # the whole build's wall time (map.json build.total_seconds); older maps: the stages'
+        seconds = (meta.get("build") or {}).get("total_seconds") or (
+            st["gaussians"]["metrics"]["total_seconds"] + st["landmarks"]["metrics"]["seconds"]
+            + st["detector"]["metrics"]["seconds"])
         sha = file_sha256(cell.map_dir / MAP_JSON)
     else:
         record = json.loads((cell.map_dir / BASELINE_JSON).read_text(encoding="utf-8"))

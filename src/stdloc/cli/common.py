@@ -96,8 +96,9 @@ def add_ray_args(p: argparse.ArgumentParser) -> None:
 
 
 def ray_options(args: argparse.Namespace, threads: int | None = None):
-    """The :class:`~stdloc.parallel.RayOptions` of the Ray arguments (None without ``--ray``)."""
-    from stdloc.parallel import RayOptions, default_threads
+    """The :class:`~stdloc.ray_engine.RayOptions` of the Ray arguments (None without ``--ray``)."""
+    from stdloc.ray_engine import RayOptions
+    from stdloc.threads import default_threads
 
     if args.ray is None:
         return None

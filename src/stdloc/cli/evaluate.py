@@ -57,7 +57,7 @@ def _journal(args: argparse.Namespace, config):
     import dataclasses
 
     from stdloc.evaluate import Journal
-    from stdloc.mapdir import file_sha256
+    from stdloc.hashing import file_sha256
 
     path = args.output / "queries.jsonl"
     if args.restart and path.exists():
@@ -74,7 +74,7 @@ def _evaluate_on_ray(args: argparse.Namespace, ray, make_localizer, frames, radi
                      dense: bool, config):
     """Rows and summary of ``frames`` localized on a Ray actor pool (same journal)."""
     from stdloc.evaluate import evaluate_rows
-    from stdloc.parallel import RayEngine
+    from stdloc.ray_engine import RayEngine
 
     with RayEngine(ray) as engine:
         return evaluate_rows(frames, lambda todo: engine.query_rows(make_localizer, todo),

@@ -66,8 +66,8 @@ def _run_localize(args: argparse.Namespace) -> int:
     from stdloc.atomic import atomic_write_text
     from stdloc.cameras import Camera, implausible_intrinsics
     from stdloc.data.intrinsics import read_cameras_text
-    from stdloc.data.preprocess import image_size
     from stdloc.evaluate import pose_lines
+    from stdloc.imageio import image_size
     from stdloc.localize import Localizer
 
     if args.track and args.prior is None:

@@ -26,7 +26,8 @@ backwards); it is converted to OpenCV axes (``c2w @ diag(1, -1, -1, 1)``) and in
 
 Images with an alpha channel are composited on ``background`` (white by default,
 ``rgb * a + background * (1 - a)``) and written as RGB PNGs into a cache folder
-(:func:`stdloc.data.preprocess.cached_image_transform`); frames point to those files.
+(:func:`stdloc.data.preprocess.cached_image_transform`) in the user cache, never in the
+dataset folder; frames point to those files.
 
 Initial points: nerfstudio's ``ply_file_path`` when given (x, y, z and red, green, blue), else
 :func:`random_frustum_points` — seeded random points in the volume the training cameras see
@@ -47,13 +48,14 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame, PointCloud, Scene
 from stdloc.data.preprocess import cached_image_transform
 from stdloc.data.summary import log_scene
 from stdloc.geometry import lift_pixels, project_points
+from stdloc.imageio import has_alpha, image_size, read_image
+from stdloc.paths import derived_cache_dir
 
 __all__ = [
     "BLENDER_FILES",
@@ -202,16 +204,10 @@ def _camera(src: _Source, frame: dict, size: tuple[int, int], what: str) -> Came
 
 def composite_rgba(path: Path, background: Sequence[float]) -> np.ndarray:
     """An RGBA image composited on ``background`` (RGB in [0, 1]) as uint8 RGB # [H, W, 3]."""
-    with Image.open(path) as im:
-        rgba = np.asarray(im.convert("RGBA"), dtype=np.float64) / 255.0
+    rgba = read_image(path, "RGBA") / 255.0
     a = rgba[..., 3:]
     out = rgba[..., :3] * a + np.asarray(background, dtype=np.float64) * (1.0 - a)
     return np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def _has_alpha(path: Path) -> bool:
-    with Image.open(path) as im:
-        return im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
 
 
 def random_frustum_points(
@@ -351,8 +347,9 @@ def read_blender(
     Args:
         root: folder with ``transforms_train.json`` (+ test/val) or ``transforms.json``.
         background: RGB in [0, 1] that RGBA images are composited on.
-        cache_dir: where composited images go (default ``root/.stdloc_cache``); they are in
-            ``cache_dir/composited_<r>_<g>_<b>/``.
+        cache_dir: where composited images go (default: this dataset's folder in the user
+            cache, :func:`stdloc.paths.derived_cache_dir`; ``root`` is only read); they are
+            in ``cache_dir/composited_<r>_<g>_<b>/``.
         num_random_points: size of the random initial point cloud (no ``ply_file_path``).
         seed: seed of the random points.
         min_fraction: see :func:`random_frustum_points`.
@@ -397,8 +394,7 @@ def read_blender(
         for i, fr in enumerate(_frames_of(src)):
             what = f"frames[{i}]"
             name, path = _resolve_image(src, fr, root, what)
-            with Image.open(path) as im:
-                size = im.size
+            size = image_size(path)
             entries.append((name, path, _camera(src, fr, size, what), what))
         if split is None:  # nerfstudio: split lists, or every test_every-th frame
             lists = _split_lists(src, root)
@@ -429,9 +425,9 @@ def read_blender(
     if not any(f.split == "train" for f in frames):
         files = ", ".join(str(src.path) for _, src in sources)
         raise ValueError(f"{root}: no training frames in {files}")
-    alpha = {f.name for f in frames if _has_alpha(f.image_path)}
+    alpha = {f.name for f in frames if has_alpha(f.image_path)}
     if alpha:
-        cache = Path(cache_dir) if cache_dir is not None else root / ".stdloc_cache"
+        cache = Path(cache_dir) if cache_dir is not None else derived_cache_dir(root)
         out = cache / "composited_{:g}_{:g}_{:g}".format(*bg)
         frames = cached_image_transform(
             frames, out, lambda p: composite_rgba(p, bg), f"composite:bg={bg!r}",

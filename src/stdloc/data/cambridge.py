@@ -39,7 +39,6 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 import pycolmap
-from PIL import Image
 
 from stdloc.cameras import Camera
 from stdloc.data.colmap import (
@@ -55,6 +54,7 @@ from stdloc.data.frames import Frame, PointCloud, Scene
 from stdloc.data.nvm import NvmCamera, NvmModel, colmap_radial_from_nvm, read_nvm
 from stdloc.data.summary import log_scene
 from stdloc.geometry import quat_to_rotmat
+from stdloc.imageio import image_size
 
 __all__ = ["LIST_FILES", "CambridgePose", "read_cambridge", "read_cambridge_list"]
 
@@ -141,8 +141,7 @@ def _stem(name: str) -> str:
 
 def _image_size(path: Path, fallback: tuple[int, int] | None, check: bool) -> tuple[int, int]:
     if path.is_file():
-        with Image.open(path) as im:
-            return im.size
+        return image_size(path)
     if check or fallback is None:
         raise FileNotFoundError(f"Cambridge Landmarks image {path} not found"
                                 + ("" if check else " (and no image_size given)"))

@@ -34,8 +34,8 @@ from stdloc.data.blender import OPENGL_TO_OPENCV
 from stdloc.data.colmap import write_colmap
 from stdloc.data.frames import Frame, Scene
 from stdloc.data.nvm import NvmCamera, NvmModel, write_nvm
-from stdloc.data.preprocess import read_rgb
 from stdloc.geometry import project_points, rotmat_to_quat
+from stdloc.imageio import read_rgb
 
 __all__ = ["default_alpha", "export_7scenes", "export_blender", "export_cambridge",
            "nvm_distort"]

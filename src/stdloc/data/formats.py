@@ -24,6 +24,7 @@ from pathlib import Path
 from stdloc.data.colmap import find_model_dir
 from stdloc.data.frames import Scene
 from stdloc.data.summary import log_scene
+from stdloc.paths import derived_cache_dir
 
 __all__ = ["FORMATS", "detect_format", "load_dataset"]
 
@@ -88,7 +89,8 @@ def load_dataset(
         undistort_dir: undistortion output for distorted cameras (COLMAP, 7-Scenes, Cambridge);
             without it distorted cameras are an error.
         background: RGB in [0, 1] for compositing RGBA images (Blender/nerfstudio).
-        cache_dir: folder for derived images (default ``path/.stdloc_cache``).
+        cache_dir: folder for derived images (default: a folder of this dataset in the user
+            cache, :func:`stdloc.paths.derived_cache_dir`; the dataset folder is only read).
 
     Returns:
         The scene; ``info["format"]`` names the format, ``info["preprocess"]`` what was applied.
@@ -105,7 +107,7 @@ def load_dataset(
     if fmt not in FORMATS:
         raise ValueError(f"unknown dataset format {format!r}; expected 'auto' or one of "
                          f"{', '.join(FORMATS)}")
-    cache = Path(cache_dir).absolute() if cache_dir is not None else root / ".stdloc_cache"
+    cache = Path(cache_dir).absolute() if cache_dir is not None else derived_cache_dir(root)
     if fmt == "synthetic":
         if undistort_dir is not None:
             logger.info("synthetic datasets have no distortion; undistort_dir is not used")

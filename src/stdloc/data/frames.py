@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -12,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from stdloc.cameras import Camera
+from stdloc.hashing import views_sha256
 
 __all__ = ["Frame", "PointCloud", "Scene", "SPLITS", "frames_sha256"]
 
@@ -92,11 +92,5 @@ class Scene:
 def frames_sha256(frames: Sequence[Frame], preprocess: Sequence[Any] = ()) -> str:
     """SHA-256 over the frames' names, native sizes, intrinsics and poses, then the
     preprocessing records (JSON): what a map built from ``frames`` depends on."""
-    h = hashlib.sha256()
-    for f in frames:
-        h.update(f.name.encode())
-        h.update(np.asarray([f.camera.width, f.camera.height], np.int64).tobytes())
-        h.update(np.ascontiguousarray(f.camera.K, np.float64).tobytes())
-        h.update(np.ascontiguousarray(f.camera.w2c, np.float64).tobytes())
-    h.update(json.dumps(list(preprocess)).encode())
-    return h.hexdigest()
+    return views_sha256(((f.name, f.camera) for f in frames),
+                        json.dumps(list(preprocess)).encode())

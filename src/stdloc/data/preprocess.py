@@ -32,11 +32,12 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 import numpy as np
-from PIL import Image, ImageOps
+from PIL import Image
 from tqdm import tqdm
 
 from stdloc.atomic import atomic_write, atomic_write_json
 from stdloc.data.frames import Frame
+from stdloc.imageio import opened, read_rgb
 
 if TYPE_CHECKING:
     import torch
@@ -50,7 +51,6 @@ __all__ = [
     "clahe_rgb",
     "find_mask",
     "load_mask",
-    "read_rgb",
     "write_png",
 ]
 
@@ -62,27 +62,6 @@ CLAHE_CLIP_LIMIT = 2.0 / 256.0
 CLAHE_TILES = 8
 _INDEX = "index.json"
 _INDEX_VERSION = 1
-
-
-#: EXIF orientations that swap width and height (rotations by 90 / 270 degrees).
-_SWAPPING_ORIENTATIONS = (5, 6, 7, 8)
-
-
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """An image file as displayed, RGB uint8 # [H, W, 3]: EXIF orientation applied (as in
-    mapping, localization and the service alike), grey and palette images converted."""
-    with Image.open(path) as im:
-        return np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
-
-
-def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """``(width, height)`` of an image file as displayed (EXIF orientation applied), read
-    from its header."""
-    with Image.open(path) as im:
-        width, height = im.size
-        if im.getexif().get(0x0112, 1) in _SWAPPING_ORIENTATIONS:
-            width, height = height, width
-    return width, height
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
@@ -259,7 +238,7 @@ def load_mask(frame: Frame, size: tuple[int, int] | None = None) -> torch.Tensor
     W, H = size if size is not None else (W0, H0)
     if frame.mask_path is None:
         return torch.ones(int(H), int(W), dtype=torch.bool)
-    with Image.open(frame.mask_path) as im:
+    with opened(frame.mask_path) as im:
         if im.size != (W0, H0):
             raise ValueError(f"mask {frame.mask_path} is {im.size[0]}x{im.size[1]} pixels but "
                              f"its image {frame.name!r} is {W0}x{H0}")

@@ -23,7 +23,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from torch import nn
 
 from stdloc.features.base import DenseExtractor, DenseFeatures
-from stdloc.ops import normalize_channels
+from stdloc.tensor_ops import normalize_channels
 
 __all__ = ["ALIKE", "ALIKE_VARIANTS", "ALIKEConfig"]
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -29,6 +30,7 @@ __all__ = [
     "DenseFeatures",
     "cell_logits_to_scores",
     "check_image",
+    "match_feature_resolution",
     "upsample_descriptors",
 ]
 
@@ -336,3 +338,33 @@ class DenseExtractor(nn.Module, abc.ABC):
 
     def extra_repr(self) -> str:
         return f"name={self.name!r}, descriptor_dim={self.descriptor_dim}, stride={self.stride}"
+
+
+def match_feature_resolution(rendered: torch.Tensor, stride: int,
+                             size: tuple[int, int]) -> torch.Tensor:
+    """Bring a rendered feature map to a stride-``stride`` extractor's resolution.
+
+    Each output pixel ``(i, j)`` is the mean of the rendered pixels
+    ``[i*stride, (i+1)*stride) x [j*stride, (j+1)*stride)`` that exist (the footprint of
+    :class:`~stdloc.features.DenseFeatures`), L2-renormalised. With ``stride == 1`` the map is
+    returned unchanged.
+
+    Args:
+        rendered: rendered features at the working resolution. # [H, W, D]
+        stride: input pixels per feature pixel.
+        size: the target map size ``(h, w) == (ceil(H / stride), ceil(W / stride))``.
+
+    Returns:
+        Features at the target resolution. # [h, w, D]
+    """
+    H, W = rendered.shape[:2]
+    expected = (math.ceil(H / stride), math.ceil(W / stride))
+    if tuple(size) != expected:
+        raise ValueError(f"a stride-{stride} feature map of a {W}x{H} image is "
+                         f"{expected[1]}x{expected[0]}, got target size {size[1]}x{size[0]}")
+    if stride == 1:
+        return rendered
+    x = rendered.permute(2, 0, 1)[None]  # [1, D, H, W]
+    # ceil_mode with no padding: edge windows are clipped and divided by the pixels they hold
+    pooled = F.avg_pool2d(x, stride, stride, ceil_mode=True, count_include_pad=False)
+    return F.normalize(pooled[0].permute(1, 2, 0), dim=-1)

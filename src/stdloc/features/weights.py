@@ -16,7 +16,6 @@ Downloads are disabled by ``allow_download=False`` or the environment variable
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import http.client
 import logging
@@ -28,7 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
-from stdloc import atomic
+from stdloc.hashing import file_sha256
+from stdloc.paths import user_cache_dir
 
 __all__ = [
     "CACHE_SUBDIR",
@@ -40,7 +40,6 @@ __all__ = [
     "WeightsNotFoundError",
     "default_cache_dir",
     "download_weights",
-    "file_sha256",
     "resolve_weights",
 ]
 
@@ -128,23 +127,7 @@ class WeightsChecksumError(RuntimeError):
 
 def default_cache_dir() -> Path:
     """The user weights cache: ``$XDG_CACHE_HOME/stdloc/weights`` or ``~/.cache/stdloc/weights``."""
-    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / CACHE_SUBDIR
-
-
-def file_sha256(path: str | Path) -> str:
-    """Lowercase hex SHA-256 of a file, memoised per ``(path, size, mtime)`` in this process."""
-    path = Path(path).resolve()
-    st = path.stat()
-    return _sha256_memo(str(path), st.st_size, st.st_mtime_ns)
-
-
-@functools.lru_cache(maxsize=64)
-def _sha256_memo(path: str, size: int, mtime_ns: int) -> str:
-    """Hash ``path``; ``size`` and ``mtime_ns`` only key the memo so edits invalidate it."""
-    del size, mtime_ns
-    return atomic.file_sha256(path)
+    return user_cache_dir("weights")
 
 
 def _offline_by_env() -> bool:

@@ -46,9 +46,9 @@ from stdloc.features.base import (
 from stdloc.features.weights import (
     WeightsChecksumError,
     WeightsInfo,
-    file_sha256,
     resolve_weights,
 )
+from stdloc.hashing import file_sha256
 
 __all__ = [
     "XFEAT_CELL",

@@ -9,25 +9,24 @@ of them are re-exported by :mod:`stdloc.localize.dense`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from stdloc.localize.dense_config import DENSE_INDOOR, DenseConfig
 from stdloc.localize.matching import (
     dual_softmax,
     dual_softmax_mutual_nearest_neighbours,
     mutual_nearest_neighbours,
 )
-from stdloc.ops import as_batch, parabola_vertex
-
-if TYPE_CHECKING:
-    from stdloc.localize.dense import DenseConfig
+from stdloc.tensor_ops import as_batch, parabola_vertex
 
 __all__ = [
     "DenseMatches",
+    "channels_last",
     "dense_matches",
+    "gather_rows",
     "subpixel_offsets",
     "triangle_downsample",
     "valid_depth_mask",
@@ -116,7 +115,7 @@ def triangle_downsample(x: torch.Tensor, factor: int) -> torch.Tensor:
 
     Args:
         x: feature maps, ``H`` and ``W`` multiples of ``factor`` (a single channels-last map:
-            batch it with :func:`stdloc.ops.as_batch`, not ``x[None]``). # [B, D, H, W]
+            batch it with :func:`stdloc.tensor_ops.as_batch`, not ``x[None]``). # [B, D, H, W]
         factor: integer downsampling factor.
 
     Returns:
@@ -164,8 +163,7 @@ def dense_matches(
         ``(query_xy, rendered_xy)``: integer fine pixel indices ``(x, y)`` of the K matches
         (pixel centres are these + 0.5). # [K, 2] int64 each
     """
-    if config is None:  # imported here: stdloc.localize.dense imports this module
-        from stdloc.localize.dense import DENSE_INDOOR
+    if config is None:
 
         config = DENSE_INDOOR
     if query.shape != rendered.shape or query.dim() != 3:
@@ -202,8 +200,8 @@ def dense_matches(
         return empty, empty.clone()
 
     # fine level: the window under each coarse match in both maps
-    q_flat = _channels_last(query) if query_flat is None else query_flat  # [H*W, D]
-    r_flat = _channels_last(rendered) if rendered_flat is None else rendered_flat
+    q_flat = channels_last(query) if query_flat is None else query_flat  # [H*W, D]
+    r_flat = channels_last(rendered) if rendered_flat is None else rendered_flat
     # the window pixels of every match at once, then the matrices in cache-sized batches
     xy_q, in_q = _window_pixels(cells_q, Wc, f, config.window, H, W)  # [K, w^2, 2], [K, w^2]
     xy_r, in_r = _window_pixels(cells_r, Wc, f, config.window + 2 * config.rendered_window_margin,
@@ -215,8 +213,8 @@ def dense_matches(
     for s in range(0, cells_q.numel(), config.window_batch):
         batch = slice(s, s + config.window_batch)
         # logits sim / temperature, the division folded into the smaller query block
-        q_win = _rows(q_flat, lin_q[batch]) * (1.0 / config.temperature)  # [k, w^2, D]
-        logits = q_win @ _rows(r_flat, lin_r[batch]).transpose(1, 2)  # [k, w^2, wr^2]
+        q_win = gather_rows(q_flat, lin_q[batch]) * (1.0 / config.temperature)  # [k, w^2, D]
+        logits = q_win @ gather_rows(r_flat, lin_r[batch]).transpose(1, 2)  # [k, w^2, wr^2]
         mask_q = None if bool(in_q[batch].all()) else in_q[batch]  # inside: no row mask
         b, ia, ib = dual_softmax_mutual_nearest_neighbours(
             logits, mask_q, ok_r[batch], config.fine_threshold, overwrite=True,
@@ -251,11 +249,11 @@ def subpixel_offsets(feature_map: torch.Tensor, descriptors: torch.Tensor, xy: t
     """
     D, H, W = feature_map.shape
     if flat is None:
-        flat = _channels_last(feature_map)
+        flat = channels_last(feature_map)
     x, y = xy[:, 0], xy[:, 1]
 
     def sim(xx: torch.Tensor, yy: torch.Tensor) -> torch.Tensor:
-        return (_rows(flat, yy * W + xx) * descriptors).sum(-1).to(torch.float64)
+        return (gather_rows(flat, yy * W + xx) * descriptors).sum(-1).to(torch.float64)
 
     s_0 = sim(x, y)
     offsets = torch.zeros(xy.shape[0], 2, dtype=torch.float64, device=xy.device)
@@ -270,12 +268,12 @@ def subpixel_offsets(feature_map: torch.Tensor, descriptors: torch.Tensor, xy: t
     return offsets
 
 
-def _channels_last(x: torch.Tensor) -> torch.Tensor:
+def channels_last(x: torch.Tensor) -> torch.Tensor:
     """``[D, H, W]`` -> contiguous ``[H*W, D]`` (row gathers read whole descriptors)."""
     return x.reshape(x.shape[0], -1).T.contiguous()
 
 
-def _rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+def gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """``table[index]`` for a 2D table and an index of any shape (via ``index_select``)."""
     return table.index_select(0, index.reshape(-1)).reshape(*index.shape, table.shape[1])
 

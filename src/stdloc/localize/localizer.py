@@ -40,12 +40,12 @@ import torch
 import torch.nn.functional as F
 
 from stdloc.cameras import Camera
-from stdloc.data.preprocess import read_rgb
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import rotmat_to_quat
+from stdloc.imageio import read_rgb
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse

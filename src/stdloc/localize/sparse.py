@@ -37,7 +37,7 @@ from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descripto
 from stdloc.device import synchronize
 from stdloc.localize.matching import mutual_nearest_neighbours, top1
 from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
-from stdloc.ops import as_batch, parabola_vertex
+from stdloc.tensor_ops import as_batch, parabola_vertex
 
 __all__ = ["SparseConfig", "SparseResult", "localize_sparse", "match_landmarks",
            "refine_keypoints"]

@@ -8,6 +8,11 @@ cannot fake is the whole image: rendered at a true pose, the map's feature field
 the query's dense features pixel by pixel; at a chance pose it agrees no better than two
 unrelated pixels do.
 
+A mirrored view of a scene *with* near mirror symmetry (a façade of repeated arches, an object
+symmetric about its axis) is not a chance pose: the map rendered at the mirrored position
+agrees with it like a true query, and it is accepted (docs/tuning.md measures all 20 mirrored
+herz-jesus-p25 photos accepted); only mirrored views of asymmetric scenes are rejected.
+
 :func:`verify_pose` renders the map's features and opacity at the pose (features only, at the
 sparse working resolution) and compares them with the query descriptors there:
 
@@ -40,8 +45,9 @@ import torch
 import torch.nn.functional as F
 
 from stdloc.cameras import Camera
+from stdloc.features.base import match_feature_resolution
 from stdloc.gaussians import FeatureGaussians
-from stdloc.mapping.losses import match_feature_resolution
+from stdloc.jsonio import jsonable
 from stdloc.render import render
 
 __all__ = ["Verification", "VerifyConfig", "texture_mask", "verify_pose"]
@@ -106,9 +112,8 @@ class Verification:
     ms: float
 
     def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in out.items()}
+        """JSON-ready (:func:`stdloc.jsonio.jsonable`: non-finite values as None)."""
+        return jsonable(dataclasses.asdict(self))
 
 
 def texture_mask(image: torch.Tensor, size: tuple[int, int], min_std: float,

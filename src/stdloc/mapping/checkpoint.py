@@ -13,7 +13,6 @@ resumed run ends with the same Gaussians as an uninterrupted one.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from collections.abc import Sequence
@@ -21,10 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from stdloc.atomic import atomic_write
+from stdloc.hashing import views_sha256
 from stdloc.mapdir import CHECKPOINTS_DIR
 from stdloc.mapping.config import RUNTIME_FIELDS, GaussianTrainConfig, learning_rates
 from stdloc.mapping.densify import TrainableGaussians
@@ -57,13 +56,7 @@ class TrainState:
 
 def scene_key(views: Sequence[TrainView]) -> str:
     """Fingerprint of the training views (names, sizes, intrinsics, poses)."""
-    h = hashlib.sha256()
-    for v in views:
-        h.update(v.name.encode())
-        h.update(np.asarray([v.camera.width, v.camera.height], np.int64).tobytes())
-        h.update(v.camera.K.tobytes())
-        h.update(v.camera.w2c.tobytes())
-    return h.hexdigest()
+    return views_sha256((v.name, v.camera) for v in views)
 
 
 def checkpoint_dir(map_dir: Path) -> Path:

@@ -9,8 +9,9 @@ with ``lambda = 0.2``, ``alpha = beta = 1``. D-SSIM is ``1 - SSIM`` as in the 3D
 
 Feature maps are compared at the extractor's output resolution. The feature map is rendered at
 the working resolution (the images'); for a stride-1 extractor (ALIKE) that already is the
-target's resolution. For ``stride > 1`` :func:`match_feature_resolution` averages the rendered
-map over each feature pixel's ``stride x stride`` footprint (the exact footprint
+target's resolution. For ``stride > 1``
+:func:`~stdloc.features.base.match_feature_resolution` averages the rendered map over each
+feature pixel's ``stride x stride`` footprint (the exact footprint
 :class:`stdloc.features.DenseFeatures` defines; partial cells at the bottom/right edge average
 the pixels they hold) and L2-renormalises it. A box average rather than bilinear sampling
 because bilinear sampling at stride 8 would look at only 4 of each cell's 64 pixels, so most
@@ -36,7 +37,6 @@ __all__ = [
     "feature_gs_loss",
     "gaussian_window",
     "l1_loss",
-    "match_feature_resolution",
     "psnr",
     "ssim",
 ]
@@ -125,36 +125,6 @@ def psnr(pred: torch.Tensor, target: torch.Tensor, max_value: float = 1.0) -> to
     if float(mse) == 0.0:
         return torch.tensor(math.inf, dtype=torch.float64)
     return 10.0 * torch.log10(max_value**2 / mse)
-
-
-def match_feature_resolution(rendered: torch.Tensor, stride: int,
-                             size: tuple[int, int]) -> torch.Tensor:
-    """Bring a rendered feature map to a stride-``stride`` extractor's resolution.
-
-    Each output pixel ``(i, j)`` is the mean of the rendered pixels
-    ``[i*stride, (i+1)*stride) x [j*stride, (j+1)*stride)`` that exist (the footprint of
-    :class:`~stdloc.features.DenseFeatures`), L2-renormalised. With ``stride == 1`` the map is
-    returned unchanged.
-
-    Args:
-        rendered: rendered features at the working resolution. # [H, W, D]
-        stride: input pixels per feature pixel.
-        size: the target map size ``(h, w) == (ceil(H / stride), ceil(W / stride))``.
-
-    Returns:
-        Features at the target resolution. # [h, w, D]
-    """
-    H, W = rendered.shape[:2]
-    expected = (math.ceil(H / stride), math.ceil(W / stride))
-    if tuple(size) != expected:
-        raise ValueError(f"a stride-{stride} feature map of a {W}x{H} image is "
-                         f"{expected[1]}x{expected[0]}, got target size {size[1]}x{size[0]}")
-    if stride == 1:
-        return rendered
-    x = rendered.permute(2, 0, 1)[None]  # [1, D, H, W]
-    # ceil_mode with no padding: edge windows are clipped and divided by the pixels they hold
-    pooled = F.avg_pool2d(x, stride, stride, ceil_mode=True, count_include_pad=False)
-    return F.normalize(pooled[0].permute(1, 2, 0), dim=-1)
 
 
 @dataclass(frozen=True)

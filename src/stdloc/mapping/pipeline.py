@@ -16,6 +16,7 @@ end. Each stage writes its file atomically, then its ``map.json`` record.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import shutil
@@ -29,9 +30,11 @@ from typing import Any
 
 import torch
 
+from stdloc.configs import check_keys, check_override_types, toml_tuples
 from stdloc.data.frames import Scene
 from stdloc.detector import save_detector
 from stdloc.features import create_extractor
+from stdloc.hashing import file_sha256
 from stdloc.landmarks import save_landmarks
 from stdloc.mapdir import (
     CACHE_DIR,
@@ -39,8 +42,9 @@ from stdloc.mapdir import (
     GAUSSIANS_PLY,
     MAP_JSON,
     STAGE_COMPLETE,
-    file_sha256,
     load_map,
+    read_map_json,
+    save_map_json,
     update_stage,
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
@@ -50,7 +54,8 @@ from stdloc.mapping.train import train_gaussians
 from stdloc.mapping.train_detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
 
-__all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MapConfig", "STAGES", "build_map",
+__all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MAP_TABLE_KEYS", "MapConfig", "STAGES",
+           "build_map", "map_config_from_table",
            "get_map_preset"]
 
 logger = logging.getLogger(__name__)
@@ -97,6 +102,51 @@ def get_map_preset(name: str, **gaussian_overrides: Any) -> MapConfig:
     return MapConfig(get_preset(name, **gaussian_overrides), preset.landmarks, preset.detector)
 
 
+#: The keys of a mapping-settings table (``stdloc map --set/--config``, a bench recipe's
+#: ``[scenes.map]``): a preset, the Gaussian stage's resolution / init / background, and
+#: per-stage tables of config fields.
+MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", "gaussians", "landmarks",
+                  "detector")
+_STAGE_CONFIGS = {"gaussians": GaussianTrainConfig, "landmarks": LandmarkConfig,
+                  "detector": DetectorTrainConfig}
+
+
+def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
+    """The :class:`MapConfig` of a mapping-settings table (:data:`MAP_TABLE_KEYS`): the
+    preset (default ``cpu-quick``) with the table's overrides; every key is checked.
+
+    Raises:
+        ValueError: an unknown key (the message names it and lists the valid ones), or a
+            value a config refuses.
+    """
+    unknown = sorted(set(table) - set(MAP_TABLE_KEYS))
+    if unknown:
+        raise ValueError(f"unknown mapping settings {unknown}; valid keys: "
+                         f"{list(MAP_TABLE_KEYS)}")
+    for stage, cls in _STAGE_CONFIGS.items():
+        if not isinstance(table.get(stage, {}), Mapping):
+            raise ValueError(f"mapping setting {stage!r} must be a table of "
+                             f"{cls.__name__} fields, got {table[stage]!r}")
+        check_keys(cls, table.get(stage, {}), f"{stage} setting")
+    g = toml_tuples(table.get("gaussians", {}))
+    for key in ("longest_edge", "init", "background"):
+        if key in table:
+            g[key] = table[key]
+    g = toml_tuples(g)
+    preset = get_map_preset(table.get("preset", "cpu-quick"))
+    stages = {"gaussians": g, "landmarks": toml_tuples(table.get("landmarks", {})),
+              "detector": toml_tuples(table.get("detector", {}))}
+    for stage, overrides in stages.items():
+        check_override_types(getattr(preset, stage), overrides, f"{stage} setting")
+    return MapConfig(*(dataclasses.replace(getattr(preset, stage), **overrides)
+                       for stage, overrides in stages.items()))
+
+
+def _stage_records(map_dir: Path) -> dict[str, Any] | None:
+    """The stages' records in ``map_dir``'s map.json (None without one)."""
+    return read_map_json(map_dir)["stages"] if (map_dir / MAP_JSON).is_file() else None
+
+
 def _stage_done(map_dir: Path, name: str, config: dict[str, Any]) -> bool:
     """True if stage ``name`` is complete in map.json with this config and its file exists."""
     stage = load_map(map_dir, load_gaussians=False).stage(name)
@@ -126,7 +176,8 @@ def clear_map(map_dir: str | os.PathLike[str]) -> None:
 def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig | str = "cpu-quick",
               *, stages: tuple[str, ...] = STAGES, progress: bool = True,
               device: torch.device | str = "cpu", force: bool = False,
-              strategy: DensificationStrategy | None = None) -> Path:
+              strategy: DensificationStrategy | None = None,
+              settings: Mapping[str, Any] | None = None) -> Path:
     """Run the mapping stages on ``scene`` into ``map_dir`` (resumable per stage).
 
     Args:
@@ -141,6 +192,9 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
         strategy: the densification of the Gaussian stage
             (:class:`~stdloc.mapping.strategy.DensificationStrategy`; None: the config's
             :class:`~stdloc.mapping.strategy.DefaultDensification`).
+        settings: the mapping-settings table ``config`` was made from
+            (:func:`map_config_from_table`: a preset and the user's overrides), recorded in
+            ``map.json`` as ``build.settings`` beside the build's wall time.
 
     Returns:
         ``map_dir`` as a :class:`~pathlib.Path`.
@@ -154,8 +208,10 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
     if unknown:
         raise ValueError(f"unknown mapping stages {unknown}; valid: {', '.join(STAGES)}")
     map_dir = Path(map_dir)
+    t0 = time.perf_counter()
     if force:
         clear_map(map_dir)
+    before = _stage_records(map_dir)
     if "gaussians" in stages:
         train_gaussians(scene, map_dir, config.gaussians, keep_feature_cache=True,
                         progress=progress, device=device, strategy=strategy)
@@ -163,6 +219,17 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
     if later:
         _later_stages(scene, map_dir, config, later, progress, torch.device(device))
     shutil.rmtree(map_dir / CACHE_DIR, ignore_errors=True)
+    if _stage_records(map_dir) == before:  # every stage was complete: nothing was built
+        return map_dir
+    seconds = time.perf_counter() - t0
+    meta = read_map_json(map_dir)
+    # total_seconds adds up the calls that built this map (a resumed build adds its part)
+    before = (meta.get("build") or {}).get("total_seconds", 0.0)
+    meta["build"] = {"seconds": seconds, "total_seconds": before + seconds,
+                     "stages": list(stages), "finished_at": _now(),
+                     "settings": dict(settings) if settings is not None else None}
+    save_map_json(map_dir, meta)
+    logger.info("map %s built in %.1f s (stages: %s)", map_dir, seconds, ", ".join(stages))
     return map_dir
 
 

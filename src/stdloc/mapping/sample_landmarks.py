@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict, check_choice
+from stdloc.device import to_numpy
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
 from stdloc.landmarks import Landmarks
@@ -248,12 +249,13 @@ def sample_landmarks(gaussians: FeatureGaussians, scores: torch.Tensor,
     Raises:
         ValueError: no Gaussian has a score.
     """
-    scored = torch.isfinite(scores).nonzero()[:, 0].numpy()
+    score_np = to_numpy(scores)
+    scored = np.nonzero(np.isfinite(score_np))[0]
     if len(scored) == 0:
         raise ValueError("no Gaussian is visible in any training view; cannot sample landmarks "
                          "(check the map and the training cameras)")
     means = gaussians.means.detach().double().cpu().numpy()[scored]
-    score_np = scores.numpy()[scored]
+    score_np = score_np[scored]
     rng = np.random.default_rng(config.seed)
     num = min(config.num_anchors, len(scored))
     if config.anchor_sampling == "random":

@@ -19,7 +19,8 @@ import torch
 from PIL import Image
 
 from stdloc.cameras import Camera
-from stdloc.parallel import torch_threads
+from stdloc.imageio import read_image
+from stdloc.threads import torch_threads
 
 __all__ = [
     "SiftFeatures",
@@ -93,8 +94,7 @@ def extract_sift(image: str | os.PathLike[str] | np.ndarray, max_image_size: int
         path = Path(image)
         if not path.is_file():
             raise FileNotFoundError(f"image file not found: {path}")
-        with Image.open(path) as im:
-            grey = im.convert("L")
+        grey = Image.fromarray(read_image(path, "L"))
     else:
         arr = np.asarray(image)
         if arr.ndim == 3 and arr.shape[2] == 3:

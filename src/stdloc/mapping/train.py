@@ -29,10 +29,10 @@ What happens, in order:
    Unlike 3DGS, the Adam step of a densification step is taken before densifying (3DGS
    densifies first and so skips that step's update of the replaced tensors).
 5. Held-out (test split) views are rendered at the working resolution for the metrics
-   (:mod:`stdloc.mapping.evaluate`).
+   (:mod:`stdloc.mapping.view_metrics`).
 6. ``gaussians.ply`` is written (atomically), then ``map.json`` (atomically, last: its
    presence marks a complete map), then the checkpoints (and feature cache) are removed
-   (:mod:`stdloc.mapping.result`).
+   (:mod:`stdloc.mapping.gaussians_record`).
 
 Determinism: one ``torch.Generator`` seeded with :attr:`GaussianTrainConfig.seed` drives the
 feature initialisation, the view order and the split samples, so the same inputs and config
@@ -68,6 +68,7 @@ from tqdm import tqdm
 from stdloc.cameras import Camera
 from stdloc.data.frames import Scene
 from stdloc.features import DenseExtractor, create_extractor
+from stdloc.features.base import match_feature_resolution
 from stdloc.gaussians import FeatureGaussians
 from stdloc.mapdir import CACHE_DIR
 from stdloc.mapping.checkpoint import (
@@ -80,11 +81,11 @@ from stdloc.mapping.checkpoint import (
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset, learning_rates
 from stdloc.mapping.densify import TrainableGaussians
-from stdloc.mapping.evaluate import evaluate_gaussians, map_metrics
+from stdloc.mapping.gaussians_record import existing_result, scene_fingerprint, write_map
 from stdloc.mapping.initialize import initial_points
-from stdloc.mapping.losses import feature_gs_loss, match_feature_resolution, psnr
-from stdloc.mapping.result import existing_result, scene_fingerprint, write_map
+from stdloc.mapping.losses import feature_gs_loss, psnr
 from stdloc.mapping.strategy import DefaultDensification, DensificationStrategy, StepInfo
+from stdloc.mapping.view_metrics import evaluate_gaussians, map_metrics
 from stdloc.mapping.views import (
     TrainView,
     check_memory,

@@ -32,8 +32,9 @@ Steps and their choices (features, pairs, matching and verification are in
 * Pose check (:mod:`stdloc.mapping.pose_check`): a pair whose matches mostly miss the poses'
   epipolar lines gets an essential matrix estimated from its matches; when that explains
   them and the poses do not, the poses are inconsistent. The frames are grouped by the pairs
-  that do fit their poses, and a warning names the groups (e.g. two capture sessions
-  registered differently). Recorded in ``stats["pose_check"]``.
+  that do fit their poses, and a warning names the groups (e.g. poses registered
+  differently) and the images that fit their poses once rotated by 90, 180 or 270 degrees
+  (image files stored rotated), with that rotation. Recorded in ``stats["pose_check"]``.
 * Triangulation: ``pycolmap.triangulate_points`` on a ``Reconstruction`` with the given
   ``PINHOLE`` cameras and poses (image ids equal the database's), intrinsics and poses held
   fixed (its bundle adjustment moves only points). Then every point whose largest
@@ -59,11 +60,11 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from PIL import Image
 from tqdm import tqdm
 
 from stdloc.configs import ConfigDict
 from stdloc.data.frames import Frame, PointCloud
+from stdloc.imageio import image_size, read_rgb
 from stdloc.mapping.pose_check import (
     PairCheck,
     PoseCheck,
@@ -194,8 +195,7 @@ def _check_frames(frames: Sequence[Frame]) -> None:
     for f in frames:
         if not Path(f.image_path).is_file():
             raise FileNotFoundError(f"frame {f.name!r}: image file not found: {f.image_path}")
-        with Image.open(f.image_path) as im:
-            f.camera.check_image_size(*im.size, what=f"image {f.image_path}")
+        f.camera.check_image_size(*image_size(f.image_path), what=f"image {f.image_path}")
 
 
 def _build_reconstruction(frames: Sequence[Frame]) -> pycolmap.Reconstruction:
@@ -380,8 +380,7 @@ def _point_colors(frames: Sequence[Frame], num_points: int, pidx: np.ndarray,
     count = np.zeros(num_points)
     for image_id in np.unique(iid):
         sel = np.nonzero(iid == image_id)[0]
-        with Image.open(frames[int(image_id) - 1].image_path) as im:
-            rgb = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0  # [H, W, 3]
+        rgb = read_rgb(frames[int(image_id) - 1].image_path) / 255.0  # [H, W, 3] float64
         u = np.clip(np.floor(xy[sel, 0]).astype(int), 0, rgb.shape[1] - 1)
         v = np.clip(np.floor(xy[sel, 1]).astype(int), 0, rgb.shape[0] - 1)
         np.add.at(total, pidx[sel], rgb[v, u])

@@ -34,8 +34,8 @@ from tqdm import tqdm
 from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame
-from stdloc.data.preprocess import read_rgb
 from stdloc.features import DenseExtractor
+from stdloc.imageio import read_rgb
 
 __all__ = ["FeatureTargets", "PerViewMaps", "TrainView", "check_memory",
            "compute_feature_targets", "evenly_spaced", "load_views", "mapping_memory",

@@ -8,6 +8,8 @@ Backends (``backend=``):
   as ``"torch"``, several times faster and leaner on a CPU.
 * ``"gsplat"``: ``gsplat.rasterization`` on CUDA (optional extra ``stdloc[cuda]``).
 * ``"auto"``: gsplat on CUDA tensors when installed, else the native kernel on CPU, else torch.
+  ``$STDLOC_CPU_BACKEND=torch`` makes ``"auto"`` pick the torch rasterizer on CPU tensors
+  (e.g. to compare the backends' rounding on a whole map, ``benchmarks/rounding_spread.py``).
 
 RGB, the (L2-normalised) feature vectors and camera depth are composited in a single pass as
 ``3 + D + 1`` channels.
@@ -16,6 +18,7 @@ RGB, the (L2-normalised) feature vectors and camera depth are composited in a si
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from dataclasses import dataclass
 
@@ -25,7 +28,7 @@ import torch.nn.functional as F
 
 from stdloc.cameras import Camera
 from stdloc.gaussians import FeatureGaussians
-from stdloc.render.ops import normalize_last_dim
+from stdloc.render.fused import normalize_last_dim
 from stdloc.render.projection import Projected, bin_tiles, project_gaussians
 from stdloc.render.sh import eval_sh
 
@@ -75,6 +78,22 @@ def _gsplat_installed() -> bool:
     return True
 
 
+#: Environment switch: what ``"auto"`` picks on CPU tensors (``cpu``, the default, or
+#: ``torch``).
+CPU_BACKEND_ENV = "STDLOC_CPU_BACKEND"
+
+
+def _auto_cpu_backend() -> str:
+    choice = os.environ.get(CPU_BACKEND_ENV, "cpu").strip() or "cpu"
+    if choice not in ("cpu", "torch"):
+        raise ValueError(f"${CPU_BACKEND_ENV}: expected 'cpu' or 'torch', got {choice!r}")
+    if choice == "torch":
+        return "torch"
+    from stdloc.render.cpu_backend import native_available
+
+    return "cpu" if native_available() else "torch"
+
+
 def resolve_backend(backend: str, device: torch.device) -> str:
     """The concrete backend ``"auto"`` stands for on ``device`` (or ``backend`` validated)."""
     if backend not in BACKENDS:
@@ -94,9 +113,7 @@ def resolve_backend(backend: str, device: torch.device) -> str:
                       "pip install 'stdloc[cuda]'", RuntimeWarning, stacklevel=3)
         return "torch"
     if device.type == "cpu":
-        from stdloc.render.cpu_backend import native_available
-
-        return "cpu" if native_available() else "torch"
+        return _auto_cpu_backend()
     return "torch"
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
+import shutil
 import time
 from pathlib import Path
 from types import ModuleType
@@ -30,56 +32,94 @@ class NativeBuildError(RuntimeError):
     """The native CPU kernel could not be compiled or loaded."""
 
 
+#: Environment switch: ``0`` builds the native kernel without its AVX2/FMA path (the scalar
+#: path, as on a CPU without them), e.g. to measure how much float rounding moves a result.
+SIMD_ENV = "STDLOC_NATIVE_SIMD"
+
+
+def _simd_enabled() -> bool:
+    value = os.environ.get(SIMD_ENV, "1").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on"):
+        raise ValueError(f"${SIMD_ENV}: expected 0 or 1, got {value!r}")
+    return value in ("1", "true", "on")
+
+
 def _cpu_flags() -> list[str]:
-    """``-mavx2 -mfma`` where this CPU has both (x86-64 Linux), else nothing.
+    """``-mavx2 -mfma`` where this CPU has both (x86-64 Linux) and ``$STDLOC_NATIVE_SIMD`` is
+    not ``0``, else nothing.
 
     They enable the kernel's AVX2 path for a row's alphas and let the compositing loops run
-    8 floats wide (without them the same results come from the scalar path, slower). The
-    flags are part of the build command, so on a machine whose CPU lacks them a cached build
-    made elsewhere is rebuilt (ninja tracks the command), not loaded.
+    8 floats wide (without them the same results come from the scalar path, slower, rounded
+    differently). The flags are part of the build command, so on a machine whose CPU lacks
+    them a cached build made elsewhere is rebuilt (ninja tracks the command), not loaded.
     """
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return []
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
-                  if line.startswith("flags")), [])
-    return ["-mavx2", "-mfma"] if {"avx2", "fma"} <= set(flags) else []
+    return ["-mavx2", "-mfma"] if _simd_enabled() and _has_avx2_fma() else []
 
 
 @functools.lru_cache(maxsize=1)
-def load_extension() -> ModuleType:
-    """Compile (first use) or load the cached native kernel; raises :class:`NativeBuildError`."""
+def _has_avx2_fma() -> bool:
+    """Whether /proc/cpuinfo lists both ``avx2`` and ``fma`` (False where it is unreadable)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                  if line.startswith("flags")), [])
+    return {"avx2", "fma"} <= set(flags)
+
+
+def _compiler() -> str | None:
+    """The C++ compiler torch's extension build would run (``$CXX``, else ``c++``), or None
+    when it is not on the PATH."""
+    return shutil.which(os.environ.get("CXX", "").strip() or "c++")
+
+
+@functools.lru_cache(maxsize=2)
+def _build(flags: tuple[str, ...]) -> ModuleType | NativeBuildError:
+    """Compile (first use) or load the cached native kernel once per process and flag set;
+    a failure is returned (and logged once), not raised, so that it is not retried."""
     from torch.utils import cpp_extension
 
+    hint = "; rendering on the CPU falls back to the (slower) torch rasterizer"
     log.info("loading the native CPU rasterizer (compiled and cached on first use, ~1 min)")
     t0 = time.perf_counter()
     try:
         module = cpp_extension.load(
-            name="stdloc_rasterize_cpu",
+            # one cached build per flag set: switching SIMD on and off rebuilds nothing
+            name="stdloc_rasterize_cpu" + ("" if flags else "_scalar"),
             sources=[str(p) for p in _SOURCES],
-            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp", *_cpu_flags()],
+            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp", *flags],
             extra_ldflags=["-fopenmp"],  # at::parallel_for is serial without OpenMP
             verbose=False,
         )
-    except Exception as exc:  # compiler missing, headers missing, ...
-        raise NativeBuildError(
-            f"could not build the native CPU rasterizer from {_SOURCES[0].parent}: {exc}. "
-            "It needs a C++ compiler (g++) and ninja (`pip install ninja`); use "
-            "backend='torch' meanwhile."
-        ) from exc
+    except Exception as exc:  # no compiler, headers missing, ...
+        if _compiler() is None:  # a cached build loads without one; a first build cannot
+            err = NativeBuildError(
+                "the native CPU rasterizer needs a C++ compiler at first use and none was "
+                f"found ({os.environ.get('CXX') or 'c++'} is not on the PATH; install g++, or "
+                "set $CXX)" + hint)
+        else:
+            err = NativeBuildError(
+                f"could not build the native CPU rasterizer from {_SOURCES[0].parent}: {exc}. "
+                "It needs a C++ compiler (g++) and ninja (`pip install ninja`)" + hint)
+        log.warning("%s", err)
+        return err
     log.info("native CPU rasterizer ready in %.1f s", time.perf_counter() - t0)
     return module
 
 
+def load_extension() -> ModuleType:
+    """Compile (first use) or load the cached native kernel; raises :class:`NativeBuildError`."""
+    module = _build(tuple(_cpu_flags()))
+    if isinstance(module, NativeBuildError):
+        raise module
+    return module
+
+
 def native_available() -> bool:
-    """Whether the native kernel can be built/loaded here (builds it if needed)."""
-    try:
-        load_extension()
-    except NativeBuildError as exc:
-        log.warning("%s", exc)
-        return False
-    return True
+    """Whether the native kernel can be built/loaded here (builds it if needed; a failure is
+    logged once per process, with the reason)."""
+    return not isinstance(_build(tuple(_cpu_flags())), NativeBuildError)
 
 
 class _RasterizeCPU(torch.autograd.Function):

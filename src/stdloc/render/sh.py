@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from stdloc.gaussians import SH_C0
+from stdloc.spherical_harmonics import SH_C0
 
 __all__ = ["SH_C0", "eval_sh"]
 

@@ -28,6 +28,7 @@ from PIL import Image
 
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame
+from stdloc.device import to_numpy
 from stdloc.geometry import project_points
 from stdloc.localize import LocalizationResult, Localizer, load_image
 from stdloc.render import render
@@ -89,7 +90,7 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     (read here when None). # [H, W, 3]
     """
     full = load_image(frame.image_path) if image is None else image
-    image, cam, scale = _display(frame, full.numpy())
+    image, cam, scale = _display(frame, to_numpy(full))
     sp = result.sparse
     if sp is None:  # tracking mode: no sparse stage to draw
         return []
@@ -99,7 +100,7 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     to_display = cam.width / sparse_w
     figures = [ReportFigure(
         "Scene-specific detector keypoints",
-        draw_keypoints(image, sp.keypoints.xy.numpy() * to_display, scale=scale),
+        draw_keypoints(image, to_numpy(sp.keypoints.xy) * to_display, scale=scale),
         f"{len(sp.keypoints)} keypoints (NMS + top-k) on query {frame.name}")]
     if sp.pose.w2c is None:
         return figures
@@ -109,8 +110,8 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     uv, _ = project_points(lm_xyz, sparse_cam.K, sparse_cam.w2c)
     figures.append(ReportFigure(
         "Sparse matches (query | map rendered at the sparse pose)",
-        draw_matches(image, rendered.rgb.clamp(0, 1).numpy(),
-                     sp.keypoints.xy[sp.match_keypoints].numpy() * to_display, uv,
+        draw_matches(image, to_numpy(rendered.rgb.clamp(0, 1)),
+                     to_numpy(sp.keypoints.xy[sp.match_keypoints]) * to_display, uv,
                      sp.pose.inliers, scale=scale),
         f"{len(sp.match_landmarks)} keypoint-landmark matches, {sp.pose.num_inliers} PnP "
         "inliers (green); landmarks drawn at their projection with the sparse pose"))
@@ -120,15 +121,15 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     qdesc, _, fcam = localizer.query_features(full, frame.camera,
                                               max(fcam.width, fcam.height))
     final = render(localizer.gaussians, fcam.with_pose(result.w2c))
-    q_rgb, r_rgb = pca_rgb([qdesc.permute(1, 2, 0).numpy(), final.features.numpy()],
-                           [None, (final.alpha > 0.5).numpy()])
+    q_rgb, r_rgb = pca_rgb([to_numpy(qdesc.permute(1, 2, 0)), to_numpy(final.features)],
+                           [None, to_numpy(final.alpha > 0.5)])
     fscale = max(1, DISPLAY_LONGEST_EDGE // max(fcam.width, fcam.height))
     figures.append(ReportFigure(
         "Query feature map | feature map rendered at the final pose (joint PCA)",
         np.concatenate([upscale(m, fscale) for m in (q_rgb, r_rgb)], axis=1),
         "the same feature has the same colour in both; black: pixels the map does not cover"))
-    final_rgb = render(localizer.gaussians, cam.with_pose(result.w2c),
-                       render_features=False).rgb.clamp(0, 1).numpy()
+    final_rgb = to_numpy(render(localizer.gaussians, cam.with_pose(result.w2c),
+                                render_features=False).rgb.clamp(0, 1))
     figures.append(ReportFigure(
         "Query blended with the map rendered at the final pose",
         upscale(blend(image, final_rgb), scale),

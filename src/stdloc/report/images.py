@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from PIL import Image, ImageDraw
 
+from stdloc.device import to_numpy
+
 __all__ = [
     "INLIER_COLOR",
     "MATCH_COLOR",
@@ -50,16 +52,6 @@ MATCH_COLOR: Color = (255, 215, 0)
 # --------------------------------------------------------------------------- conversion
 
 
-def _as_numpy(x: np.ndarray | torch.Tensor) -> np.ndarray:
-    """A torch tensor (any device / dtype, grad or not) or array-like as a numpy array."""
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu()
-        if x.dtype in (torch.bfloat16, torch.float16):
-            x = x.float()
-        return x.numpy()
-    return np.asarray(x)
-
-
 def to_uint8(image: ImageLike) -> np.ndarray:
     """An image as ``uint8`` RGB.
 
@@ -76,7 +68,7 @@ def to_uint8(image: ImageLike) -> np.ndarray:
     Raises:
         ValueError: if the shape is not an image's.
     """
-    a = _as_numpy(image)
+    a = to_numpy(image)
     if a.ndim == 2:
         a = a[:, :, None]
     if a.ndim != 3 or a.shape[2] not in (1, 3, 4):
@@ -172,7 +164,7 @@ def pca_rgb(maps: Sequence[np.ndarray | torch.Tensor],
     Raises:
         ValueError: on mismatched shapes or feature dimensions.
     """
-    arrays = [_as_numpy(m) for m in maps]
+    arrays = [to_numpy(m) for m in maps]
     if valid is None:
         valid = [None] * len(arrays)
     if len(valid) != len(arrays):
@@ -192,7 +184,7 @@ def pca_rgb(maps: Sequence[np.ndarray | torch.Tensor],
         f = a.astype(np.float64).reshape(-1, a.shape[2])  # [H*W, D]
         m = np.isfinite(f).all(axis=1)
         if v is not None:
-            vm = _as_numpy(v)
+            vm = to_numpy(v)
             if vm.shape != a.shape[:2]:
                 raise ValueError(f"map {i}: valid mask shape {tuple(vm.shape)} does not match "
                                  f"the map's {tuple(a.shape[:2])}")
@@ -225,7 +217,7 @@ def pca_rgb(maps: Sequence[np.ndarray | torch.Tensor],
 
 def _xy_array(xy: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
     """Points as float64 ``[K, 2]``; raises ValueError on another shape."""
-    a = _as_numpy(xy).astype(np.float64)
+    a = to_numpy(xy).astype(np.float64)
     if a.size == 0:
         return a.reshape(0, 2)
     if a.ndim != 2 or a.shape[1] != 2:
@@ -341,7 +333,7 @@ def draw_matches(left: ImageLike, right: ImageLike, xy_left: np.ndarray | torch.
     if inliers is None:
         inl, known = np.ones(len(pl), bool), False
     else:
-        inl, known = _as_numpy(inliers).astype(bool).reshape(-1), True
+        inl, known = to_numpy(inliers).astype(bool).reshape(-1), True
         if len(inl) != len(pl):
             raise ValueError(f"inliers has {len(inl)} entries but there are {len(pl)} matches")
     h = max(a.shape[0], b.shape[0])

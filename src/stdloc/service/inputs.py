@@ -13,19 +13,18 @@ images are converted to RGB in [0, 1]; an alpha channel is dropped (not composit
 
 from __future__ import annotations
 
-import io
 import json
 import math
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 from stdloc.cameras import Camera, implausible_intrinsics
 from stdloc.data.intrinsics import parse_camera_line
 from stdloc.geometry import quat_to_rotmat
+from stdloc.imageio import open_unoriented, orient
 
 __all__ = ["ACCEPTED_FORMATS", "InputError", "decode_image", "parse_camera", "parse_prior"]
 
@@ -63,9 +62,7 @@ def decode_image(data: bytes, *, max_pixels: int, min_side: int = 8,
     if not data:
         raise InputError(400, "invalid_image", f"field {field!r} is an empty file")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            im = Image.open(io.BytesIO(data))
+        im = open_unoriented(data, bomb_check=False)
     except Image.DecompressionBombError as err:
         raise InputError(413, "image_too_large", f"field {field!r}: {err}") from err
     except (UnidentifiedImageError, OSError, ValueError) as err:
@@ -82,9 +79,7 @@ def decode_image(data: bytes, *, max_pixels: int, min_side: int = 8,
                              f"field {field!r} is {width}x{height} = {width * height} pixels; "
                              f"the limit is {max_pixels}")
         try:
-            im.load()
-            im = ImageOps.exif_transpose(im)
-            rgb = _to_rgb(im, field)
+            rgb = _to_rgb(orient(im), field)
         except InputError:
             raise
         except (OSError, ValueError, SyntaxError) as err:

@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from stdloc.features.base import match_feature_resolution
 from stdloc.gaussians import FeatureGaussians
 from stdloc.mapping.config import GaussianTrainConfig
-from stdloc.mapping.losses import feature_cosine, match_feature_resolution, psnr
+from stdloc.mapping.losses import feature_cosine, psnr
 from stdloc.mapping.views import TrainView
 from stdloc.render import render
 

@@ -20,11 +20,11 @@ import numpy as np
 from stdloc.data.frames import Scene, frames_sha256
 from stdloc.features import DenseExtractor
 from stdloc.gaussians import FeatureGaussians, save_ply
+from stdloc.hashing import file_sha256
 from stdloc.mapdir import (
     GAUSSIANS_PLY,
     MAP_JSON,
     STAGE_COMPLETE,
-    file_sha256,
     new_map_meta,
     read_map_json,
     save_map_json,

@@ -18,7 +18,6 @@ Ray is imported only when an engine is made; without it the error names the inst
 
 from __future__ import annotations
 
-import contextlib
 import logging
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -27,25 +26,13 @@ from typing import Any, TypeVar
 import torch
 
 from stdloc.data.frames import Frame
+from stdloc.threads import torch_threads
 
-__all__ = ["RayEngine", "RayOptions", "default_threads", "require_ray", "torch_threads"]
+__all__ = ["RayEngine", "RayOptions", "require_ray"]
 
 logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads (None or 0: unchanged), then restore
-    the previous number."""
-    old = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def require_ray() -> Any:
@@ -176,9 +163,3 @@ class RayEngine:
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
-
-
-def default_threads() -> int:
-    """The serial run's torch thread count here (what Ray tasks copy by default)."""
-    return max(1, torch.get_num_threads())
-
