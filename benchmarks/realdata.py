@@ -11,14 +11,6 @@ Scenes (``--scenes``, default all that are present):
 
 * ``temple-ring``, ``herz-jesus-p25``: ``../shared/realdata`` (``$STDLOC_REALDATA_DIR``);
   posed photos without points, so the map triangulates its initial points.
-* ``temple-ring-s1``: temple-ring's first session only (``templeR0001``-``templeR0031``: 25
-  mapping images, 6 queries, the same every-5th split), written under ``--work`` as a COLMAP
-  text dataset whose images link to the originals. The dataset's second session
-  (``templeR0032``-``templeR0047``) disagrees with the first by 180-370 px of epipolar error
-  for SIFT matches between overlapping views of the two sessions (0.1 px within the first,
-  about 1 px within the second; ``stdloc map`` reports it, see
-  :mod:`stdloc.mapping.pose_check`), so a map of all 47 images holds two copies of the
-  object and its second-session queries have no consistent ground truth.
 * ``object``: the synthetic object on white (:mod:`stdloc.data.synthetic_object`), written
   under ``--work``; Blender layout, white background.
 
@@ -31,55 +23,24 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from stdloc.atomic import atomic_write_text
 from stdloc.baselines import SiftPnPLocalizer, evaluate_sift_pnp
-from stdloc.data.colmap import write_colmap
 from stdloc.data.formats import load_dataset
 from stdloc.evaluate import evaluate_queries, write_evaluation, write_json
 from stdloc.localize import Localizer
 from stdloc.mapping.pipeline import build_map, get_map_preset
+from stdloc.paths import realdata_dir
 
 SCENES = {
     # name: (dataset folder relative to the realdata root or None, map longest edge)
     "temple-ring": ("temple-ring", 320),
-    "temple-ring-s1": ("temple-ring", 320),
     "herz-jesus-p25": ("herz-jesus-p25", 320),
     "object": (None, 160),
 }
-
-
-def _realdata_root() -> Path:
-    env = os.environ.get("STDLOC_REALDATA_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "realdata"
-
-
-#: Subsets of a real scene: name -> the image names kept (their splits stay as given).
-SUBSETS = {"temple-ring-s1": [f"templeR{i:04d}.png" for i in range(1, 32)]}
-
-
-def subset_dataset(src: Path, names: list[str], out: Path) -> Path:
-    """A COLMAP text dataset of ``src``'s images ``names`` (same poses, intrinsics, splits;
-    ``images`` links to ``src/images``), written to ``out``. -> ``out``"""
-    scene = load_dataset(src)
-    keep = set(names)
-    frames = [f for f in scene.frames if f.name in keep]
-    if len(frames) != len(keep):
-        raise ValueError(f"{src}: {len(keep) - len(frames)} of the subset's images are missing")
-    out.mkdir(parents=True, exist_ok=True)
-    write_colmap(out / "sparse" / "0", frames, text=True)
-    for split in ("train", "test"):
-        atomic_write_text(out / f"{split}.txt",
-                          "".join(f"{f.name}\n" for f in frames if f.split == split))
-    link = out / "images"
-    if not link.exists():
-        link.symlink_to(Path(frames[0].image_path).parent.resolve(), target_is_directory=True)
-    return out
 
 
 def _dataset(name: str, work: Path) -> Path | None:
@@ -88,11 +49,9 @@ def _dataset(name: str, work: Path) -> Path | None:
         from stdloc.data.synthetic_object import generate_object_scene
 
         return generate_object_scene(work / "object_data", progress=False)
-    path = _realdata_root() / sub
+    path = realdata_dir() / sub
     if not path.is_dir():
         return None
-    if name in SUBSETS:
-        return subset_dataset(path, SUBSETS[name], work / f"{name}_data")
     return path
 
 
@@ -178,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.scenes:
         data = _dataset(name, args.work)
         if data is None:
-            print(f"{name}: not found under {_realdata_root()}; skipped", file=sys.stderr)
+            print(f"{name}: not found under {realdata_dir()}; skipped", file=sys.stderr)
             continue
         records.append(run_scene(name, data, args.work, SCENES[name][1],
                                  presets.get(name, "cpu-quick")))

@@ -78,3 +78,26 @@ def queries(small_room: Path):
     from stdloc.data import load_dataset
 
     return load_dataset(small_room).split("test")
+
+
+@pytest.fixture(scope="session")
+def temple_ring() -> Path:
+    """The corrected real temple-ring scene of ../shared/realdata (read-only); skips with the
+    folder's name when it is absent."""
+    from stdloc.paths import realdata_dir
+
+    root = realdata_dir() / "temple-ring"
+    if not root.is_dir():
+        pytest.skip(f"real data not found: {root} (set STDLOC_REALDATA_DIR)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def temple_map(temple_ring: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A complete ``cpu-quick`` map of temple-ring's 38 mapping photos at 160 px (the
+    preset's resolution; about 3 min on two CPU cores), read-only."""
+    from stdloc.data import load_dataset
+    from stdloc.mapping.pipeline import build_map
+
+    out = tmp_path_factory.mktemp("temple_map") / "map"
+    return build_map(load_dataset(temple_ring), out, small_map_config(), progress=False)

@@ -31,6 +31,7 @@ from stdloc.localize.dense import (
     DENSE_PRESETS,
     DenseConfig,
     dense_matches,
+    move_evidence,
     refine_dense,
     subpixel_offsets,
     triangle_downsample,
@@ -38,8 +39,8 @@ from stdloc.localize.dense import (
 )
 from stdloc.localize.pnp import DENSE_RANSAC
 from stdloc.localize.timing import DENSE_TIMING_KEYS
-from stdloc.ops import as_batch
 from stdloc.render import render
+from stdloc.tensor_ops import as_batch
 
 FINE = 160
 # the threshold is rescaled from 640 to the fine resolution: 4 px at 640 is 1 px at 160
@@ -323,6 +324,46 @@ def test_refine_dense_uses_the_threshold_of_the_camera_resolution(
     assert seen == [(1.0, 2000), (3.0, None)]
 
 
+def test_a_move_without_evidence_ends_the_refinement(
+        field_scenes: dict[int, FieldScene], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A PnP pose that moves the matches beyond the threshold but explains no more of them
+    than the start pose is no refinement (the start pose is kept, with the reason)."""
+    s = field_scenes[0]
+    real = dense_module.estimate_absolute_pose
+
+    def wander(points2d, points3d, camera, config):  # a real PnP, then a pose 6 cm away
+        est = real(points2d, points3d, camera, config)
+        far = _perturb(est.w2c, 0.06, 0.0, seed=1)
+        return dataclasses.replace(est, w2c=far, num_inliers=len(points2d) // 2)
+
+    init = s.camera.w2c.copy()  # the true pose explains almost every match
+    honest = refine_dense(s.gaussians, s.query_features, s.camera, init, CONFIG)
+    assert honest.refined
+    # measured: the true pose explains 0.97 of the matches, the PnP pose moves them 0.05 px
+    it = honest.iterations[0]
+    assert it.start_support >= 0.8 * it.num_matches and it.num_inliers >= 0.8 * it.num_matches
+    monkeypatch.setattr(dense_module, "estimate_absolute_pose", wander)
+    res = refine_dense(s.gaussians, s.query_features, s.camera, init, CONFIG)
+    assert not res.refined and not res.success
+    np.testing.assert_array_equal(res.w2c, init)
+    assert "no evidence for the move" in res.reason and res.iterations[0].start_support > 3
+
+
+def test_move_evidence_counts_the_start_pose_support() -> None:
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    w2c = np.eye(4)
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(-1, 1, (200, 2)), rng.uniform(2, 4, 200)]  # [200, 3]
+    rendered, _ = project_points(xyz, K, w2c)
+    query = rendered + np.where(np.arange(200)[:, None] < 150, 0.3, 9.0)  # 150 fit the start
+    support, shift = move_evidence(query, rendered, xyz, K, w2c, 1.0)
+    assert support == 150 and shift == pytest.approx(0.0, abs=1e-9)
+    moved = w2c.copy()
+    moved[0, 3] = 0.2  # about 5-10 px to the right at these depths
+    support, shift = move_evidence(query, rendered, xyz, K, moved, 1.0)
+    assert support == 150 and 4.0 < shift < 11.0
+
+
 # ------------------------------------------------------------------------- building blocks
 
 
@@ -426,7 +467,7 @@ def test_triangle_downsample_equals_antialiased_interpolation(factor: int) -> No
 
 
 def test_tensor_helpers_as_batch_and_normalize_channels() -> None:
-    from stdloc.ops import normalize_channels
+    from stdloc.tensor_ops import normalize_channels
 
     hwd = torch.randn(12, 16, 8, generator=torch.Generator().manual_seed(0))
     x = hwd.permute(2, 0, 1)  # a channels-last [D, H, W] view

@@ -13,7 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
+from scipy.spatial.transform import Rotation
 
+from conftest import SMALL_ROOM
+from stdloc.cameras import Camera
 from stdloc.cli import main
 from stdloc.evaluate import Journal, evaluate_queries, write_evaluation
 from stdloc.geometry import perturb_pose, pose_errors, quat_to_rotmat
@@ -30,19 +34,27 @@ def test_tracking_refines_a_perturbed_prior(localizer: Localizer, queries) -> No
         assert res.success, res.reason
         assert res.timing_ms["detector"] == 0.0 and res.timing_ms["sparse_pnp"] == 0.0
         errors.append(pose_errors(res.w2c, frame.camera.w2c))
-        # the answer is the refined pose, not the prior
+        # the answer is the refined pose, not the prior, and it is closer to the truth
         assert pose_errors(res.w2c, prior)[1] > 0.01
+        # each pose beats its 5 cm / 3 deg prior: measured at most 1.64 cm / 0.58 deg over
+        # the 20 queries (one map), medians 0.87-1.02 cm over three rounding variants
+        assert errors[-1][1] < 0.5 * 0.05 and errors[-1][0] < 1.5, errors[-1]
         assert res.to_dict()["sparse"] is None and res.to_dict()["mode"] == "tracking"
     rot, trans = np.median(np.asarray(errors), axis=0)
+    # measured medians 0.87-1.02 cm / 0.245-0.288 deg (benchmarks/rounding_spread.py)
     assert trans < 0.02 and rot < 1.0, (trans, rot)
 
 
-def test_tracking_from_a_wrong_prior_fails_without_a_pose(localizer: Localizer, queries
-                                                          ) -> None:
+@pytest.mark.parametrize("prior", ["facing away", "outside the room"])
+def test_tracking_from_a_prior_the_map_cannot_refine_fails(localizer: Localizer, queries,
+                                                           prior: str) -> None:
     frame = queries[0]
-    flipped = frame.camera.w2c.copy()
-    flipped[:3, :3] = flipped[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # facing away
-    res = localizer.localize(frame.image_path, frame.camera, prior_w2c=flipped)
+    wrong = frame.camera.w2c.copy()
+    if prior == "facing away":
+        wrong[:3, :3] = wrong[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
+    else:  # 20 m back along the optical axis: the room is a speck behind its own walls
+        wrong[2, 3] += 20.0
+    res = localizer.localize(frame.image_path, frame.camera, prior_w2c=wrong)
     assert not res.success and res.w2c is None
     assert res.reason.startswith(("tracking:", "verification:")), res.reason
 
@@ -58,33 +70,60 @@ def test_tracking_input_errors(small_map: Path, localizer: Localizer, queries) -
         sparse_only.localize(frame.image_path, frame.camera, prior_w2c=frame.camera.w2c)
 
 
+def _walk(camera: Camera, steps: int, step_m: float, step_deg: float) -> list[Camera]:
+    """``camera`` walking sideways by ``step_m`` and turning by ``step_deg`` per frame."""
+    out = []
+    for k in range(steps):
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_euler("y", k * step_deg, degrees=True).as_matrix()
+        delta[0, 3] = k * step_m
+        out.append(camera.with_pose(np.linalg.inv(camera.c2w @ delta)))
+    return out
+
+
 def test_cli_track_and_visloc_poses(small_map: Path, queries, tmp_path: Path,
                                     caplog: pytest.LogCaptureFixture) -> None:
+    """``--track`` on a short walk rendered from the room (1.5 cm and 0.5 deg per frame): each
+    frame's prior is the previous frame's result, and every tracked pose is closer to the
+    truth than its prior."""
+    from stdloc.data.synthetic import render_view
     from stdloc.geometry import rotmat_to_quat
 
-    frames = queries[:3]
-    c = frames[0].camera
-    gt = c.w2c
-    prior = perturb_pose(gt, 0.03, 2.0, np.random.default_rng(1))
+    cams = _walk(queries[0].camera, 3, 0.015, 0.5)
+    paths = []
+    for k, cam in enumerate(cams):
+        rgb, _ = render_view(cam, SMALL_ROOM)
+        paths.append(tmp_path / f"walk{k}.png")
+        Image.fromarray(np.round(rgb * 255.0).astype(np.uint8)).save(paths[-1])
+    c = cams[0]
+    prior = perturb_pose(c.w2c, 0.03, 2.0, np.random.default_rng(1))
     q, t = rotmat_to_quat(prior[:3, :3]), prior[:3, 3]
     poses = tmp_path / "poses.txt"
-    rc = main(["localize", str(small_map), *(str(f.image_path) for f in frames),
+    rc = main(["localize", str(small_map), *map(str, paths),
                "--intrinsics", f"{c.fx},{c.fy},{c.cx},{c.cy}", "--prior",
                ",".join(f"{v:.12g}" for v in (*q, *t)), "--track", "--poses", str(poses),
                "--output", str(tmp_path / "out.json")])
     assert rc == 0
     out = json.loads((tmp_path / "out.json").read_text())
-    assert all(r["mode"] == "tracking" for r in out.values())
+    assert all(r["mode"] == "tracking" and r["success"] for r in out.values())
     lines = poses.read_text().splitlines()
-    assert [ln.split()[0] for ln in lines] == [Path(f.image_path).name for f in frames]
-    for line, frame in zip(lines, frames, strict=True):
+    assert [ln.split()[0] for ln in lines] == [p.name for p in paths]
+    previous = prior
+    for line, cam in zip(lines, cams, strict=True):
         v = [float(x) for x in line.split()[1:]]
         w2c = np.eye(4)
         w2c[:3, :3] = quat_to_rotmat(np.asarray(v[:4]))
         w2c[:3, 3] = v[4:]
-        rot, trans = pose_errors(w2c, frame.camera.w2c)
-        assert trans < 0.03 and rot < 1.5
-    assert main(["localize", str(small_map), str(frames[0].image_path), "--intrinsics",
+        rot, trans = pose_errors(w2c, cam.w2c)
+        prior_rot, prior_trans = pose_errors(previous, cam.w2c)
+        # measured on three rounding variants (benchmarks/rounding_spread.py): the tracked
+        # translation error is 0.29-0.44 of the prior's (0.79-1.15 cm from 1.96-3.00 cm);
+        # rotation reaches the map's floor (0.13-0.38 deg) from 2 deg, and stays there
+        assert trans < 0.6 * prior_trans, (trans, prior_trans)
+        rot_bound = min(prior_rot, 1.0) if prior_rot > 1.0 else 0.7
+        assert rot < rot_bound, (rot, prior_rot)
+        previous = w2c
+    assert main(["localize", str(small_map), str(paths[0]), "--intrinsics",
                  f"{c.fx},{c.fy},{c.cx},{c.cy}", "--track"]) == 2
     assert "--track needs --prior (the first image's pose prior)" in caplog.text
 

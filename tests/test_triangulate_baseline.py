@@ -7,9 +7,10 @@ texture at the demo's 160x120). Measured on two CPU cores (the thresholds keep a
 * 4,149 points, mean reprojection error 0.13 px, median distance to the room's true surfaces
   1.9 mm (90 %: 9.8 mm);
 * the baseline localizes all 6 queries: median 1.3 mm / 0.057 deg, worst 2.1 mm / 0.062 deg;
-* temple-ring (real, 38 mapping images, about 15 s): 10.8k points, 90.6 % inside the README's
-  box expanded by 1 cm (97.9 % by 3 cm; most of the rest lie 1-4 cm under the temple's base,
-  on what it stands on).
+* temple-ring (real, 38 mapping images, about 15 s): 9.9k points, 98.7 % inside the
+  README's box expanded by 1 cm (99.1 % by 3 cm; most of the rest lie 1-4 cm under the
+  temple's base, on what it stands on); one group of 38 agreeing images. With its upper half
+  (templeR0032-0047) rotated by 180 degrees, the pose check names those 13 mapping images.
 
 The whole file runs in about a minute.
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -39,6 +39,7 @@ from stdloc.mapping.triangulate import (
     select_pairs,
     triangulate_frames,
 )
+from stdloc.paths import realdata_dir
 
 ROOM = SyntheticConfig(seed=0, width=320, height=240, num_train=24, num_test=6,
                        num_points=5000)
@@ -46,11 +47,6 @@ ROOM = SyntheticConfig(seed=0, width=320, height=240, num_train=24, num_test=6,
 #: temple-ring's tight bounding box (../shared/realdata/README.md), metres
 TEMPLE_BOX = (np.array([-0.023121, -0.038009, -0.091940]),
               np.array([0.078626, 0.121636, -0.017395]))
-
-
-def _realdata_dir() -> Path:
-    env = os.environ.get("STDLOC_REALDATA_DIR", "").strip()
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
 
 @pytest.fixture(scope="module")
@@ -214,6 +210,20 @@ def _moved(frame: Frame, degrees: float, shift: np.ndarray) -> Frame:
                  frame.split)
 
 
+def test_rotate_pixels_round_trips_and_keeps_the_image() -> None:
+    from stdloc.mapping.pose_check import rotate_pixels
+
+    xy = np.random.default_rng(0).uniform([0, 0], [320, 240], size=(50, 2))
+    for degrees in (90, 180, 270):
+        back = rotate_pixels(rotate_pixels(xy, 320, 240, degrees),
+                             *((240, 320) if degrees % 180 else (320, 240)), 360 - degrees)
+        np.testing.assert_allclose(back, xy, atol=1e-12)
+    # the top-left corner goes to the top-right corner of the image turned clockwise
+    np.testing.assert_allclose(rotate_pixels(np.zeros((1, 2)), 320, 240, 90), [[240, 0]])
+    with pytest.raises(ValueError, match="0, 90, 180 or 270"):
+        rotate_pixels(xy, 320, 240, 45)
+
+
 def test_poses_that_contradict_the_images_are_reported(room, tmp_path: Path, caplog) -> None:
     # a second "session": the last 12 frames' poses off by 15 degrees and 20 cm (temple-ring's
     # second session is off by 180-370 px; smaller errors hide along some pairs' epipolar
@@ -337,13 +347,22 @@ def test_blank_and_noise_images_fail_with_a_reason(baseline: SiftPnPLocalizer, r
 # -- real data --------------------------------------------------------------------------------
 
 
-def test_temple_ring_points_lie_in_the_object_box(tmp_path: Path) -> None:
-    root = _realdata_dir() / "temple-ring"
+def _temple_ring() -> Path:
+    root = realdata_dir() / "temple-ring"
     if not root.is_dir():
         pytest.skip(f"real data not found: {root} (set STDLOC_REALDATA_DIR)")
+    return root
+
+
+def _is_upper_half(name: str) -> bool:
+    """The gantry's positive-latitude images, templeR0032-0047."""
+    return int(name[len("templeR"):-len(".png")]) > 31
+
+
+def test_temple_ring_points_lie_in_the_object_box(tmp_path: Path) -> None:
     from stdloc.data import load_dataset
 
-    train = load_dataset(root).split("train")
+    train = load_dataset(_temple_ring()).split("train")
     assert len(train) == 38
     result = triangulate_frames(train, tmp_path, TriangulationConfig(), progress=False)
     xyz = result.points.xyz
@@ -352,19 +371,45 @@ def test_temple_ring_points_lie_in_the_object_box(tmp_path: Path) -> None:
     def inside(margin: float) -> float:
         return float(((xyz >= lo - margin) & (xyz <= hi + margin)).all(axis=1).mean())
 
-    assert len(xyz) > 3000  # measured 10.8k
-    assert inside(0.01) >= 0.88  # measured 0.906
-    assert inside(0.03) >= 0.95  # measured 0.979
-    assert result.stats["mean_reprojection_error_px"] < 1.0  # measured 0.56
-    # the dataset's two capture sessions (images 1-31 and 32-47) disagree: measured 29 pairs
-    # across them with matches 180-370 px off the poses' epipolar lines, none within one
+    assert len(xyz) > 8000  # measured 9,890
+    assert inside(0.01) >= 0.95  # measured 0.987
+    assert inside(0.03) >= 0.97  # measured 0.991
+    assert result.stats["mean_reprojection_error_px"] < 0.6  # measured 0.37
+    # the corrected images agree with their poses: one group, no pair contradicts them
     check = result.stats["pose_check"]
-    session = {f.name: int(f.name[len("templeR"):-len(".png")]) > 31 for f in train}
-    assert check["num_inconsistent_pairs"] >= 15
-    assert all({session[n] for n in p["images"]} == {False, True}
-               for p in check["inconsistent_pairs"])
-    assert sorted(check["groups"][0]) == sorted(n for n, s in session.items() if not s)
-    assert all(session[n] for g in check["groups"][1:] for n in g)
+    assert check["num_inconsistent_pairs"] == 0 and check["rotated_images"] == {}
+    assert check["group_sizes"] == [38] and check["groups"] == []
+
+
+def test_temple_ring_rotated_images_are_named_with_their_rotation(tmp_path: Path,
+                                                                   caplog) -> None:
+    """The defect the first copy of temple-ring had: its upper half stored rotated by 180
+    degrees with right poses. The pose check names exactly those images and the rotation."""
+    from PIL import Image
+
+    from stdloc.data import load_dataset
+
+    src = _temple_ring()
+    copy = tmp_path / "temple-ring"
+    (copy / "images").mkdir(parents=True)
+    for name in ("sparse", "train.txt", "test.txt"):
+        (copy / name).symlink_to(src / name)
+    for image in sorted((src / "images").iterdir()):
+        if _is_upper_half(image.name):
+            Image.open(image).rotate(180).save(copy / "images" / image.name)
+        else:
+            (copy / "images" / image.name).symlink_to(image)
+    train = load_dataset(copy).split("train")
+    with caplog.at_level("WARNING", logger="stdloc.mapping.pose_check"):
+        result = triangulate_frames(train, tmp_path / "work", TriangulationConfig(),
+                                    progress=False)
+    check = result.stats["pose_check"]
+    rotated = sorted(f.name for f in train if _is_upper_half(f.name))
+    assert len(rotated) == 13
+    assert check["num_inconsistent_pairs"] >= 10  # measured 29
+    assert check["rotated_images"] == dict.fromkeys(rotated, 180)
+    assert "fit their poses once rotated by 180 degrees clockwise" in caplog.text
+    assert rotated[0] in caplog.text
 
 
 # -- wired into stdloc map / stdloc evaluate ------------------------------------------------------

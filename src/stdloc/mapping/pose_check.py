@@ -23,33 +23,48 @@ contradiction is repeated texture (the synthetic room's procedural walls give pa
 them: the poses of each group agree among themselves but not across, which
 :func:`log_pose_check` reports with the images of each group.
 
-Measured (temple-ring, 38 mapping images, ``benchmarks/realdata.py``): pairs within its first
-session (``templeR0001``-``0031``) fit the poses at a median of 0.1 px, within its second
-(``templeR0032``-``0047``) at about 1 px, and 29 pairs across the sessions at a median of
-180-370 px while an estimated geometry explains 77-99 % of their matches: groups of 25, 11
-and 2 images (the last two are the second session, which no agreeing pair joins).
+**Rotated images.** The most common cause in practice is an image stored rotated by a
+multiple of 90 degrees while its pose is right (EXIF orientation lost in a conversion, a
+camera mounted upside down). For every inconsistent pair, each side's keypoints are rotated
+by 90, 180 and 270 degrees (:func:`rotate_pixels`; the given intrinsics and pose are taken to
+describe the upright image) and checked against the given poses again; when one rotation of
+one side makes the matches fit, the pair names that frame and rotation
+(:attr:`PairCheck.rotation`), and :func:`rotated_frames` collects the votes per frame.
+The warning then names the images and the rotation that corrects them.
+
+Measured (``tests/test_triangulate_baseline.py``): temple-ring's 38 mapping images (as
+corrected in ``../shared/realdata``) form one group with no inconsistent pair; with its
+positive-latitude images ``templeR0032``-``0047`` rotated by 180 degrees in a copy (the
+defect the first copy of the data had) the check reports the rotated mapping images, each
+corrected by 180 degrees.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pycolmap
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from stdloc.cameras import Camera
 from stdloc.mapping.sift import epipolar_distances
 
-__all__ = ["PairCheck", "PoseCheck", "check_pair", "log_pose_check", "pose_groups",
-           "summarize_pose_check"]
+__all__ = ["ROTATIONS", "PairCheck", "PoseCheck", "check_pair", "log_pose_check", "pose_groups",
+           "rotate_pixels", "rotated_frames", "summarize_pose_check"]
 
 logger = logging.getLogger(__name__)
 
 #: A pair is checked when fewer than this share of its matches fit the given poses.
 CHECK_BELOW_RATIO = 0.5
+
+#: Image rotations (degrees, clockwise) tried on the frames of an inconsistent pair.
+ROTATIONS = (90, 180, 270)
 
 
 @dataclass(frozen=True)
@@ -64,6 +79,9 @@ class PairCheck:
             model was found or the pair was not estimated).
         median_epipolar_px: median distance of the matches to the poses' epipolar lines.
         inconsistent: the matches fit a geometry that the given poses contradict.
+        rotation: for an inconsistent pair, ``(frame index, degrees)`` when rotating that
+            frame's image clockwise by ``degrees`` makes at least :data:`CHECK_BELOW_RATIO`
+            of the matches fit the poses (the best such rotation), else None.
     """
 
     i: int
@@ -73,6 +91,7 @@ class PairCheck:
     model_inliers: int
     median_epipolar_px: float
     inconsistent: bool
+    rotation: tuple[int, int] | None = None
 
     @property
     def estimated(self) -> bool:
@@ -126,6 +145,37 @@ def _pinhole(cam: Camera) -> pycolmap.Camera:
                            params=[cam.fx, cam.fy, cam.cx, cam.cy])
 
 
+def rotate_pixels(xy: np.ndarray, width: int, height: int, degrees: int) -> np.ndarray:
+    """Pixels of a ``width`` x ``height`` image after rotating the image clockwise by
+    ``degrees`` (0, 90, 180 or 270; centres at +0.5 stay at +0.5). # [K, 2] -> # [K, 2]"""
+    x, y = xy[:, 0], xy[:, 1]
+    if degrees == 0:
+        return xy
+    if degrees == 90:
+        return np.stack([height - y, x], axis=1)
+    if degrees == 180:
+        return np.stack([width - x, height - y], axis=1)
+    if degrees == 270:
+        return np.stack([y, width - x], axis=1)
+    raise ValueError(f"rotate_pixels: degrees must be 0, 90, 180 or 270, got {degrees}")
+
+
+def _rotation_fix(i: int, j: int, cam1: Camera, cam2: Camera, xy1: np.ndarray,
+                  xy2: np.ndarray, max_error_px: float) -> tuple[int, int] | None:
+    """``(frame, degrees)``: the rotation of one side that makes the most matches fit the
+    poses, when it makes at least :data:`CHECK_BELOW_RATIO` of them fit; else None."""
+    best, best_fit = None, CHECK_BELOW_RATIO * len(xy1)
+    for degrees in ROTATIONS:
+        for frame, rotated in ((i, 0), (j, 1)):
+            xy = [xy1, xy2]
+            cam = (cam1, cam2)[rotated]
+            xy[rotated] = rotate_pixels(xy[rotated], cam.width, cam.height, degrees)
+            fit = int((epipolar_distances(cam1, cam2, xy[0], xy[1]) <= max_error_px).sum())
+            if fit >= best_fit:
+                best, best_fit = (frame, degrees), fit
+    return best
+
+
 def check_pair(i: int, j: int, cam1: Camera, cam2: Camera, xy1: np.ndarray, xy2: np.ndarray,
                max_error_px: float, *, dist: np.ndarray | None = None, min_matches: int = 30,
                min_model_ratio: float = 0.5, max_pose_ratio: float = 0.5,
@@ -150,27 +200,52 @@ def check_pair(i: int, j: int, cam1: Camera, cam2: Camera, xy1: np.ndarray, xy2:
             model_inliers = int(np.asarray(est["inlier_mask"]).sum())
     inconsistent = (model_inliers >= max(min_matches, min_model_ratio * k)
                     and pose_inliers < max_pose_ratio * model_inliers)
-    return PairCheck(i, j, k, pose_inliers, model_inliers, median, inconsistent)
+    rotation = (_rotation_fix(i, j, cam1, cam2, xy1, xy2, max_error_px) if inconsistent
+                else None)
+    return PairCheck(i, j, k, pose_inliers, model_inliers, median, inconsistent, rotation)
 
 
 def pose_groups(num_frames: int, verified: Sequence[tuple[int, int]]) -> list[list[int]]:
     """Connected components of the frames over the ``verified`` pairs (pairs whose matches
     fit the poses, :meth:`PairCheck.agrees`), largest first; frames in no pair are left
     out."""
-    parent = list(range(num_frames))
-
-    def root(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for i, j in verified:
-        parent[root(i)] = root(j)
+    if not verified:
+        return []
+    ij = np.asarray(verified, dtype=np.int64).reshape(-1, 2)  # [P, 2]
+    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(num_frames,) * 2)
+    _, label = connected_components(graph, directed=False)
     members: dict[int, list[int]] = {}
-    for a in sorted({x for pair in verified for x in pair}):
-        members.setdefault(root(a), []).append(a)
+    for a in sorted(set(ij.ravel().tolist())):
+        members.setdefault(int(label[a]), []).append(a)
     return sorted(members.values(), key=lambda g: (-len(g), g[0]))
+
+
+def rotated_frames(check: PoseCheck) -> dict[int, int]:
+    """Frames whose image, rotated clockwise by the given degrees, fits its poses.
+
+    A frame is named when a rotation fixes at least half of its inconsistent pairs
+    (:attr:`PairCheck.rotation`; the rotation most of them name). Images rotated alike agree
+    with one another and form a group of their own, and a group's members without a pair
+    into another group get no vote: a group of which at least half the members are named
+    with one rotation, and none with another, is named whole.
+    """
+    votes: dict[int, Counter[int]] = {}
+    pairs_of: Counter[int] = Counter()
+    for p in check.inconsistent_pairs:
+        pairs_of.update((p.i, p.j))
+        if p.rotation is not None:
+            frame, degrees = p.rotation
+            votes.setdefault(frame, Counter())[degrees] += 1
+    out = {}
+    for frame, counts in sorted(votes.items()):
+        degrees, n = counts.most_common(1)[0]
+        if 2 * n >= pairs_of[frame]:
+            out[frame] = degrees
+    for group in check.groups:
+        named = {out[i] for i in group if i in out}
+        if len(named) == 1 and 2 * sum(i in out for i in group) >= len(group):
+            out.update(dict.fromkeys(group, named.pop()))
+    return dict(sorted(out.items()))
 
 
 def summarize_pose_check(check: PoseCheck, names: Sequence[str]) -> dict[str, Any]:
@@ -186,6 +261,8 @@ def summarize_pose_check(check: PoseCheck, names: Sequence[str]) -> dict[str, An
              "pose_inliers": p.pose_inliers, "model_inliers": p.model_inliers,
              "median_epipolar_px": round(p.median_epipolar_px, 2)} for p in bad],
         "group_sizes": [len(g) for g in check.groups],
+        # frames that fit their poses once their image is rotated clockwise by these degrees
+        "rotated_images": {names[i]: d for i, d in rotated_frames(check).items()},
         # the members only when the poses split the frames (one group: all verified frames)
         "groups": ([[names[i] for i in g] for g in check.groups]
                    if len(check.groups) > 1 else []),
@@ -218,3 +295,11 @@ def log_pose_check(check: PoseCheck, names: Sequence[str]) -> None:
         "once; map one group (e.g. through the split lists) or correct the poses.",
         len(bad), names[worst.i], names[worst.j], worst.model_inliers, worst.num_matches,
         worst.pose_inliers, median, len(check.groups), groups)
+    rotated = rotated_frames(check)
+    for degrees in sorted(set(rotated.values())):
+        frames = [names[i] for i, d in rotated.items() if d == degrees]
+        logger.warning(
+            "%s fit their poses once rotated by %d degrees clockwise: the image files are "
+            "stored rotated (EXIF orientation lost in a conversion, or a camera mounted %s); "
+            "rotate them, or correct the orientation where the images were exported.",
+            _span(frames), degrees, "upside down" if degrees == 180 else "sideways")
