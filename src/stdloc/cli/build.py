@@ -3,8 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import sys
 from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 from stdloc.cli.common import (
     add_dataset_args,
@@ -16,7 +24,7 @@ from stdloc.cli.common import (
     synthetic_config,
 )
 
-__all__ = ["register"]
+__all__ = ["map_settings", "register"]
 
 log = logging.getLogger("stdloc")
 
@@ -64,6 +72,16 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--background", default=None,
                    help="training background r,g,b in [0, 1] (default: the dataset's, e.g. "
                         "white for Blender RGBA; else black)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
+                   help="mapping settings from a TOML file with the keys of a bench recipe's "
+                        "[scenes.map] (preset, longest_edge, init, background, [gaussians], "
+                        "[landmarks], [detector])")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="one mapping setting, repeatable, over --config: a Gaussian-stage "
+                        "field (steps=3000, densify_until=2000), a stage's field "
+                        "(detector.steps=200, landmarks.num_anchors=4096) or a top-level key "
+                        "(longest_edge=320); values are TOML (true, 1e-3, \"alike-n\", "
+                        "[0, 0, 0]; bare words are strings)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument("--force", action="store_true",
                    help="rebuild from scratch: remove the map files in MAP_DIR first (needed "
@@ -73,18 +91,70 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_map)
 
 
-def _run_map(args: argparse.Namespace) -> int:
-    from stdloc.mapping.pipeline import STAGES, build_map, get_map_preset
+def _toml_value(text: str) -> Any:
+    """A ``--set`` value as TOML (numbers, booleans, strings, arrays); a bare word that is
+    no TOML value is the string itself."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
 
-    overrides: dict = {} if args.longest_edge is None else {"longest_edge": args.longest_edge}
+
+def map_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The mapping-settings table of ``stdloc map``'s flags: ``--preset``, then ``--config``,
+    then each ``--set``, then ``--longest-edge`` / ``--init`` / ``--background``.
+
+    Raises:
+        ValueError: a ``--set`` without ``=``, an unreadable ``--config``, or a key that no
+            stage has (checked by :func:`~stdloc.mapping.pipeline.map_config_from_table`).
+    """
+    from stdloc.mapping.config import GaussianTrainConfig
+    from stdloc.mapping.pipeline import MAP_TABLE_KEYS
+
+    table: dict[str, Any] = {"preset": args.preset}
+    if args.config is not None:
+        try:
+            loaded = tomllib.loads(args.config.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"--config {args.config}: {err}") from None
+        table.update({k: dict(v) if isinstance(v, dict) else v for k, v in loaded.items()})
+    gaussian_fields = {f.name for f in dataclasses.fields(GaussianTrainConfig)}
+    for item in args.set:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE (e.g. steps=3000)")
+        stage, dot, field = key.partition(".")
+        if dot:
+            table.setdefault(stage, {})[field] = _toml_value(text.strip())
+        elif key in MAP_TABLE_KEYS:
+            table[key] = _toml_value(text.strip())
+        elif key not in gaussian_fields:
+            raise ValueError(f"--set {key}: no such mapping setting; expected a Gaussian-stage "
+                             f"field ({', '.join(sorted(gaussian_fields))}), one of "
+                             f"{', '.join(MAP_TABLE_KEYS)}, or STAGE.FIELD (e.g. "
+                             "detector.steps)")
+        else:
+            table.setdefault("gaussians", {})[key] = _toml_value(text.strip())
+    if args.longest_edge is not None:
+        table["longest_edge"] = args.longest_edge
     if args.init is not None:
-        overrides["init"] = args.init
+        table["init"] = args.init
     if args.background is not None:
-        overrides["background"] = parse_floats(args.background, 3, "--background")
-    config = get_map_preset(args.preset, **overrides)
+        table["background"] = list(parse_floats(args.background, 3, "--background"))
+    return table
+
+
+def _run_map(args: argparse.Namespace) -> int:
+    from stdloc.mapping.pipeline import STAGES, build_map, map_config_from_table
+
+    settings = map_settings(args)
+    config = map_config_from_table(settings)
+    log.info("mapping settings: %s", settings)
     stages = STAGES if args.stage == "all" else STAGES[:STAGES.index(args.stage) + 1]
     build_map(scene_from_args(args), args.map_dir, config, stages=stages,
-              progress=not args.no_progress, force=args.force, device=device_from_args(args))
+              progress=not args.no_progress, force=args.force, device=device_from_args(args),
+              settings=settings)
     print(f"map written to {args.map_dir} (stages: {', '.join(stages)})")
     return 0
 
