@@ -180,9 +180,10 @@ def test_results_equal_the_in_process_localizer(server: str, localizer, queries)
         for frame in queries[:3]:
             remote = client.localize(frame.image_path, frame.camera)
             local = localizer.localize(frame.image_path, frame.camera)
-            assert remote.success == local.success, (remote.reason, local.reason)
-            if local.success:
-                assert np.allclose(remote.w2c, local.w2c, atol=1e-6)
+            # the demo room's first queries localize (dense 0.4-1.7 cm, every rounding
+            # variant of benchmarks/rounding_spread.py): a service that fails them all fails
+            assert local.success and remote.success, (remote.reason, local.reason)
+            np.testing.assert_allclose(remote.w2c, local.w2c, atol=1e-6)
             assert remote.raw["num_inliers"] == local.num_inliers
 
 
@@ -282,13 +283,15 @@ def test_bad_input_table(server: str, query, localizer) -> None:
             assert http.get("/healthz").status_code == 200, f"server down after {name!r}"
         assert not failures, "\n".join(failures)
         metrics = http.get("/metrics", headers={"X-API-Key": API_KEY}).text
-        assert 'stdloc_requests_total{endpoint="localize",status="422"}' in metrics
+        assert ('stdloc_requests_total{endpoint="/v1/maps/{name}/localize",status="422"}'
+                in metrics)
         assert "stdloc_stage_seconds_bucket" in metrics and "stdloc_queue_depth" in metrics
         assert 'status="500"' not in metrics
     with Client(server, api_key=API_KEY) as client:  # and the next good request still works
         remote = client.localize(path, cam)
         local = localizer.localize(path, cam)
-        assert remote.success == local.success
+        assert remote.success and local.success, (remote.reason, local.reason)
+        np.testing.assert_allclose(remote.w2c, local.w2c, atol=1e-6)
         with pytest.raises(ServiceError) as err:
             client.localize(path, cam, map_name="nope")
         assert err.value.status == 404 and err.value.code == "unknown_map"
@@ -306,3 +309,38 @@ def test_tracking_mode_through_the_service(server: str, queries) -> None:
     rot, trans = pose_errors(res.w2c, frame.camera.w2c)
     assert trans < 0.03 and rot < 1.5
     assert res.timing_ms["sparse_pnp"] == 0.0
+
+
+def test_metrics_are_labelled_by_route_and_localizer_input_errors_are_4xx(
+        small_map: Path, queries) -> None:
+    """1,000 random paths create no new metric series (labels are route templates), and an
+    input the localizer refuses (a tracking prior on a map served with zero dense
+    iterations) is a 422, not a 500."""
+    import dataclasses
+
+    from fastapi.testclient import TestClient
+
+    from stdloc.localize import Localizer, LocalizerConfig
+    from stdloc.service.app import ServiceConfig, create_app
+
+    config = LocalizerConfig()
+    loc = Localizer.from_map(small_map, dataclasses.replace(
+        config, dense=dataclasses.replace(config.dense, iterations=0)))
+    app = create_app({"room": loc}, ServiceConfig(api_key=API_KEY))
+    rng = np.random.default_rng(0)
+    auth = {"X-API-Key": API_KEY}
+    with TestClient(app) as http:
+        for i in range(1000):
+            path = "/" + "/".join(f"{rng.integers(1 << 30):x}" for _ in range(1 + i % 3))
+            assert http.get(path, headers=auth if i % 2 else {}).status_code in (401, 404)
+        frame = queries[0]
+        fields = {"intrinsics": _intr(frame.camera),
+                  "prior_w2c": json.dumps(frame.camera.w2c.tolist())}
+        r = http.post("/v1/maps/room/localize", headers=auth, data=fields,
+                      files={"image": ("q.png", Path(frame.image_path).read_bytes())})
+        assert r.status_code == 422 and "dense stage" in r.json()["error"]["message"], r.text
+        metrics = http.get("/metrics", headers=auth).text
+    endpoints = {line.split('endpoint="')[1].split('"')[0] for line in metrics.splitlines()
+                 if line.startswith("stdloc_requests_total{")}
+    assert endpoints == {"<unmatched>", "/v1/maps/{name}/localize"}, endpoints
+    assert 'stdloc_requests_total{endpoint="<unmatched>",status="404"} 500.0' in metrics

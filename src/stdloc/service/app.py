@@ -50,8 +50,9 @@ from prometheus_client import (
 )
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
-from stdloc.evaluate import jsonable
+from stdloc.jsonio import jsonable
 from stdloc.localize import Localizer
 from stdloc.localize.localizer import TIMING_KEYS
 from stdloc.service.inputs import InputError, decode_image, parse_camera, parse_prior
@@ -97,6 +98,20 @@ class ServiceConfig:
         if not self.request_timeout_s > 0:
             raise ValueError(f"ServiceConfig.request_timeout_s must be > 0, got "
                              f"{self.request_timeout_s}")
+
+
+#: The metrics label of a request whose path matches no route.
+UNMATCHED_ROUTE = "<unmatched>"
+
+
+def _route_template(app: FastAPI, scope: Mapping[str, Any]) -> str:
+    """The template of the route ``scope`` matches (``/v1/maps/{name}/localize``), or
+    :data:`UNMATCHED_ROUTE`: a bounded set of metric labels."""
+    for route in app.router.routes:
+        match, _ = route.matches(scope)
+        if match == Match.FULL:
+            return getattr(route, "path", UNMATCHED_ROUTE)
+    return UNMATCHED_ROUTE
 
 
 def _error(status: int, code: str, message: str,
@@ -257,7 +272,8 @@ def create_app(localizers: Mapping[str, Localizer],
     async def count_and_authorize(request: Request, call_next: Any) -> Response:
         t0 = time.perf_counter()
         route = request.url.path
-        endpoint = ("localize" if route.endswith("/localize") else route.strip("/") or "root")
+        # labelled by route template, never by the raw path: a caller cannot create series
+        endpoint = _route_template(app, request.scope)
         if route != "/healthz" and not authorized(request):
             response: Response = _error(401, "unauthorized",
                                         "missing or wrong API key (send 'Authorization: Bearer "
@@ -304,7 +320,10 @@ def create_app(localizers: Mapping[str, Localizer],
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
     def run_localize(name: str, image: Any, camera: Any, prior: Any) -> dict[str, Any]:
-        result = maps[name].localize(image, camera, prior_w2c=prior)
+        try:
+            result = maps[name].localize(image, camera, prior_w2c=prior)
+        except ValueError as err:  # Localizer.localize's documented input errors
+            raise InputError(422, "invalid_request", str(err)) from err
         for stage in TIMING_KEYS:
             if stage != "total" and result.timing_ms.get(stage, 0.0) > 0:
                 metrics.stages.labels(stage).observe(result.timing_ms[stage] / 1e3)
