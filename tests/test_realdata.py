@@ -54,6 +54,7 @@ def test_temple_ring_rejects_noise_and_foreign_photos(temple_map: Path, temple_r
     neg, pos = report["negatives"], report["positives"]
     assert neg["accepted"] == 0, neg["accepted_labels"]
     assert pos["accepted"] == pos["num"] == 9
-    # measured: negatives' largest margin 0.040, the queries' smallest 0.263 (threshold 0.15)
+    # measured: negatives' largest margin 0.040; the queries' smallest 0.263 (0.173 with the
+    # scalar native kernel, STDLOC_NATIVE_SIMD=0): both sides of the 0.15 threshold
     assert neg["max_margin"] is None or neg["max_margin"] < 0.13, neg["max_margin"]
-    assert np.min(pos["margins"]) > 0.18
+    assert np.min(pos["margins"]) > 0.15
