@@ -14,6 +14,9 @@ pose matched its own request's expected pose, the server's RSS before the run, a
 
     python benchmarks/serve_load.py --map stdloc_demo/map --data stdloc_demo/room \\
         --runs 1:100 4:200 16:400 --json outputs/serve_load.json
+
+With ``--ray N [N ...]`` the same runs go to ``stdloc serve --ray --replicas N`` (a local Ray
+instance), once per replica count, side by side in one table.
 """
 
 from __future__ import annotations
@@ -126,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", nargs="+", default=["1:100", "4:200", "16:400"],
                    help="CLIENTS:REQUESTS per run (default 1:100 4:200 16:400)")
     p.add_argument("--max-queue", type=int, default=8)
+    p.add_argument("--max-waiting", type=int, default=32)
+    p.add_argument("--ray", type=int, nargs="+", default=None, metavar="REPLICAS",
+                   help="serve through Ray Serve with these replica counts (e.g. 1 2)")
     p.add_argument("--max-seconds", type=float, default=900.0, help="bound per run")
     p.add_argument("--max-retry-wait", type=float, default=5.0)
     p.add_argument("--iterations", type=int, default=None,
@@ -151,32 +157,39 @@ def main(argv: list[str] | None = None) -> int:
     del localizer
     log = args.json.with_suffix(".server.log")
     log.parent.mkdir(parents=True, exist_ok=True)
-    extra = ["--max-queue", str(args.max_queue)]
+    extra = ["--max-queue", str(args.max_queue), "--max-waiting", str(args.max_waiting)]
     if args.iterations is not None:
         extra += ["--iterations", str(args.iterations)]
-    proc, url = launch_local([str(args.map)], extra, log=log,
-                             env=dict(os.environ, STDLOC_API_KEY=KEY))
+    servers = ([("single process", [])] if args.ray is None else
+               [(f"ray serve, {n} replica(s)", ["--ray", "--replicas", str(n),
+                                                "--cpus-per-replica", "1"]) for n in args.ray])
     records = []
-    try:
-        for spec in args.runs:
-            clients, requests = (int(v) for v in spec.split(":"))
-            rec = run_load(url, proc.pid, queries, clients, requests, args.max_seconds,
-                           args.max_retry_wait)
-            records.append(rec)
-            growth = rec["rss_growth_100_to_end"]
-            print(f"{clients:3d} clients x {requests:4d}: {rec['throughput_rps']:.2f} req/s, "
-                  f"p50 {rec['p50_ms']:.0f} / p95 {rec['p95_ms']:.0f} / p99 "
-                  f"{rec['p99_ms']:.0f} ms, answers {rec['answers_by_status']}, errors "
-                  f"{rec['errors_other_than_503'] or 'none'}, all matched "
-                  f"{rec['all_matched']}, RSS {rec['rss_mb']['before']:.0f} -> "
-                  f"{rec['rss_mb']['end']:.0f} MB"
-                  + (f" ({100 * growth:+.1f} % from request 100)" if growth is not None
-                     else ""), flush=True)
-    finally:
-        stop(proc)
+    for label, server_args in servers:
+        proc, url = launch_local([str(args.map)], extra + server_args, log=log,
+                                 env=dict(os.environ, STDLOC_API_KEY=KEY), timeout_s=600)
+        try:
+            for spec in args.runs:
+                clients, requests = (int(v) for v in spec.split(":"))
+                rec = run_load(url, proc.pid, queries, clients, requests, args.max_seconds,
+                               args.max_retry_wait)
+                rec["server"] = label
+                records.append(rec)
+                growth = rec["rss_growth_100_to_end"]
+                print(f"{label}: {clients:3d} clients x {requests:4d}: "
+                      f"{rec['throughput_rps']:.2f} req/s, p50 {rec['p50_ms']:.0f} / p95 "
+                      f"{rec['p95_ms']:.0f} / p99 {rec['p99_ms']:.0f} ms, answers "
+                      f"{rec['answers_by_status']}, errors "
+                      f"{rec['errors_other_than_503'] or 'none'}, mismatched "
+                      f"{rec['mismatched_responses']}, RSS {rec['rss_mb']['before']:.0f} -> "
+                      f"{rec['rss_mb']['end']:.0f} MB"
+                      + (f" ({100 * growth:+.1f} % from request 100)" if growth is not None
+                         else ""), flush=True)
+        finally:
+            stop(proc, timeout_s=90)
     write_json(args.json, {"map": str(args.map), "num_queries": len(queries),
                            "dense_iterations": config.dense.iterations if config.dense else 0,
-                           "max_queue": args.max_queue, "runs": records})
+                           "max_queue": args.max_queue, "max_waiting": args.max_waiting,
+                           "runs": records})
     print(f"wrote {args.json}")
     return 0 if all(r["all_matched"] and not r["errors_other_than_503"] for r in records) else 1
 

@@ -81,6 +81,17 @@ def queries(small_room: Path):
 
 
 @pytest.fixture(scope="session")
+def query(queries):
+    """The first query as ``(rgb # [H, W, 3] uint8, camera, image path)``."""
+    import numpy as np
+    from PIL import Image
+
+    frame = queries[0]
+    with Image.open(frame.image_path) as im:
+        return np.asarray(im.convert("RGB")), frame.camera, Path(frame.image_path)
+
+
+@pytest.fixture(scope="session")
 def temple_ring() -> Path:
     """The corrected real temple-ring scene of ../shared/realdata (read-only); skips with the
     folder's name when it is absent."""

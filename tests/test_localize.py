@@ -279,3 +279,43 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     assert pngs[-1] == "fig_07_mapping-and-query-cameras-from-above.png"
     table = format_table(summary)
     assert "sparse" in table and "dense" in table and "5cm_5deg" in table
+
+
+def test_should_stop_cancels_at_each_stage_boundary(localizer: Localizer, queries) -> None:
+    """A caller's stop flag ends a localization at the next stage boundary, naming it; a
+    flag that never fires changes nothing."""
+    from stdloc.localize import LocalizationCancelledError
+
+    frame = queries[0]
+    reference = localizer.localize(frame.image_path, frame.camera)
+    assert reference.success, reference.reason
+    calls: list[int] = []
+    same = localizer.localize(frame.image_path, frame.camera,
+                              should_stop=lambda: calls.append(1) is not None)
+    np.testing.assert_allclose(same.w2c, reference.w2c, atol=1e-9)
+    iterations = localizer.config.dense.iterations
+    # sparse stage, one check per dense iteration, verification
+    assert len(calls) == 2 + iterations
+    stages = []
+    for stop_at in range(len(calls)):
+        count = iter(range(len(calls)))
+        with pytest.raises(LocalizationCancelledError) as err:
+            localizer.localize(frame.image_path, frame.camera,
+                               should_stop=lambda k=stop_at, c=count: next(c) == k)
+        stages.append(err.value.stage)
+    assert stages == (["the sparse stage"]
+                      + [f"dense iteration {i + 1}" for i in range(iterations)]
+                      + ["verification"])
+
+
+def test_warm_up_runs_every_stage_on_a_rendered_view(localizer: Localizer, queries) -> None:
+    """The warm-up localizes a view rendered from the map (full and tracking mode) and leaves
+    the localizer's answers unchanged."""
+    frame = queries[2]
+    before = localizer.localize(frame.image_path, frame.camera)
+    camera = localizer._warm_up_camera()
+    assert max(camera.width, camera.height) == localizer.map_longest_edge
+    assert localizer.warm_up() > 0
+    after = localizer.localize(frame.image_path, frame.camera)
+    assert before.success and after.success
+    np.testing.assert_allclose(after.w2c, before.w2c, atol=1e-9)

@@ -160,13 +160,6 @@ def server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterato
     assert "Traceback" not in log.read_text(), log.read_text()
 
 
-@pytest.fixture(scope="module")
-def query(queries) -> tuple[np.ndarray, Camera, Path]:
-    frame = queries[0]
-    with Image.open(frame.image_path) as im:
-        return np.asarray(im.convert("RGB")), frame.camera, Path(frame.image_path)
-
-
 def _intr(cam: Camera, **over) -> str:
     d = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
     d.update(over)
@@ -246,6 +239,28 @@ def _cases(query: tuple[np.ndarray, Camera, Path]) -> dict[str, tuple[Callable, 
                                                     "0"}), 422, "invalid_intrinsics"),
         "bad prior": (post(img(good), {"intrinsics": _intr(cam), "prior_w2c": "[[1, 2]]"}), 422,
                       "invalid_prior"),
+        "prior not json": (post(img(good), {"intrinsics": _intr(cam), "prior_w2c": "eye(4)"}),
+                           422, "invalid_json"),
+        "prior quaternion of 3": (post(img(good), {"intrinsics": _intr(cam), "prior_w2c":
+                                                   json.dumps({"quaternion_wxyz": [1, 0, 0],
+                                                               "translation": [0, 0, 0]})}),
+                                  422, "invalid_prior"),
+        "intrinsics as a list": (post(img(good), {"intrinsics": "[1, 2, 3, 4]"}), 422,
+                                 "invalid_intrinsics"),
+        "intrinsics width mismatch": (post(img(good), {"intrinsics": _intr(cam, width=w + 1)}),
+                                      422, "camera_size_mismatch"),
+        "intrinsics and camera": (post(img(good), {"intrinsics": _intr(cam), "camera":
+                                                   f"1 PINHOLE {w} {h} 1 1 1 1"}), 422,
+                                  "ambiguous_camera"),
+        "timeout header not a number": (post(img(good), {"intrinsics": _intr(cam)},
+                                             headers={**auth, "X-Request-Timeout": "soon"}),
+                                        422, "invalid_header"),
+        "timeout header negative": (post(img(good), {"intrinsics": _intr(cam)},
+                                         headers={**auth, "X-Request-Timeout": "-1"}), 422,
+                                    "invalid_header"),
+        "timeout header infinite": (post(img(good), {"intrinsics": _intr(cam)},
+                                         headers={**auth, "X-Request-Timeout": "inf"}), 422,
+                                    "invalid_header"),
         "unknown map": (post(img(good), {"intrinsics": _intr(cam)},
                              route="/v1/maps/kitchen/localize"), 404, "unknown_map"),
         "missing api key": (post(img(good), {"intrinsics": _intr(cam)}, headers={}), 401,
@@ -265,13 +280,14 @@ def _cases(query: tuple[np.ndarray, Camera, Path]) -> dict[str, tuple[Callable, 
     }
 
 
-def test_bad_input_table(server: str, query, localizer) -> None:
-    """Every documented bad input gets its 4xx and code; the server keeps serving."""
+def check_bad_input_table(url: str, query, localizer) -> None:
+    """Every documented bad input gets its 4xx and code from the server at ``url``, which keeps
+    serving; a good request then matches the in-process localizer."""
     rgb, cam, path = query
     cases = _cases(query)
     assert len(cases) >= 20
     failures = []
-    with httpx.Client(base_url=server, timeout=120) as http:
+    with httpx.Client(base_url=url, timeout=120) as http:
         for name, (request, status, code) in cases.items():
             r = request(http)
             body = r.json()
@@ -287,7 +303,7 @@ def test_bad_input_table(server: str, query, localizer) -> None:
                 in metrics)
         assert "stdloc_stage_seconds_bucket" in metrics and "stdloc_queue_depth" in metrics
         assert 'status="500"' not in metrics
-    with Client(server, api_key=API_KEY) as client:  # and the next good request still works
+    with Client(url, api_key=API_KEY) as client:  # and the next good request still works
         remote = client.localize(path, cam)
         local = localizer.localize(path, cam)
         assert remote.success and local.success, (remote.reason, local.reason)
@@ -295,6 +311,10 @@ def test_bad_input_table(server: str, query, localizer) -> None:
         with pytest.raises(ServiceError) as err:
             client.localize(path, cam, map_name="nope")
         assert err.value.status == 404 and err.value.code == "unknown_map"
+
+
+def test_bad_input_table(server: str, query, localizer) -> None:
+    check_bad_input_table(server, query, localizer)
 
 
 def test_tracking_mode_through_the_service(server: str, queries) -> None:

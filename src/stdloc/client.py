@@ -9,25 +9,34 @@
 
 Images are sent as files (a path or bytes as they are; arrays encoded as PNG). Errors the
 service answers with (4xx, 503, 504) raise :class:`ServiceError` with its status and code.
-Needs ``httpx`` (the ``stdloc[serve]`` extra).
+
+A 503 (overloaded, or not ready) is retried after its ``Retry-After`` (seconds or an
+HTTP-date, capped at ``max_retry_wait``), at most ``attempts`` tries in all, with ``stamina``;
+the service answers 503 only before it has read the request, so a retry never repeats work.
+Nothing else is retried. Needs ``httpx`` and ``stamina`` (the ``stdloc[serve]`` extra).
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import email.utils
 import io
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import numpy as np
+import stamina
 from PIL import Image
 
 from stdloc.cameras import Camera
 
-__all__ = ["Client", "RemoteResult", "ServiceError"]
+__all__ = ["Client", "RemoteResult", "ServiceError", "parse_retry_after"]
 
 
 class ServiceError(Exception):
@@ -38,6 +47,24 @@ class ServiceError(Exception):
         super().__init__(f"{status} {code}: {message}")
         self.status, self.code, self.message = status, code, message
         self.retry_after = retry_after
+
+
+def parse_retry_after(value: str | None, now: float | None = None) -> float | None:
+    """Seconds to wait from a ``Retry-After`` header: delay-seconds (``"3"``) or an
+    HTTP-date (``"Wed, 21 Oct 2026 07:28:00 GMT"``, counted from ``now``, a Unix time;
+    a past date is 0). None when absent or unreadable."""
+    if value is None or not value.strip():
+        return None
+    text = value.strip()
+    if text.isdigit():
+        return float(text)
+    try:
+        when = email.utils.parsedate_to_datetime(text)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=dt.timezone.utc)
+    return max(0.0, when.timestamp() - (time.time() if now is None else now))
 
 
 @dataclass(frozen=True)
@@ -96,15 +123,25 @@ class Client:
     Args:
         base_url: e.g. ``"http://127.0.0.1:8000"``.
         api_key: sent as ``Authorization: Bearer KEY`` (None: no key).
-        timeout: seconds per request.
+        timeout: seconds per HTTP request.
+        attempts: tries per call when the service answers 503 (1: never retry).
+        max_retry_wait: longest wait between tries, whatever ``Retry-After`` asks (seconds).
+        retry_timeout: longest time one call may spend retrying (seconds).
         transport: an ``httpx`` transport (tests: ``httpx.ASGITransport(app)``).
     """
 
     def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 120.0,
-                 transport: httpx.BaseTransport | None = None) -> None:
+                 transport: httpx.BaseTransport | None = None, *, attempts: int = 5,
+                 max_retry_wait: float = 30.0, retry_timeout: float = 300.0) -> None:
+        if attempts < 1:
+            raise ValueError(f"attempts must be >= 1, got {attempts}")
         headers = {} if api_key is None else {"Authorization": f"Bearer {api_key}"}
         self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout,
                                   transport=transport)
+        self._attempts = attempts
+        self._max_wait = max_retry_wait
+        self._retry_timeout = retry_timeout
+        self._maps: list[dict[str, Any]] | None = None
 
     def __enter__(self) -> Client:
         return self
@@ -122,23 +159,45 @@ class Client:
             data = {}
         if response.status_code >= 400:
             err = data.get("error", {}) if isinstance(data, dict) else {}
-            retry = response.headers.get("retry-after")
             raise ServiceError(response.status_code, err.get("code", "http_error"),
                                err.get("message", response.text[:200]),
-                               float(retry) if retry else None)
+                               parse_retry_after(response.headers.get("retry-after")))
         return data
 
+    def _retry_wait(self, exc: Exception) -> bool | float:
+        """stamina's backoff hook: retry a 503 after its Retry-After (capped)."""
+        if not isinstance(exc, ServiceError) or exc.status != 503:
+            return False
+        if exc.retry_after is None:
+            return True  # stamina's exponential backoff
+        return min(exc.retry_after, self._max_wait)
+
+    def _request(self, method: str, url: str, **kwargs: Any) -> dict[str, Any]:
+        """One call, retried on 503 (class docstring)."""
+        for attempt in stamina.retry_context(on=self._retry_wait, attempts=self._attempts,
+                                             timeout=self._retry_timeout,
+                                             wait_max=self._max_wait):
+            with attempt:
+                return self._check(self._http.request(method, url, **kwargs))
+        raise AssertionError("unreachable: stamina re-raises the last error")
+
     def health(self) -> dict[str, Any]:
-        """``GET /healthz``."""
+        """``GET /healthz`` (liveness; never retried)."""
         return self._check(self._http.get("/healthz"))
 
-    def maps(self) -> list[dict[str, Any]]:
-        """The loaded maps (``GET /v1/maps``)."""
-        return self._check(self._http.get("/v1/maps"))["maps"]
+    def ready(self) -> bool:
+        """Whether ``GET /readyz`` answers 200 (every map warmed up; never retried)."""
+        return self._http.get("/readyz").status_code == 200
+
+    def maps(self, refresh: bool = False) -> list[dict[str, Any]]:
+        """The loaded maps (``GET /v1/maps``), fetched once and cached (``refresh``: again)."""
+        if self._maps is None or refresh:
+            self._maps = self._request("GET", "/v1/maps")["maps"]
+        return list(self._maps)
 
     def localize(self, image: str | os.PathLike[str] | bytes | np.ndarray,
                  camera: Camera | dict[str, float], prior_w2c: np.ndarray | None = None, *,
-                 map_name: str | None = None) -> RemoteResult:
+                 map_name: str | None = None, timeout_s: float | None = None) -> RemoteResult:
         """Localize one image, like :meth:`stdloc.localize.Localizer.localize`.
 
         Args:
@@ -147,9 +206,12 @@ class Client:
                 ``{"fx", "fy", "cx", "cy"}``).
             prior_w2c: tracking mode's pose prior. # [4, 4]
             map_name: which map (default: the service's only one).
+            timeout_s: the service's deadline for this request (``X-Request-Timeout``;
+                None: the server's own).
 
         Raises:
-            ServiceError: the service refused the request (status and code say why).
+            ServiceError: the service refused the request (status and code say why; a 503
+                only once the retries are spent).
         """
         if map_name is None:
             names = [m["name"] for m in self.maps()]
@@ -160,6 +222,8 @@ class Client:
         data: dict[str, str] = {"intrinsics": _intrinsics(camera)}
         if prior_w2c is not None:
             data["prior_w2c"] = json.dumps(np.asarray(prior_w2c, dtype=float).tolist())
-        response = self._http.post(f"/v1/maps/{map_name}/localize", data=data,
-                                   files={"image": _image_file(image)})
-        return RemoteResult.from_json(self._check(response))
+        headers = {} if timeout_s is None else {"X-Request-Timeout": f"{timeout_s:g}"}
+        answer = self._request("POST", f"/v1/maps/{quote(map_name, safe='')}/localize",
+                               data=data, files={"image": _image_file(image)},
+                               headers=headers)
+        return RemoteResult.from_json(answer)

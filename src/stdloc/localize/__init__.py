@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from stdloc.localize.cancel import LocalizationCancelledError
 from stdloc.localize.dense import (
     DENSE_INDOOR,
     DENSE_OUTDOOR,
@@ -46,6 +47,7 @@ __all__ = [
     "DenseIteration",
     "DenseMatches",
     "DenseResult",
+    "LocalizationCancelledError",
     "LocalizationResult",
     "Localizer",
     "LocalizerConfig",

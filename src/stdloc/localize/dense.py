@@ -57,6 +57,7 @@ from stdloc.cameras import Camera
 from stdloc.device import synchronize
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import lift_pixels, project_points
+from stdloc.localize.cancel import StopCheck, check_stop
 from stdloc.localize.dense_config import (
     DENSE_INDOOR,
     DENSE_OUTDOOR,
@@ -231,6 +232,8 @@ def refine_dense(
     camera: Camera,
     init_w2c: np.ndarray,
     config: DenseConfig = DENSE_INDOOR,
+    *,
+    should_stop: StopCheck | None = None,
 ) -> DenseResult:
     """Refine a pose by iterated dense matching against the rendered feature field.
 
@@ -241,6 +244,7 @@ def refine_dense(
         camera: intrinsics at the fine resolution ``Wf x Hf``; its pose is ignored.
         init_w2c: initial world-to-camera pose, e.g. the sparse stage's. # [4, 4]
         config: dense-stage settings.
+        should_stop: checked before each iteration (:mod:`stdloc.localize.cancel`).
 
     Returns:
         A :class:`DenseResult`; never raises for a failed refinement (see the module
@@ -249,6 +253,7 @@ def refine_dense(
     Raises:
         ValueError: ``query_features`` is not [D, H, W] at the camera's resolution, its D
             differs from the map's, or ``init_w2c`` is not a finite rigid 4x4 transform.
+        LocalizationCancelledError: ``should_stop`` answered True.
     """
     w2c = _check_inputs(gaussians, query_features, camera, init_w2c)
     if max(camera.width, camera.height) != config.fine_longest_edge:
@@ -261,6 +266,7 @@ def refine_dense(
     refined = False
     query_flat = channels_last(query)  # [Hf*Wf, D], shared by all iterations
     for i in range(config.iterations):
+        check_stop(should_stop, f"dense iteration {i + 1}")
         it, it_matches = _iterate(gaussians, query, camera, w2c, config, query_flat)
         iterations.append(it)
         matches = it_matches if it_matches is not None else matches

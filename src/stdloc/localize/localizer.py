@@ -44,16 +44,19 @@ from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.gaussians import FeatureGaussians
-from stdloc.geometry import rotmat_to_quat
+from stdloc.geometry import look_at, rotmat_to_quat
 from stdloc.imageio import read_rgb
 from stdloc.landmarks import Landmarks, load_landmarks
+from stdloc.localize.cancel import LocalizationCancelledError, StopCheck, check_stop
 from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse
 from stdloc.localize.timing import TIMING_KEYS
 from stdloc.localize.verify import Verification, VerifyConfig, texture_mask, verify_pose
 from stdloc.mapdir import MapFormatError, load_map
+from stdloc.render import render
 
-__all__ = ["LocalizationResult", "Localizer", "LocalizerConfig", "TIMING_KEYS", "load_image"]
+__all__ = ["LocalizationCancelledError", "LocalizationResult", "Localizer", "LocalizerConfig",
+           "TIMING_KEYS", "load_image"]
 
 logger = logging.getLogger(__name__)
 
@@ -292,6 +295,39 @@ class Localizer:
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
                    device=device, preprocess=preprocess)
 
+    def warm_up(self) -> float:
+        """Run every stage once, on a view rendered from the map itself, so that the first
+        real query does not pay for the native kernels' build, the extractor's first call and
+        the allocators' growth. Returns the seconds it took; its poses are not used.
+
+        The view looks at the landmarks' median from twice their spread away (inside a room,
+        outside an object); the query then runs in full mode and, with a dense stage, in
+        tracking mode from that pose, so the renderer, dense matching and verification run
+        even when the sparse stage finds nothing there.
+        """
+        t0 = time.perf_counter()
+        camera = self._warm_up_camera()
+        with torch.no_grad():
+            rgb = render(self.gaussians, camera, render_features=False).rgb
+        image = rgb.detach().clamp(0.0, 1.0).cpu()  # [H, W, 3]
+        self.localize(image, camera)
+        if self.config.dense is not None and self.config.dense.iterations > 0:
+            self.localize(image, camera, prior_w2c=camera.w2c)
+        seconds = time.perf_counter() - t0
+        logger.info("warm-up localization done in %.1f s", seconds)
+        return seconds
+
+    def _warm_up_camera(self) -> Camera:
+        """A camera at the map's working resolution (4:3) looking at the landmarks."""
+        points = np.asarray(self.landmarks.positions, dtype=np.float64)  # [N, 3]
+        center = np.median(points, axis=0)
+        spread = float(np.percentile(np.linalg.norm(points - center, axis=1), 90)) or 1.0
+        direction = np.array([0.3, -1.0, 0.2]) / np.linalg.norm([0.3, -1.0, 0.2])
+        width = self.map_longest_edge or 320
+        height = max(8, round(width * 3 / 4))
+        return Camera.from_params(float(width), float(width), width / 2, height / 2, width,
+                                  height, look_at(center + 2.0 * spread * direction, center))
+
     def _preprocess(self, img: torch.Tensor) -> torch.Tensor:
         """The map's image preprocessing applied to a query. # [H, W, 3] -> # [H, W, 3]"""
         for name in self.preprocess:
@@ -343,7 +379,8 @@ class Localizer:
         return camera.with_longest_edge(fine)
 
     def _refine(self, img: torch.Tensor, camera: Camera, cam_s: Camera, desc: torch.Tensor,
-                w2c: np.ndarray, timing: dict[str, float], tracking: bool) -> DenseResult:
+                w2c: np.ndarray, timing: dict[str, float], tracking: bool,
+                should_stop: StopCheck | None = None) -> DenseResult:
         """The dense stage from ``w2c``; reuses the sparse-resolution features ``desc`` when
         the fine resolution equals it. Adds its times to ``timing``."""
         dcfg = self.config.dense
@@ -358,13 +395,14 @@ class Localizer:
             desc_f, _ = self._extract(_resize(img, cam_f.width, cam_f.height))
             synchronize(self.device)
             timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
-        dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg)
+        dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg, should_stop=should_stop)
         for key in ("rasterization", "dense_matching", "dense_pnp"):
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
 
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
-                 camera: Camera, prior_w2c: np.ndarray | None = None) -> LocalizationResult:
+                 camera: Camera, prior_w2c: np.ndarray | None = None, *,
+                 should_stop: StopCheck | None = None) -> LocalizationResult:
         """Estimate the pose of one query image.
 
         Args:
@@ -372,10 +410,13 @@ class Localizer:
             camera: its intrinsics at the image's resolution (its pose is ignored).
             prior_w2c: a pose prior for tracking mode: the dense stage starts there and the
                 sparse stage is skipped (module docstring). # [4, 4]
+            should_stop: asked between stages whether to give up (a service's timeout,
+                :mod:`stdloc.localize.cancel`).
 
         Raises:
             ValueError: the image size differs from the camera's, or ``prior_w2c`` is given
                 without a dense stage or is not a finite rigid 4x4 pose.
+            LocalizationCancelledError: ``should_stop`` answered True at a stage boundary.
         """
         t_start = time.perf_counter()
         img = self._preprocess(_as_image(image))
@@ -413,6 +454,7 @@ class Localizer:
         if tracking:
             start = prior_w2c
         else:
+            check_stop(should_stop, "the sparse stage")
             sparse = localize_sparse(desc, self.extractor.stride, cam_s,
                                      self._landmark_features, self.landmarks.positions,
                                      self.config.sparse, detector=self.detector,
@@ -423,13 +465,15 @@ class Localizer:
             start = sparse.pose.w2c
         w2c = start
         if self.config.dense is not None and self.config.dense.iterations > 0:
-            dense = self._refine(img, camera, cam_s, desc, start, timing, tracking)
+            dense = self._refine(img, camera, cam_s, desc, start, timing, tracking,
+                                 should_stop)
             w2c = dense.w2c
             if tracking and not dense.refined:
                 return result(False, f"tracking: the dense stage did not refine the prior "
                                      f"({dense.reason})", None)
         verification = None
         if self.config.verify.enabled:
+            check_stop(should_stop, "verification")
             verification = self._verify(desc, img_s, cam_s, w2c, textured)
             if (not verification.accepted and not tracking and dense is not None
                     and dense.refined):

@@ -17,7 +17,7 @@ import torch
 from stdloc.localize import Localizer, LocalizerConfig
 
 __all__ = ["API_KEY_ENV", "free_loopback_port", "is_loopback", "launch_local", "load_maps",
-           "read_api_key", "serve", "stop"]
+           "map_folders", "read_api_key", "serve", "stop"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,18 +36,27 @@ def parse_map_spec(spec: str) -> tuple[str, Path]:
     return name, Path(path)
 
 
-def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None,
-              device: torch.device | str = "cpu") -> dict[str, Localizer]:
-    """Load every map once (``NAME=PATH`` or ``PATH``) onto ``device``; duplicate names are
-    an error."""
-    config = LocalizerConfig() if config is None else config
-    maps: dict[str, Localizer] = {}
+def map_folders(specs: Sequence[str]) -> dict[str, Path]:
+    """Map name -> folder of each ``NAME=PATH`` or ``PATH``; duplicate names and missing
+    folders are errors."""
+    folders: dict[str, Path] = {}
     for spec in specs:
         name, path = parse_map_spec(spec)
-        if name in maps:
+        if name in folders:
             raise ValueError(f"two maps are named {name!r}; name them with NAME=PATH")
         if not path.is_dir():
             raise FileNotFoundError(f"{path}: map folder not found (for map {name!r})")
+        folders[name] = path
+    return folders
+
+
+def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None,
+              device: torch.device | str = "cpu") -> dict[str, Localizer]:
+    """Load every map once (``NAME=PATH`` or ``PATH``, :func:`map_folders`) onto
+    ``device``."""
+    config = LocalizerConfig() if config is None else config
+    maps: dict[str, Localizer] = {}
+    for name, path in map_folders(specs).items():
         maps[name] = Localizer.from_map(path, config, device=device)
         logger.info("map %r loaded from %s (%d Gaussians)", name, path,
                     len(maps[name].gaussians))
@@ -96,18 +105,27 @@ def read_api_key(path: Path | None, no_auth: bool, host: str,
     return key
 
 
-def serve(maps: Mapping[str, Localizer], *, host: str = "127.0.0.1", port: int = 8000,
-          api_key: str | None = None, **limits: object) -> None:
-    """Run the service with uvicorn until interrupted (``limits``: :class:`ServiceConfig`
-    fields)."""
+#: Connections uvicorn accepts beyond the admitted and waiting requests (probes, metrics,
+#: requests refused on their headers) before it answers 503 itself.
+EXTRA_CONNECTIONS = 32
+
+
+def serve(maps: Mapping[str, object], *, host: str = "127.0.0.1", port: int = 8000,
+          api_key: str | None = None, warm_up: bool = True, **limits: object) -> None:
+    """Run the service with uvicorn until interrupted (``maps``: name -> a loaded
+    :class:`Localizer` or a :class:`~stdloc.service.engines.MapEngine`; ``limits``:
+    :class:`ServiceConfig` fields). With ``warm_up``, ``/readyz`` answers 503 until each map
+    has run one localization (the first builds the native kernels)."""
     import uvicorn
 
     from stdloc.service.app import ServiceConfig, create_app
 
-    app = create_app(maps, ServiceConfig(api_key=api_key, **limits))  # type: ignore[arg-type]
+    config = ServiceConfig(api_key=api_key, **limits)  # type: ignore[arg-type]
+    app = create_app(maps, config, warm_up=warm_up)  # type: ignore[arg-type]
     logger.info("serving %d map(s) on http://%s:%d (%s)", len(maps), host, port,
                 "API key required" if api_key else "no authentication")
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    uvicorn.run(app, host=host, port=port, log_level="warning",
+                limit_concurrency=config.max_queue + config.max_waiting + EXTRA_CONNECTIONS)
 
 
 def free_loopback_port() -> int:
@@ -118,10 +136,11 @@ def free_loopback_port() -> int:
 
 
 def launch_local(maps: Sequence[str], args: Sequence[str] = (), *, log: Path,
-                 env: Mapping[str, str] | None = None, timeout_s: float = 300.0
-                 ) -> tuple[subprocess.Popen, str]:
+                 env: Mapping[str, str] | None = None, timeout_s: float = 300.0,
+                 probe: str = "/readyz") -> tuple[subprocess.Popen, str]:
     """Start ``stdloc serve MAPS --host 127.0.0.1`` on a free port in a subprocess (for tests
-    and benchmarks); return it and its URL once ``/healthz`` answers.
+    and benchmarks); return it and its URL once ``probe`` answers 200 (``/readyz``: warmed
+    up; ``/healthz``: listening).
 
     Raises:
         RuntimeError: the server exited or did not answer within ``timeout_s`` (the log's
@@ -141,7 +160,7 @@ def launch_local(maps: Sequence[str], args: Sequence[str] = (), *, log: Path,
         if proc.poll() is not None:
             raise RuntimeError(f"stdloc serve exited with {proc.returncode}:\n{log.read_text()}")
         try:
-            if httpx.get(url + "/healthz", timeout=2).status_code == 200:
+            if httpx.get(url + probe, timeout=2).status_code == 200:
                 return proc, url
         except httpx.HTTPError:
             pass

@@ -1,0 +1,46 @@
+"""``stdloc serve --ray``: the same service as a Ray Serve application on a local Ray
+instance, answering the same bad-input table as the single-process server."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray.serve", reason="stdloc serve --ray needs the stdloc[ray-serve] extra")
+
+from stdloc.client import Client  # noqa: E402
+from stdloc.service.serve import launch_local, stop  # noqa: E402
+from test_service import API_KEY, MAX_BODY_MB, check_bad_input_table  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def ray_server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``stdloc serve --ray`` on the demo map, one replica; yields its URL once ready."""
+    key_file = tmp_path_factory.mktemp("ray_serve") / "key"
+    key_file.write_text(API_KEY + "\n")
+    log = tmp_path_factory.mktemp("ray_serve_log") / "server.log"
+    proc, url = launch_local([f"room={small_map}"],
+                             ["--ray", "--replicas", "1", "--api-key-file", str(key_file),
+                              "--max-body-mb", str(MAX_BODY_MB), "--timeout", "120"],
+                             log=log, timeout_s=400)
+    try:
+        yield url
+    finally:
+        stop(proc, timeout_s=90)
+    assert proc.returncode == 0 or proc.returncode < 0, log.read_text()
+
+
+def test_ray_serve_answers_the_same_bad_input_table(ray_server: str, query, localizer) -> None:
+    check_bad_input_table(ray_server, query, localizer)
+
+
+def test_ray_serve_lists_its_map_and_is_ready(ray_server: str, queries) -> None:
+    with Client(ray_server, api_key=API_KEY) as client:
+        assert client.ready()
+        (info,) = client.maps()
+        assert info["name"] == "room" and info["tracking"] and info["num_gaussians"] > 1000
+        frame = queries[1]
+        result = client.localize(frame.image_path, frame.camera)
+        assert result.success, result.reason
