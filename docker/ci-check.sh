@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 
 grep -q '^USER stdloc' Dockerfile || { echo "Dockerfile: the service must not run as root" >&2; exit 1; }
 grep -q 'docker/build-steps.sh' Dockerfile || { echo "Dockerfile: build-steps.sh not run" >&2; exit 1; }
-grep -q '^HEALTHCHECK .*readyz' Dockerfile || { echo "Dockerfile: no /readyz health check" >&2; exit 1; }
+grep -A2 '^HEALTHCHECK' Dockerfile | grep -q '/readyz' || { echo "Dockerfile: no /readyz health check" >&2; exit 1; }
 
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT

@@ -44,3 +44,23 @@ def test_ray_serve_lists_its_map_and_is_ready(ray_server: str, queries) -> None:
         frame = queries[1]
         result = client.localize(frame.image_path, frame.camera)
         assert result.success, result.reason
+
+
+def test_ray_serve_timeout_cancels_the_replica_call(ray_server: str, queries) -> None:
+    """A 504 through Ray Serve cancels the replica's call; the next request is served."""
+    import httpx
+
+    frame = queries[0]
+    c = frame.camera
+    form = {"data": {"intrinsics": f'{{"fx": {c.fx}, "fy": {c.fy}, "cx": {c.cx}, '
+                                   f'"cy": {c.cy}}}'},
+            "files": {"image": ("q.png", Path(frame.image_path).read_bytes(), "image/png")}}
+    headers = {"X-API-Key": API_KEY}
+    with httpx.Client(base_url=ray_server, timeout=120) as http:
+        r = http.post("/v1/maps/room/localize", headers={**headers, "X-Request-Timeout": "0.05"},
+                      **form)
+        assert r.status_code == 504 and r.json()["error"]["code"] == "timeout", r.text
+        r = http.post("/v1/maps/room/localize", headers=headers, **form)
+        assert r.status_code == 200 and r.json()["success"], r.text
+        metrics = http.get("/metrics", headers=headers).text
+    assert "stdloc_timeouts_total 1.0" in metrics

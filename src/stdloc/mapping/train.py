@@ -113,6 +113,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: The ``torch.profiler`` regions of one training step (``benchmarks/step_profile.py``).
+STEP_REGIONS = ("train.losses", "train.backward", "train.adam", "train.densify")
+_region = torch.profiler.record_function
+
 #: Held-out views the metrics render at most (evenly spaced): bounded time and memory on
 #: scenes with thousands of test images.
 _QUERY_EVAL_VIEWS = 50
@@ -179,17 +183,22 @@ def _train_step(state: TrainState, view: TrainView, target: torch.Tensor, stride
                  sh_degree=config.active_sh_degree(step), background=config.background)
     info = StepInfo(out, view.camera, extent, state.generator)
     state.strategy.step_pre_backward(model, step, info)
-    image = view.image_on(out.rgb.device)  # only this step's view moves to the device
-    target = target.to(out.rgb.device, non_blocking=True)
-    feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
-    rgb = masked_prediction(out.rgb, image, view.mask)
-    feats = masked_prediction(feats, target, view.mask)
-    terms = feature_gs_loss(rgb, image, feats, target, lambda_dssim=config.lambda_dssim,
-                            rgb_weight=config.rgb_weight, feature_weight=config.feature_weight)
-    terms.total.backward()
-    model.optimizer.step()
-    model.optimizer.zero_grad(set_to_none=True)
-    state.strategy.step_post_backward(model, step, info)
+    with _region("train.losses"):
+        image = view.image_on(out.rgb.device)  # only this step's view moves to the device
+        target = target.to(out.rgb.device, non_blocking=True)
+        feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
+        rgb = masked_prediction(out.rgb, image, view.mask)
+        feats = masked_prediction(feats, target, view.mask)
+        terms = feature_gs_loss(rgb, image, feats, target, lambda_dssim=config.lambda_dssim,
+                                rgb_weight=config.rgb_weight,
+                                feature_weight=config.feature_weight)
+    with _region("train.backward"):
+        terms.total.backward()
+    with _region("train.adam"):
+        model.optimizer.step()
+        model.optimizer.zero_grad(set_to_none=True)
+    with _region("train.densify"):
+        state.strategy.step_post_backward(model, step, info)
     state.step = step
     return terms.total.detach(), out.rgb.detach()
 

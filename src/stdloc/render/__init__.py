@@ -32,6 +32,12 @@ from stdloc.render.fused import normalize_last_dim
 from stdloc.render.projection import Projected, bin_tiles, project_gaussians
 from stdloc.render.sh import eval_sh
 
+#: The ``torch.profiler`` regions :func:`render` marks (``benchmarks/step_profile.py`` reads
+#: them); the backward passes show as the autograd nodes of the same ops.
+PROFILE_REGIONS = ("render.projection", "render.shading", "render.binning",
+                   "render.rasterize")
+_region = torch.profiler.record_function
+
 __all__ = ["BACKENDS", "RenderOutput", "camera_tensors", "render", "resolve_backend"]
 
 log = logging.getLogger(__name__)
@@ -174,14 +180,17 @@ def render(
             from stdloc.render.cpu_backend import project_cpu as project
         else:
             project = project_gaussians
-        proj = project(means, gaussians.quats, gaussians.scales, K, w2c, camera.width,
-                       camera.height, near=near, far=far, eps2d=eps2d, tile_size=tile_size)
-        visible = proj.visible
-        vis = torch.nonzero(visible).squeeze(1)  # only these are shaded and composited
-        sub = Projected(proj.means2d[vis], proj.conics[vis], proj.depths[vis], proj.radii[vis],
-                        proj.rects[vis], proj.tiles_x, proj.tiles_y)
-        colors = _channels(gaussians, vis, w2c, sh_degree, render_features, normalize_features,
-                           render_rgb)
+        with _region("render.projection"):
+            proj = project(means, gaussians.quats, gaussians.scales, K, w2c, camera.width,
+                           camera.height, near=near, far=far, eps2d=eps2d,
+                           tile_size=tile_size)
+            visible = proj.visible
+            vis = torch.nonzero(visible).squeeze(1)  # only these are shaded and composited
+            sub = Projected(proj.means2d[vis], proj.conics[vis], proj.depths[vis],
+                            proj.radii[vis], proj.rects[vis], proj.tiles_x, proj.tiles_y)
+        with _region("render.shading"):
+            colors = _channels(gaussians, vis, w2c, sh_degree, render_features,
+                               normalize_features, render_rgb)
         out, alpha = _rasterize(sub, torch.cat([colors, sub.depths[:, None]], -1),
                                 torch.sigmoid(gaussians.opacity_logits[vis]),
                                 bg if render_rgb else None, camera.width, camera.height,
@@ -246,9 +255,11 @@ def _rasterize(proj: Projected, colors: torch.Tensor, opacities: torch.Tensor,
         from stdloc.render.torch_backend import rasterize_torch as fn
 
         binning = bin_tiles
-    ranges, tile_gaussians = binning(proj)
+    with _region("render.binning"):
+        ranges, tile_gaussians = binning(proj)
     bg = torch.zeros(colors.shape[1], dtype=colors.dtype, device=colors.device)
     if rgb_background is not None:
         bg[:3] = rgb_background
-    return fn(proj.means2d, proj.conics, colors, opacities, ranges, tile_gaussians,
-              width, height, tile_size, bg)
+    with _region("render.rasterize"):
+        return fn(proj.means2d, proj.conics, colors, opacities, ranges, tile_gaussians,
+                  width, height, tile_size, bg)
