@@ -373,6 +373,23 @@ def test_densify_clone_split_prune_counts_and_features_follow() -> None:
     model.optimizer.step()
 
 
+def test_a_gaussian_budget_densifies_the_largest_gradients_first() -> None:
+    """``max_gaussians`` lets a densification add only as many Gaussians as the budget has
+    room for, the candidates of largest gradient first (Gaussian 0: 40e-4, a clone, before
+    Gaussian 1: 30e-4, a split); pruning is unchanged."""
+    for budget, expected in [(7, (1, 0, 1, 6)), (6, (0, 0, 1, 5)), (100, (1, 1, 1, 7))]:
+        model = _model_with_moments(_hand_made())
+        _, report = densify_and_prune(
+            model, _stats(6), grad_threshold=2e-4, percent_dense=0.01, extent=1.0,
+            prune_opacity=0.005, generator=torch.Generator().manual_seed(0),
+            max_gaussians=budget)
+        assert (report.cloned, report.split, report.pruned, report.after) == expected, budget
+        assert len(model) == expected[3]
+        _check_optimizer_consistent(model)
+    with pytest.raises(ValueError, match="max_gaussians"):
+        GaussianTrainConfig(max_gaussians=0)
+
+
 def test_prune_too_big_in_world_and_on_screen() -> None:
     model = _model_with_moments(_hand_made())
     stats = DensifyStats.zeros(6)

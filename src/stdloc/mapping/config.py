@@ -90,6 +90,9 @@ class GaussianTrainConfig:
             pixels. 3DGS passes 20 but zeroes the radii just before testing them, so the test
             never fires there (gsplat disables it by default too); ``None`` (default) matches
             that effective behaviour. Screen sizes depend on resolution: scale with care.
+        max_gaussians: a budget: a densification clones and splits at most as many of its
+            candidates as keep the count at or below this, those with the largest gradients
+            first; pruning still applies. ``None`` (default): no budget, as in 3DGS.
         background: RGB colour in [0, 1] behind the Gaussians; None (default): the
             dataset's (``Scene.info["background"]``: the colour a Blender/nerfstudio RGBA
             set was composited on, white by default), else black (3DGS's default). Training
@@ -135,6 +138,7 @@ class GaussianTrainConfig:
     prune_opacity: float = 0.005
     prune_world_size: float = 0.1
     max_screen_size: float | None = None
+    max_gaussians: int | None = None
     background: tuple[float, float, float] | None = None
     init: str = "auto"
     num_random_points: int = 20_000
@@ -177,6 +181,7 @@ class GaussianTrainConfig:
             "prune_opacity": 0.0 <= self.prune_opacity < 1.0,
             "prune_world_size": self.prune_world_size > 0.0,
             "max_screen_size": self.max_screen_size is None or self.max_screen_size > 0,
+            "max_gaussians": self.max_gaussians is None or self.max_gaussians >= 1,
             "background": self.background is None or len(self.background) == 3,
             "init": self.init in ("auto", "dataset", "triangulate", "random"),
             "num_random_points": self.num_random_points >= 100,

@@ -312,6 +312,16 @@ def split_gaussians(g: FeatureGaussians, generator: torch.Generator,
                                log_scales=rep.log_scales - divisor)
 
 
+def _within_budget(hot: torch.Tensor, grads: torch.Tensor, budget: int) -> torch.Tensor:
+    """``hot`` # [N] bool limited to its ``budget`` members of largest ``grads`` # [N]."""
+    if int(hot.sum()) <= budget:
+        return hot
+    ranked = torch.where(hot, grads, torch.full_like(grads, -math.inf))
+    keep = torch.zeros_like(hot)
+    keep[torch.topk(ranked, budget).indices] = True
+    return hot & keep
+
+
 def densify_and_prune(
     model: TrainableGaussians,
     stats: DensifyStats,
@@ -323,6 +333,7 @@ def densify_and_prune(
     generator: torch.Generator,
     max_world_size: float | None = None,
     max_screen_size: float | None = None,
+    max_gaussians: int | None = None,
 ) -> tuple[DensifyStats, DensifyReport]:
     """One 3DGS densification: clone small, split large, prune; optimizer kept consistent.
 
@@ -336,6 +347,8 @@ def densify_and_prune(
         generator: source of the split samples.
         max_world_size: also remove Gaussians whose largest scale exceeds this (world units).
         max_screen_size: also remove Gaussians whose ``stats.max_radii`` exceeds this (pixels).
+        max_gaussians: clone and split only the candidates with the largest gradients that
+            keep the count at or below this (each adds one Gaussian); None: all of them.
 
     Returns:
         ``(fresh zero statistics for the new set, report)``.
@@ -347,6 +360,8 @@ def densify_and_prune(
     grads = stats.mean_grad()  # [N]
     large = g.scales.max(dim=1).values > percent_dense * extent  # [N]
     hot = grads >= grad_threshold
+    if max_gaussians is not None:
+        hot = _within_budget(hot, grads, max(0, max_gaussians - n0))
     clone, split = hot & ~large, hot & large
     children = split_gaussians(g.select(split), generator)
     model.append(FeatureGaussians.cat([g.select(clone), children]))

@@ -168,7 +168,8 @@ class DefaultDensification(DensificationStrategy):
                 percent_dense=cfg.percent_dense, extent=info.extent,
                 prune_opacity=cfg.prune_opacity, generator=info.generator,
                 max_world_size=cfg.prune_world_size * info.extent if big else None,
-                max_screen_size=cfg.max_screen_size if big else None)
+                max_screen_size=cfg.max_screen_size if big else None,
+                max_gaussians=cfg.max_gaussians)
             logger.debug("step %d: %s", step, report)
         if cfg.is_opacity_reset_step(step):
             densify.reset_opacity(model, cfg.opacity_reset_value)
