@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -78,6 +81,28 @@ def queries(small_room: Path):
     from stdloc.data import load_dataset
 
     return load_dataset(small_room).split("test")
+
+
+@contextlib.contextmanager
+def running_server(small_map: Path, tmp_path_factory: pytest.TempPathFactory, key: str,
+                   args: list[str], *, timeout_s: float = 240, stop_timeout_s: float = 20,
+                   clean_log: bool = True) -> Iterator[tuple[str, subprocess.Popen]]:
+    """``stdloc serve room=SMALL_MAP ARGS`` with ``key`` as its API key, in a subprocess on a
+    loopback port; yields ``(url, process)`` once ready. After stopping it, asserts that the
+    process exited cleanly and (``clean_log``) that its log holds no traceback."""
+    from stdloc.service.serve import launch_local, stop
+
+    work = tmp_path_factory.mktemp("server")
+    (work / "key").write_text(key + "\n")
+    log = work / "server.log"
+    proc, url = launch_local([f"room={small_map}"], ["--api-key-file", str(work / "key"), *args],
+                             log=log, timeout_s=timeout_s)
+    try:
+        yield url, proc
+    finally:
+        stop(proc, timeout_s=stop_timeout_s)
+    assert proc.returncode == 0 or proc.returncode < 0, log.read_text()
+    assert not clean_log or "Traceback" not in log.read_text(), log.read_text()
 
 
 @pytest.fixture(scope="session")

@@ -18,15 +18,14 @@ from PIL import Image
 pytest.importorskip("fastapi", reason="the service needs the stdloc[serve] extra")
 httpx = pytest.importorskip("httpx", reason="the service tests need httpx")
 
+from conftest import running_server  # noqa: E402
 from stdloc.cameras import Camera  # noqa: E402
 from stdloc.client import Client, ServiceError  # noqa: E402
 from stdloc.service.inputs import InputError, decode_image, parse_camera, parse_prior  # noqa: E402
 from stdloc.service.serve import (  # noqa: E402
     is_loopback,
-    launch_local,
     parse_map_spec,
     read_api_key,
-    stop,
 )
 
 API_KEY = "test-key-0123456789"
@@ -147,17 +146,9 @@ def test_parse_prior_and_api_key_rules(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """``stdloc serve`` on the demo map in a subprocess; yields its base URL."""
-    key_file = tmp_path_factory.mktemp("serve") / "key"
-    key_file.write_text(API_KEY + "\n")
-    log = tmp_path_factory.mktemp("serve_log") / "server.log"
-    proc, url = launch_local([f"room={small_map}"],
-                             ["--api-key-file", str(key_file), "--max-body-mb",
-                              str(MAX_BODY_MB), "--timeout", "120"], log=log, timeout_s=240)
-    try:
+    with running_server(small_map, tmp_path_factory, API_KEY,
+                        ["--max-body-mb", str(MAX_BODY_MB), "--timeout", "120"]) as (url, _):
         yield url
-    finally:
-        stop(proc)
-    assert "Traceback" not in log.read_text(), log.read_text()
 
 
 def _intr(cam: Camera, **over) -> str:

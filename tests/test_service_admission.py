@@ -25,8 +25,8 @@ import pytest
 pytest.importorskip("fastapi", reason="the service needs the stdloc[serve] extra")
 httpx = pytest.importorskip("httpx", reason="the service tests need httpx")
 
+from conftest import running_server  # noqa: E402
 from stdloc.client import Client, ServiceError, parse_retry_after  # noqa: E402
-from stdloc.service.serve import launch_local, stop  # noqa: E402
 
 API_KEY = "admission-test-key-42"
 AUTH = {"X-API-Key": API_KEY}
@@ -52,18 +52,10 @@ def _metric(url: str, name: str) -> float:
 def tight_server(small_map: Path, tmp_path_factory: pytest.TempPathFactory
                  ) -> Iterator[tuple[str, int]]:
     """``stdloc serve`` with one admission slot and three waiting places; (url, pid)."""
-    key = tmp_path_factory.mktemp("tight") / "key"
-    key.write_text(API_KEY)
-    log = tmp_path_factory.mktemp("tight_log") / "server.log"
-    proc, url = launch_local([f"room={small_map}"],
-                             ["--api-key-file", str(key), "--max-queue", "1", "--max-waiting",
-                              "3", "--max-body-mb", "32", "--timeout", "60"], log=log,
-                             timeout_s=240)
-    try:
+    with running_server(small_map, tmp_path_factory, API_KEY,
+                        ["--max-queue", "1", "--max-waiting", "3", "--max-body-mb", "32",
+                         "--timeout", "60"]) as (url, proc):
         yield url, proc.pid
-    finally:
-        stop(proc)
-    assert "Traceback" not in log.read_text(), log.read_text()
 
 
 def _partial_request(url: str) -> socket.socket:

@@ -10,26 +10,19 @@ import pytest
 
 pytest.importorskip("ray.serve", reason="stdloc serve --ray needs the stdloc[ray-serve] extra")
 
+from conftest import running_server  # noqa: E402
 from stdloc.client import Client  # noqa: E402
-from stdloc.service.serve import launch_local, stop  # noqa: E402
 from test_service import API_KEY, MAX_BODY_MB, check_bad_input_table  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def ray_server(small_map: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """``stdloc serve --ray`` on the demo map, one replica; yields its URL once ready."""
-    key_file = tmp_path_factory.mktemp("ray_serve") / "key"
-    key_file.write_text(API_KEY + "\n")
-    log = tmp_path_factory.mktemp("ray_serve_log") / "server.log"
-    proc, url = launch_local([f"room={small_map}"],
-                             ["--ray", "--replicas", "1", "--api-key-file", str(key_file),
-                              "--max-body-mb", str(MAX_BODY_MB), "--timeout", "120"],
-                             log=log, timeout_s=400)
-    try:
+    with running_server(small_map, tmp_path_factory, API_KEY,
+                        ["--ray", "--replicas", "1", "--max-body-mb", str(MAX_BODY_MB),
+                         "--timeout", "120"], timeout_s=400, stop_timeout_s=90,
+                        clean_log=False) as (url, _):
         yield url
-    finally:
-        stop(proc, timeout_s=90)
-    assert proc.returncode == 0 or proc.returncode < 0, log.read_text()
 
 
 def test_ray_serve_answers_the_same_bad_input_table(ray_server: str, query, localizer) -> None:

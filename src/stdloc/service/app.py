@@ -41,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import hmac
 import logging
 import math
@@ -199,7 +200,7 @@ class _Admission:
 
     @property
     def waiting(self) -> int:
-        return sum(not w.done() for w in self._waiters)
+        return len(self._waiters)
 
     def _update(self) -> None:
         self._metrics.queue.set(self.admitted)
@@ -212,7 +213,7 @@ class _Admission:
             _OverloadedError: no slot free and ``max_waiting`` requests already wait.
         """
         self.loop = asyncio.get_running_loop()
-        if self._free > 0 and not self.waiting:
+        if self._free > 0 and not self._waiters:
             self._free -= 1
             self._update()
             return True
@@ -228,22 +229,25 @@ class _Admission:
         except BaseException:  # the request was cancelled while it waited
             if waiter.done() and not waiter.cancelled():
                 self.release()  # it had just been handed a slot: pass it on
-            waiter.cancel()
-            self._update()
             raise
-        got = waiter.done() and not waiter.cancelled()  # handed a slot, maybe as time ran out
-        waiter.cancel()  # if not: leave the line (release() skips it)
+        finally:
+            self._leave(waiter)
+        return waiter.done() and not waiter.cancelled()  # handed a slot, maybe as time ran out
+
+    def _leave(self, waiter: asyncio.Future[bool]) -> None:
+        """Take ``waiter`` out of the line (release() already did if it handed it a slot)."""
+        if not waiter.done():
+            waiter.cancel()
+        with contextlib.suppress(ValueError):
+            self._waiters.remove(waiter)
         self._update()
-        return got
 
     def release(self) -> None:
         """Free a slot: hand it to the oldest waiter, else keep it."""
-        while self._waiters:
-            waiter = self._waiters.popleft()
-            if not waiter.done():
-                waiter.set_result(True)
-                self._update()
-                return
+        if self._waiters:  # every waiter in the line is pending (they leave on exit)
+            self._waiters.popleft().set_result(True)
+            self._update()
+            return
         self._free += 1
         self._update()
 
