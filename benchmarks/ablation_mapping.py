@@ -3,12 +3,15 @@
 Each ``--variant NAME:key=value,key=value`` overrides fields of the ``--preset`` (default
 ``cpu-quick``) Gaussian config (``longest_edge``, ``steps``, ``extractor``,
 ``densify_until``, ``sh_degree``, ...;
-see :class:`stdloc.mapping.config.GaussianTrainConfig`) and optionally the localizer with
-``dense.iterations=``, ``loc.max_fine_factor=``. Prints a table (dense and sparse medians,
-relative recall at (2 %, 2 deg), the dense stage's error when started at the ground-truth
-pose (what the map allows), query PSNR, feature cosine, mapping minutes, ms/query) and
-writes JSON. Maps are kept under ``--work`` and reused; variants that change only
-``dense.*`` / ``loc.*`` share their map.
+see :class:`stdloc.mapping.config.GaussianTrainConfig`), the map's photos stage with
+``photos.KEY=`` (:class:`stdloc.mapping.photos.PhotoStageConfig`, e.g. ``photos.track_photos=0``)
+and optionally the localizer with ``dense.iterations=``, ``loc.max_fine_factor=``, the photo
+refinement with ``photo.KEY=`` (:class:`stdloc.localize.photos.PhotoConfig`, e.g.
+``photo.use_tracks=false``) or ``photo.off=true`` (the paper's pipeline). Prints a table
+(dense and sparse medians, relative recall at (2 %, 2 deg), the dense stage's error when
+started at the ground-truth pose (what the map allows), query PSNR, feature cosine, mapping
+minutes, ms/query) and writes JSON. Maps are kept under ``--work`` and reused; variants that
+change only ``dense.*`` / ``loc.*`` / ``photo.*`` share their map.
 
     python benchmarks/ablation_mapping.py --data ../shared/realdata/temple-ring \
         --variant base: --variant res160:longest_edge=160 --json outputs/ablation_temple.json
@@ -32,6 +35,7 @@ from stdloc.evaluate import evaluate_queries, write_json
 from stdloc.geometry import pose_errors
 from stdloc.localize import DenseConfig, Localizer, LocalizerConfig
 from stdloc.localize.dense import refine_dense
+from stdloc.localize.photos import PhotoConfig
 from stdloc.mapping.pipeline import build_map, get_map_preset
 
 
@@ -42,17 +46,18 @@ def _value(text: str) -> Any:
         return text
 
 
-def parse_variant(spec: str) -> tuple[str, dict[str, Any], dict[str, Any], dict[str, Any]]:
-    """``NAME:k=v,...`` -> (name, Gaussian overrides, dense overrides, localizer overrides)."""
+def parse_variant(spec: str) -> tuple[str, dict[str, dict[str, Any]]]:
+    """``NAME:k=v,...`` -> (name, overrides by target: ``gauss``, ``photos`` (the map's photos
+    stage), ``dense``, ``loc``, ``photo`` (the photo refinement))."""
     name, _, rest = spec.partition(":")
-    gauss: dict[str, Any] = {}
-    dense: dict[str, Any] = {}
-    loc: dict[str, Any] = {}
+    out: dict[str, dict[str, Any]] = {k: {} for k in ("gauss", "photos", "dense", "loc",
+                                                      "photo")}
     for item in filter(None, rest.split(",")):
         key, _, val = item.partition("=")
-        target = dense if key.startswith("dense.") else loc if key.startswith("loc.") else gauss
-        target[key.split(".", 1)[-1]] = _value(val)
-    return name, gauss, dense, loc
+        prefix, dot, field = key.partition(".")
+        target = prefix if dot and prefix in out and prefix != "gauss" else "gauss"
+        out[target][field if target != "gauss" else key] = _value(val)
+    return name, out
 
 
 def map_floor(localizer: Localizer, queries: list) -> dict[str, float]:
@@ -92,20 +97,27 @@ def main(argv: list[str] | None = None) -> int:
     queries = scene.split("test")
     records = []
     for spec in args.variant:
-        name, gauss, dense, loc = parse_variant(spec)
+        name, over = parse_variant(spec)
+        gauss, dense, loc, photo = over["gauss"], over["dense"], over["loc"], over["photo"]
         config = get_map_preset(args.preset, **{"longest_edge": args.longest_edge, **gauss})
+        config = dataclasses.replace(config, photos=dataclasses.replace(config.photos,
+                                                                        **over["photos"]))
         # variants that differ only in localizer settings share one map
-        map_dir = args.work / args.data.name / _map_name(args.preset, args.longest_edge, gauss)
+        map_dir = args.work / args.data.name / _map_name(
+            args.preset, args.longest_edge, {**gauss, **{f"photos.{k}": v
+                                                         for k, v in over["photos"].items()}})
         t0 = time.perf_counter()
         build_map(scene, map_dir, config, progress=False)
         meta = json.loads((map_dir / "map.json").read_text())
         metrics = meta["stages"]["gaussians"]["metrics"]
-        lcfg = LocalizerConfig(dense=dataclasses.replace(DenseConfig(), **dense), **loc)
+        photos = None if photo.pop("off", False) else PhotoConfig.from_dict(photo)
+        lcfg = LocalizerConfig(dense=dataclasses.replace(DenseConfig(), **dense), photos=photos,
+                               **loc)
         localizer = Localizer.from_map(map_dir, lcfg)
         rows, summary = evaluate_queries(localizer, queries, progress=False)
         floor = map_floor(localizer, queries)
         records.append({"variant": name, "preset": args.preset,
-                        "overrides": {**gauss, **dense, **loc},
+                        "overrides": over,
                         "map_seconds_this_run": time.perf_counter() - t0,
                         "train_seconds": metrics["train_seconds"],
                         "query_psnr": metrics["query_psnr"],

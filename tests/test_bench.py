@@ -81,7 +81,7 @@ def test_table_has_every_scene_and_method(serial: Path) -> None:
     # same queries, one scene radius for both methods
     assert room_stdloc["num_queries"] == room_sift["num_queries"] == 6
     assert room_stdloc["scene_radius"] == room_sift["scene_radius"] > 1.0
-    assert room_stdloc["stage"] == "dense" and room_sift["stage"] == "sparse"
+    assert room_stdloc["stage"] == "photo" and room_sift["stage"] == "sparse"
     # the room map localizes: the demo room's accuracy, not just "ran"
     assert room_stdloc["success_rate"] == 1.0 and room_stdloc["median_translation_error"] < 0.03
     # SIFT + PnP localizes all 6 room queries (measured median 3.2 mm, 124 inliers)

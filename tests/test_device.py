@@ -40,7 +40,9 @@ def test_cuda_where_there_is_none_is_a_clear_error(small_map: Path, small_room: 
 def test_localizer_on_each_device(small_map: Path, queries, device: torch.device) -> None:
     from stdloc.localize import Localizer, LocalizerConfig
 
-    config = LocalizerConfig.from_options({"iterations": 1, "fine_longest_edge": 320})
+    # dense_always: the dense stage's rendering runs on the device too, not only the photos
+    config = LocalizerConfig.from_options({"iterations": 1, "fine_longest_edge": 320,
+                                           "dense_always": True})
     loc = Localizer.from_map(small_map, config, device=device)
     # every component of the localizer lives on the one device
     tensors = {"gaussians": loc.gaussians.means, "landmark features": loc._landmark_features,
@@ -55,3 +57,5 @@ def test_localizer_on_each_device(small_map: Path, queries, device: torch.device
         assert trans < 0.03 and rot < 1.0
         assert np.isfinite(list(result.timing_ms.values())).all()
         assert result.timing_ms["total"] >= result.timing_ms["rasterization"] > 0
+        assert result.photo is not None and result.photo.success, result.photo
+        assert result.timing_ms["photo_refinement"] > 0

@@ -42,7 +42,7 @@ def evaluation(localizer: Localizer, queries):
 
 def test_map_has_all_stages_with_configs(small_map: Path) -> None:
     loaded = load_map(small_map, load_gaussians=False)
-    for stage in ("gaussians", "landmarks", "detector"):
+    for stage in ("gaussians", "landmarks", "detector", "photos"):
         record = loaded.stage(stage)
         assert record is not None and record["status"] == "complete", stage
         assert "config" in record
@@ -77,8 +77,10 @@ def test_sparse_and_dense_accuracy(evaluation) -> None:
     assert sparse["median_translation_error"] < 0.04, summary
     assert dense["recall"]["2cm_2deg"] >= 0.80, summary
     assert dense["recall"]["5cm_5deg"] >= 0.95, summary  # measured 1.0 (sparse 0.95)
-    assert dense["median_translation_error"] < 0.02, summary  # measured 1.12 cm
-    assert dense["median_rotation_error_deg"] < 1.0, summary  # measured 0.273 deg
+    # the final poses (photo refinement): measured 0.22 cm / 0.095 deg (the paper's
+    # pipeline: 1.12 cm / 0.273 deg; SIFT + PnP 0.33 cm / 0.118 deg)
+    assert dense["median_translation_error"] < 0.005, summary
+    assert dense["median_rotation_error_deg"] < 0.2, summary
     assert dense["recall"]["5cm_5deg"] >= sparse["recall"]["5cm_5deg"], summary
     assert dense["recall"]["2cm_2deg"] >= sparse["recall"]["2cm_2deg"], summary
     assert dense["median_rotation_error_deg"] <= sparse["median_rotation_error_deg"], summary
@@ -88,15 +90,18 @@ def test_sparse_and_dense_accuracy(evaluation) -> None:
     assert (dense["median_translation_error"]
             <= sparse["median_translation_error"] + 0.002), summary
 
-    # every stage ran for every query and took time (measured: 27 ms at the least); the stages
-    # are disjoint parts of the query's total, and the totals are parts of the evaluation's
-    # wall time (measured: 155,284 of 155,327 ms)
+    # every stage that ran took time (measured: 10 ms at the least); with the photo
+    # refinement accepted the dense stage does not run (its times are 0); the stages are
+    # disjoint parts of the query's total, and the totals are parts of the evaluation's
+    # wall time
     assert summary["timing_ms"].keys() == set(TIMING_KEYS)
+    dense_keys = ("rasterization", "dense_matching", "dense_pnp")
     for row in rows:
-        parts = [row[f"ms_{key}"] for key in TIMING_KEYS[:-1]]
+        ran = [k for k in TIMING_KEYS[:-1] if k not in dense_keys or not row["photo_refined"]]
+        parts = [row[f"ms_{key}"] for key in ran]
         assert all(math.isfinite(ms) and ms > 0.0 for ms in parts), row
-        assert sum(parts) <= row["ms_total"] + 1e-6, row
-    assert all(summary["timing_ms"][key] > 0.0 for key in TIMING_KEYS), summary["timing_ms"]
+        assert sum(row[f"ms_{key}"] for key in TIMING_KEYS[:-1]) <= row["ms_total"] + 1e-6, row
+    assert sum(r["photo_refined"] for r in rows) >= 0.9 * len(rows), rows
     assert sum(row["ms_total"] for row in rows) <= wall_ms
 
 
@@ -229,7 +234,7 @@ def test_cli_localize_bad_intrinsics(small_map: Path, queries,
 
 def test_cli_evaluate_writes_summary(small_map: Path, small_room: Path, tmp_path: Path) -> None:
     rc = main(["evaluate", str(small_map), str(small_room), "--output", str(tmp_path / "ev"),
-               "--no-dense", "--no-progress", "--report"])
+               "--no-dense", "--no-photos", "--no-progress", "--report"])
     assert rc == 0
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert summary["num_queries"] == SMALL_ROOM.num_test and "dense" not in summary
@@ -278,7 +283,7 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     assert len(pngs) == 7 and all(name in html for name in pngs)
     assert pngs[-1] == "fig_07_mapping-and-query-cameras-from-above.png"
     table = format_table(summary)
-    assert "sparse" in table and "dense" in table and "5cm_5deg" in table
+    assert "sparse" in table and "final" in table and "5cm_5deg" in table
 
 
 def test_should_stop_cancels_at_each_stage_boundary(localizer: Localizer, queries) -> None:
@@ -293,9 +298,11 @@ def test_should_stop_cancels_at_each_stage_boundary(localizer: Localizer, querie
     same = localizer.localize(frame.image_path, frame.camera,
                               should_stop=lambda: calls.append(1) is not None)
     np.testing.assert_allclose(same.w2c, reference.w2c, atol=1e-9)
-    iterations = localizer.config.dense.iterations
-    # sparse stage, one check per dense iteration, verification
-    assert len(calls) == 2 + iterations
+    # sparse stage, photo refinement, one check per dense iteration when the photo
+    # refinement failed, verification
+    assert reference.photo is not None
+    iterations = 0 if reference.photo.success else localizer.config.dense.iterations
+    assert len(calls) == 3 + iterations
     stages = []
     for stop_at in range(len(calls)):
         count = iter(range(len(calls)))
@@ -303,7 +310,7 @@ def test_should_stop_cancels_at_each_stage_boundary(localizer: Localizer, querie
             localizer.localize(frame.image_path, frame.camera,
                                should_stop=lambda k=stop_at, c=count: next(c) == k)
         stages.append(err.value.stage)
-    assert stages == (["the sparse stage"]
+    assert stages == (["the sparse stage", "the photo refinement"]
                       + [f"dense iteration {i + 1}" for i in range(iterations)]
                       + ["verification"])
 

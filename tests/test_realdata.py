@@ -1,9 +1,11 @@
 """The real temple-ring (corrected copy): accuracy and rejection on a CPU-preset map.
 
 The map is ``cpu-quick`` at 160 px (``conftest.temple_map``, about 3.5 min on two cores).
-The bounds keep a margin of 2x over the values measured here, and the recall bound one
-query below it, so that another CPU's rounding passes while a regression toward the old
-copy's state (16 images upside down: 4 of 9 queries centimetres off) fails.
+The bounds keep a margin of about 2x over the values measured here (the photo refinement's
+median bound sits just under the SIFT + PnP baseline's 0.61 mm), and the count bounds one
+query below them, so that another CPU's rounding passes while a regression toward the old
+numbers or the old copy's state (16 images upside down: 4 of 9 queries centimetres off)
+fails.
 """
 
 from __future__ import annotations
@@ -22,17 +24,29 @@ def test_temple_ring_queries_localize(temple_map: Path, temple_ring: Path) -> No
 
     queries = load_dataset(temple_ring).split("test")
     assert len(queries) == 9
-    rows, summary = evaluate_queries(Localizer.from_map(temple_map), queries, progress=False)
-    dense = summary["dense"]
-    assert dense["success_rate"] == 1.0, [r["reason"] for r in rows if not r["success"]]
-    # measured: dense median 3.4 mm / 0.351 deg; 8 of 9 queries within 7 mm / 0.75 deg, and
-    # templeR0013 accepted 73 cm / 81 deg off (a view from across the near-symmetric temple:
-    # a known false accept at this map's 160 px, docs/tuning.md)
-    assert dense["median_translation_error"] < 0.008
-    assert dense["median_rotation_error_deg"] < 0.8
+    localizer = Localizer.from_map(temple_map)
+    rows, summary = evaluate_queries(localizer, queries, progress=False)
+    final = summary["dense"]  # the final poses (after the photo refinement)
+    assert final["success_rate"] == 1.0, [r["reason"] for r in rows if not r["success"]]
+    # measured: median 0.23 mm / 0.023 deg, every query within 0.8 mm / 0.08 deg (the SIFT +
+    # PnP baseline: 0.61 mm / 0.065 deg); templeR0013, whose sparse pose comes from across
+    # the near-symmetric temple, is found by the photos retrieved by descriptors
+    assert final["median_translation_error"] < 0.0006, final
+    assert final["median_rotation_error_deg"] < 0.06, final
+    assert final["recall_relative"]["2pct_2deg"] == 1.0, final
     close = [r["name"] for r in rows
-             if r["dense_translation_error"] < 0.01 and r["dense_rotation_error_deg"] < 1.0]
-    assert len(close) >= 7, close
+             if r["dense_translation_error"] < 0.001 and r["dense_rotation_error_deg"] < 0.1]
+    assert len(close) >= 8, close
+    assert all(r["photo_refined"] for r in rows), [r["photo_reason"] for r in rows]
+
+    # the paper's pipeline on the same map (no photo refinement): measured 3.4 mm / 0.351 deg,
+    # 8 of 9 queries within 7 mm / 0.75 deg and templeR0013 accepted 73 cm / 81 deg off
+    import dataclasses
+
+    localizer.config = dataclasses.replace(localizer.config, photos=None)
+    _, paper = evaluate_queries(localizer, queries, progress=False)
+    assert paper["dense"]["median_translation_error"] < 0.008, paper["dense"]
+    assert final["median_translation_error"] < 0.25 * paper["dense"]["median_translation_error"]
 
 
 def test_temple_ring_rejects_noise_and_foreign_photos(temple_map: Path, temple_ring: Path,

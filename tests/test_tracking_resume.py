@@ -48,15 +48,25 @@ def test_tracking_refines_a_perturbed_prior(localizer: Localizer, queries) -> No
 @pytest.mark.parametrize("prior", ["facing away", "outside the room"])
 def test_tracking_from_a_prior_the_map_cannot_refine_fails(localizer: Localizer, queries,
                                                            prior: str) -> None:
+    """The paper's pipeline fails from a wrong prior; the photo refinement, whose photos
+    retrieved by descriptors do not depend on the prior, finds the true pose instead. The
+    prior itself is never the answer."""
     frame = queries[0]
     wrong = frame.camera.w2c.copy()
     if prior == "facing away":
         wrong[:3, :3] = wrong[:3, :3] @ np.diag([-1.0, 1.0, -1.0])
     else:  # 20 m back along the optical axis: the room is a speck behind its own walls
         wrong[2, 3] += 20.0
-    res = localizer.localize(frame.image_path, frame.camera, prior_w2c=wrong)
+    paper = Localizer(localizer.gaussians, localizer.landmarks, localizer.detector,
+                      localizer.extractor, localizer.map_longest_edge,
+                      dataclasses.replace(localizer.config, photos=None))
+    res = paper.localize(frame.image_path, frame.camera, prior_w2c=wrong)
     assert not res.success and res.w2c is None
     assert res.reason.startswith(("tracking:", "verification:")), res.reason
+    res = localizer.localize(frame.image_path, frame.camera, prior_w2c=wrong)
+    assert res.success and res.photo is not None and res.photo.success, res.reason
+    rot, trans = pose_errors(res.w2c, frame.camera.w2c)
+    assert trans < 0.01 and rot < 0.5, (trans, rot)
 
 
 def test_tracking_input_errors(small_map: Path, localizer: Localizer, queries) -> None:

@@ -71,7 +71,7 @@ def test_fine_resolution_is_bounded_by_the_map(small_map: Path, queries) -> None
     frame = queries[0]
     big = frame.camera.rescaled(4 * frame.camera.width, 4 * frame.camera.height)
     rgb, _ = SyntheticRoom.from_config(SMALL_ROOM).render(big)
-    loc = Localizer.from_map(small_map)
+    loc = Localizer.from_map(small_map, LocalizerConfig(photos=None))  # the dense stage runs
     r = loc.localize(rgb, big)
     assert r.success
     assert r.dense is not None and r.dense.matches is not None

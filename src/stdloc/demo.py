@@ -8,7 +8,8 @@ Stages, each writing under ``OUTPUT/`` and skipped on a rerun when its artefact 
    and compared with the pure-torch reference.
 3. ``map/``: the three mapping stages (:func:`stdloc.mapping.pipeline.build_map`, preset
    ``cpu-quick``).
-4. ``evaluation/``: every query localized sparse-to-dense (:mod:`stdloc.evaluate`).
+4. ``evaluation/``: every query localized (:mod:`stdloc.evaluate`): the sparse stage, the
+   photo refinement, the dense stage where the refinement failed.
 5. ``report/``: ``report.html`` and its PNGs
    (:func:`stdloc.report.evaluation.write_evaluation_report`).
 
@@ -219,7 +220,8 @@ def _report_intro(mapping: dict, localization: dict) -> str:
     return (f"Synthetic room: {mapping['num_gaussians']} Feature Gaussians (query PSNR "
             f"{mapping['query_psnr_db']:.2f} dB, feature cosine "
             f"{mapping['query_feature_cosine']:.3f}), {mapping['num_landmarks']} landmarks; "
-            f"{localization['num_queries']} queries localized sparse-to-dense.")
+            f"{localization['num_queries']} queries localized (sparse stage, then the photo "
+            f"refinement; the dense stage where it failed).")
 
 
 def format_table(summary: dict) -> str:
@@ -232,7 +234,8 @@ def format_table(summary: dict) -> str:
             continue
         s = loc[stage]
         t, r = s["median_translation_error"], s["median_rotation_error_deg"]
-        lines.append(f"{stage:<8}{100 * t:>15.2f}{r:>16.3f}"
+        label = "final" if stage == "dense" else stage  # after the refinement stages
+        lines.append(f"{label:<8}{100 * t:>15.2f}{r:>16.3f}"
                      + "".join(f"{100 * s['recall'][k]:>10.1f}%" for k in RECALL_THRESHOLDS))
     lines.append("median ms: " + ", ".join(f"{k} {v:.1f}" for k, v in loc["timing_ms"].items()))
     m = summary["mapping"]

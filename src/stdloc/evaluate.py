@@ -11,7 +11,8 @@ success, reason, errors per stage, inliers, per-stage milliseconds) and ``summar
     {"num_queries": N,
      "sparse": {"median_translation_error", "median_rotation_error_deg", "success_rate",
                 "recall": {"5m_10deg", "2m_5deg", "5cm_5deg", "2cm_2deg"}},
-     "dense": {... same keys ...},                       # when the dense stage ran
+     "dense": {... same keys ...},   # the final poses, when the dense stage or the photo
+                                     # refinement ran
      "timing_ms": {"feature_extraction", "detector", "sparse_matching", "sparse_pnp",
                    "rasterization", "dense_matching", "dense_pnp", "verification",
                    "total"}}   # medians
@@ -141,9 +142,16 @@ def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
     if result.dense is not None or result.success:
         rd, td = _errors(result.w2c, gt)
         row.update({"dense_rotation_error_deg": rd, "dense_translation_error": td,
-                    "dense_refined": bool(result.dense is not None and result.dense.refined),
+                    "dense_refined": bool((result.dense is not None and result.dense.refined)
+                                          or (result.photo is not None
+                                              and result.photo.success)),
                     "dense_inliers": result.dense.num_inliers if result.dense else 0,
                     "dense_reason": result.dense.reason if result.dense else ""})
+    if result.photo is not None:
+        row.update({"photo_refined": result.photo.success,
+                    "photo_inliers": result.photo.num_inliers,
+                    "photo_retrieval": result.photo.retrieval,
+                    "photo_reason": result.photo.reason})
     row["pose"] = _pose7(result.w2c) if result.success else None
     row.update({f"ms_{k}": result.timing_ms.get(k, 0.0) for k in TIMING_KEYS})
     return row
@@ -247,6 +255,13 @@ def _unjson(row: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def refines(localizer: Localizer) -> bool:
+    """Whether ``localizer`` refines the sparse pose (a dense stage, or the photo refinement
+    on a map with photos): its summaries then have the final poses' ``dense`` block."""
+    return localizer.config.dense is not None or (localizer.config.photos is not None
+                                                  and localizer.photos is not None)
+
+
 def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bool = True,
                      radius: float | None = None, *, dense: bool | None = None,
                      journal: Journal | None = None
@@ -254,15 +269,16 @@ def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bo
     """Localize ``frames`` (with GT poses); per-query rows and the summary dict.
 
     ``radius``: the scene radius of the relative recalls (default: :func:`scene_radius` of
-    the map's Gaussian centres). ``dense``: summarise the dense stage (default: whether
-    ``localizer.config.dense`` is set). Other localizers with the same ``localize(image_path,
+    the map's Gaussian centres). ``dense``: summarise the final poses as the ``dense`` block
+    (default: whether ``localizer.config.dense`` is set, or the photo refinement is on and
+    the map has photos). Other localizers with the same ``localize(image_path,
     camera) -> LocalizationResult`` (e.g. :mod:`stdloc.baselines`) pass both. ``journal``:
     reuse its rows and record new ones as they are made (module docstring).
     """
     if radius is None:
         radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
     if dense is None:
-        dense = localizer.config.dense is not None
+        dense = refines(localizer)
     return evaluate_rows(frames, lambda todo: (localize_row(localizer, f) for f in todo),
                          radius, dense, journal=journal, progress=progress)
 
@@ -323,7 +339,8 @@ def summarize(rows: Sequence[dict[str, Any]], dense: bool,
         trans = [r.get("dense_translation_error", math.inf) for r in rows]
         summary["dense"] = stage_summary(rot, trans, [bool(r.get("dense_refined")) for r in rows],
                                          radius)
-    keys = TIMING_KEYS if dense else tuple(k for k in TIMING_KEYS if k not in DENSE_TIMING_KEYS)
+    refinement = (*DENSE_TIMING_KEYS, "photo_refinement")
+    keys = TIMING_KEYS if dense else tuple(k for k in TIMING_KEYS if k not in refinement)
     summary["timing_ms"] = {k: float(np.median([r[f"ms_{k}"] for r in rows])) if rows else None
                             for k in keys}
     return summary

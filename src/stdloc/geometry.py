@@ -14,6 +14,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "triangulate_observations",
     "look_at",
     "perturb_pose",
     "lift_depth_map",
@@ -208,3 +209,35 @@ def perturb_pose(w2c: np.ndarray, translation: float, degrees: float,
     c2w[:3, :3] = c2w[:3, :3] @ R
     c2w[:3, 3] += step / np.linalg.norm(step) * translation
     return np.linalg.inv(c2w)
+
+
+def triangulate_observations(projections: np.ndarray, xy: np.ndarray, valid: np.ndarray,
+                             max_error_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation of points seen in several photos, with a reprojection check.
+
+    Args:
+        projections: each observation's projection matrix ``K [R | t]``. # [M, V, 3, 4]
+        xy: each observation's pixel position. # [M, V, 2]
+        valid: which of the ``V`` slots hold an observation (at least 2 per point). # [M, V]
+        max_error_px: largest reprojection error allowed in any observing photo.
+
+    Returns:
+        ``(points # [M, 3], ok # [M] bool)``: ok where the point is in front of every photo
+        observing it and reprojects within ``max_error_px`` there.
+    """
+    rows = np.concatenate([xy[..., :1] * projections[..., 2, :] - projections[..., 0, :],
+                           xy[..., 1:] * projections[..., 2, :] - projections[..., 1, :]],
+                          axis=1)  # [M, 2V, 4]
+    rows = rows / np.linalg.norm(rows, axis=2, keepdims=True).clip(1e-12)
+    rows = rows * np.concatenate([valid, valid], axis=1)[..., None]
+    homogeneous = np.linalg.svd(rows)[2][:, -1]  # [M, 4]
+    w = homogeneous[:, 3]
+    ok = np.abs(w) > 1e-12
+    points = homogeneous[:, :3] / np.where(ok, w, 1.0)[:, None]
+    proj = np.einsum("mvij,mj->mvi", projections, np.concatenate(
+        [points, np.ones((len(points), 1))], axis=1))  # [M, V, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - xy, axis=2)  # [M, V]
+    good = (proj[..., 2] > 0) & (err < max_error_px)
+    ok &= (good | ~valid).all(axis=1)
+    return points, ok

@@ -8,6 +8,8 @@ Layout::
       landmarks.npz   sampled landmarks (stdloc.landmarks), stage "landmarks"
       detector.pt     scene-specific detector, config + state dict (stdloc.detector),
                       stage "detector"
+      photos.npz      the mapping photos' keypoints, descriptors and tracks
+                      (stdloc.photodb), stage "photos" (optional)
       checkpoints/    resumable training state (removed when a stage completes)
       cache/          resized training images and their features (while mapping; kept on request)
 
@@ -29,7 +31,7 @@ Layout::
       }
     }
 
-Later stages (``landmarks``, ``detector``) add their own entry under ``stages`` with
+Later stages (``landmarks``, ``detector``, ``photos``) add their own entry under ``stages`` with
 :func:`update_stage`. Every write goes through :func:`atomic_write_bytes` (temp file in the same
 directory, fsync, ``os.replace``; the helpers live in :mod:`stdloc.atomic` and are
 re-exported here), so a reader never sees a half-written file, and

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
-__all__ = ["as_batch", "normalize_channels", "parabola_vertex"]
+__all__ = ["as_batch", "normalize_channels", "parabola_vertex", "resize_image"]
 
 
 def normalize_channels(x: torch.Tensor, dim: int = 1, eps: float = 1e-12) -> torch.Tensor:
@@ -46,3 +47,13 @@ def parabola_vertex(lo: torch.Tensor, mid: torch.Tensor, hi: torch.Tensor,
     peaked = curv < -min_curvature
     off = 0.5 * (lo - hi) / torch.where(peaked, curv, torch.ones_like(curv))
     return torch.where(peaked, off.clamp(-0.5, 0.5), torch.zeros_like(off))
+
+
+def resize_image(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """Antialiased bicubic resize of an RGB image, clamped to [0, 1]; the image itself when
+    it already has that size. # [H, W, 3] -> # [height, width, 3]"""
+    if image.shape[:2] == (height, width):
+        return image
+    x = F.interpolate(image.permute(2, 0, 1)[None], size=(height, width), mode="bicubic",
+                      antialias=True, align_corners=False)
+    return x[0].permute(1, 2, 0).clamp(0.0, 1.0)

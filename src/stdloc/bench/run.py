@@ -318,6 +318,8 @@ def _row(cell: _Cell, summary: dict[str, Any], rows: list[dict[str, Any]],
     stage = "dense" if "dense" in summary else "sparse"
     s = summary[stage]
     inl_key = "dense_inliers" if stage == "dense" else "sparse_inliers"
+    if stage == "dense" and any(r.get("photo_refined") for r in rows):
+        stage, inl_key = "photo", "photo_inliers"  # the final poses: the photo refinement's
     inliers = [r.get(inl_key, 0) for r in rows if r["success"]]
     return {"scene": cell.scene.name, "method": cell.method.name, "kind": cell.method.kind,
             "stage": stage, "num_queries": summary["num_queries"],
@@ -384,7 +386,8 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
     logger.info("%s: localizing %d queries", cell.name, len(queries))
     train = scene.split("train")
     make = functools.partial(_open_localizer, cell, train)
-    dense = cell.method.kind == "stdloc" and cell.method.localizer.get("dense", True)
+    dense = cell.method.kind == "stdloc" and (cell.method.localizer.get("dense", True)
+                                              or cell.method.localizer.get("photos", True))
     if engine is None:
         with torch_threads(threads):
             localizer = make()
@@ -404,7 +407,7 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
     summary["method"] = cell.method.name
     write_evaluation(cell_dir, rows, summary)
     row = _row(cell, summary, rows, mapping)
-    errors = _errors(rows, row["stage"])
+    errors = _errors(rows, "dense" if row["stage"] == "photo" else row["stage"])  # final poses
     write_json(done_path, {"key": key, "row": row, "errors": errors})
     return {"row": row, "errors": errors}
 

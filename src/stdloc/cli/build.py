@@ -58,7 +58,7 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("map", help="build a map from posed images (resumable per stage)")
     p.add_argument("data_dir", type=Path, help="a dataset folder (COLMAP, synthetic room, ...)")
     p.add_argument("map_dir", type=Path)
-    p.add_argument("--stage", choices=["gaussians", "landmarks", "detector", "all"],
+    p.add_argument("--stage", choices=["gaussians", "landmarks", "detector", "photos", "all"],
                    default="all", help="run the stages up to this one (default: all)")
     p.add_argument("--preset", default="cpu-quick",
                    help="named mapping settings: cpu-quick (default; the demo room), cpu-real "

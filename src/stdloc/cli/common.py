@@ -66,7 +66,9 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 def add_localizer_args(p: argparse.ArgumentParser) -> None:
     """The localizer settings a command line may change (dense stage, resolutions)."""
-    p.add_argument("--no-dense", action="store_true", help="sparse stage only")
+    p.add_argument("--no-dense", action="store_true", help="no dense stage")
+    p.add_argument("--no-photos", action="store_true",
+                   help="no photo refinement: the paper's sparse-to-dense pipeline alone")
     p.add_argument("--iterations", type=int, default=None,
                    help="dense iterations (default: 4, the indoor preset)")
     p.add_argument("--fine-longest-edge", type=int, default=None,
@@ -80,7 +82,8 @@ def localizer_config(args: argparse.Namespace):
     from stdloc.localize import LocalizerConfig
 
     return LocalizerConfig.from_options({
-        "dense": not args.no_dense, "iterations": args.iterations,
+        "dense": not args.no_dense, "photos": not args.no_photos,
+        "iterations": args.iterations,
         "fine_longest_edge": args.fine_longest_edge,
         "sparse_longest_edge": args.sparse_longest_edge})
 

@@ -100,7 +100,7 @@ def _write_report(args: argparse.Namespace, rows, summary, mapping_frames, frame
 def _run_evaluate(args: argparse.Namespace) -> int:
     import functools
 
-    from stdloc.evaluate import evaluate_queries, scene_radius, write_evaluation
+    from stdloc.evaluate import evaluate_queries, refines, scene_radius, write_evaluation
     from stdloc.localize import Localizer
 
     if args.clahe and args.method == "stdloc":
@@ -139,7 +139,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             rows, summary = _evaluate_on_ray(
                 args, ray, functools.partial(Localizer.from_map, args.map_dir, config,
                                              device=device),
-                frames, radius, config.dense is not None, config)
+                frames, radius, refines(localizer), config)
     summary["method"] = args.method
     write_evaluation(args.output, rows, summary)
     if args.report:

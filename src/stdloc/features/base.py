@@ -13,6 +13,7 @@ from __future__ import annotations
 import abc
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -271,6 +272,33 @@ class DenseExtractor(nn.Module, abc.ABC):
                 )
             image = image.to(param.dtype)
         return self._extract(image)
+
+    def sparse_maps(self, image: torch.Tensor
+                    ) -> tuple[torch.Tensor | None, Callable[[torch.Tensor], torch.Tensor]]:
+        """The score map and a descriptor sampler of one image, for sparse keypoints.
+
+        The default runs :meth:`forward` and samples its dense descriptors bilinearly;
+        extractors with a cheaper way to describe a few points override it (ALIKE).
+
+        Args:
+            image: RGB in ``[0, 1]``. # [1, 3, H, W]
+
+        Returns:
+            ``(scores # [hs, ws] or None, describe)``: ``describe(xy # [K, 2])`` gives the
+            L2-normalised descriptors # [K, D] at continuous pixel coordinates ``xy`` (pixel
+            centres at +0.5) of the image.
+        """
+        out = self(image)
+        desc = out.descriptors[0]  # [D, h, w]
+        height, width = image.shape[-2:]
+
+        def describe(xy: torch.Tensor) -> torch.Tensor:
+            grid = torch.stack([xy[:, 0] / width * 2 - 1, xy[:, 1] / height * 2 - 1], 1)
+            sampled = F.grid_sample(desc[None].float(), grid[None, None].to(desc.device),
+                                    mode="bilinear", align_corners=False)[0, :, 0].T
+            return F.normalize(sampled, dim=1)
+
+        return (None if out.scores is None else out.scores[0, 0]), describe
 
     def load_weights(self, path: str | Path, strict: bool = True) -> Self:
         """Load a state dict from ``path`` into this network and switch to eval mode.

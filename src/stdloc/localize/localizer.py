@@ -10,6 +10,14 @@ Pipeline for one query (paper Sec. 3.4):
 3. Dense stage (:mod:`stdloc.localize.dense`, optional): the query features at the fine
    resolution (longest side 640 by default, never above the image's own size) are aligned
    with the feature field rendered at the current pose, ``iterations`` times.
+4. Photo refinement (:mod:`stdloc.localize.photos`, when the map has its ``photos`` stage and
+   ``LocalizerConfig.photos`` is set, the default): the query's keypoints are matched with
+   the mapping photos nearest the sparse pose, lifted to 3D by the photos' tracks or
+   triangulated from their known poses, and one PnP gives the final pose. It runs right after
+   the sparse stage; the dense stage (3.) then runs only when it fails
+   (``dense_always=True``: always). When the sparse stage fails, the photos retrieved by
+   descriptors may still give the pose. ``photos=None`` is the paper's sparse-to-dense
+   pipeline.
 
 The camera given with an image must describe that image: its width and height must equal the
 image's (a mismatch is an error, not a silent rescale; the official code's silent failure
@@ -20,8 +28,9 @@ identity or a stale pose. If the sparse stage succeeds and a dense iteration fai
 keeps the last good pose and says so in ``dense_reason``.
 
 **Tracking mode** (``localize(..., prior_w2c=...)``): a pose prior (the previous frame's pose,
-an odometry prediction) replaces the sparse stage; the dense stage refines it and the result
-is verified as usual. The prior itself is never returned: if no dense iteration succeeds the
+an odometry prediction) replaces the sparse stage; the photo refinement (from the photos
+near the prior, else those retrieved by descriptors) or the dense stage refines it and the
+result is verified as usual. The prior itself is never returned: if neither refines it the
 result is a failure (``mode == "tracking"``, ``sparse`` is None).
 """
 
@@ -37,23 +46,26 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from stdloc.cameras import Camera
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
+from stdloc.features.keypoints import detect_and_describe
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import look_at, rotmat_to_quat
 from stdloc.imageio import read_rgb
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.cancel import LocalizationCancelledError, StopCheck, check_stop
 from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
+from stdloc.localize.photos import PhotoConfig, PhotoResult, photo_camera, refine_with_photos
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse
 from stdloc.localize.timing import TIMING_KEYS
 from stdloc.localize.verify import Verification, VerifyConfig, texture_mask, verify_pose
 from stdloc.mapdir import MapFormatError, load_map
+from stdloc.photodb import PhotoDatabase, load_photos
 from stdloc.render import render
+from stdloc.tensor_ops import resize_image
 
 __all__ = ["LocalizationCancelledError", "LocalizationResult", "Localizer", "LocalizerConfig",
            "TIMING_KEYS", "load_image"]
@@ -89,6 +101,11 @@ class LocalizerConfig:
             one iteration reached the full pipeline's accuracy (median 1.16 vs 1.11 cm,
             0.320 vs 0.328 deg; 2 iterations 1.13 cm / 0.333 deg) at 430 instead of 1,559 ms
             (``benchmarks/tracking.py``).
+        photos: the photo refinement's settings (:mod:`stdloc.localize.photos`), used when
+            the map has photos; None: the paper's sparse-to-dense pipeline alone.
+        dense_always: run the dense stage even when the photo refinement succeeded (off by
+            default: the dense stage then runs only when it fails; the refinement starts
+            from the sparse pose either way). Its pose is what verification falls back to.
     """
 
     sparse_longest_edge: int | None = None
@@ -98,16 +115,20 @@ class LocalizerConfig:
     max_fine_factor: float | None = 1.0
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     tracking_iterations: int | None = 1
+    photos: PhotoConfig | None = field(default_factory=PhotoConfig)
+    dense_always: bool = False
 
     #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
     OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
-               "upsample_fine", "max_fine_factor", "tracking_iterations")
+               "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
+               "dense_always")
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None = None) -> LocalizerConfig:
         """The default config with the flat overrides of :attr:`OPTIONS`: ``dense`` (False:
-        sparse only), ``iterations`` and ``fine_longest_edge`` of the dense stage, and the
-        fields of the same names. Unknown keys are a ``ValueError`` naming the valid ones."""
+        no dense stage), ``photos`` (False: no photo refinement, the paper's pipeline),
+        ``iterations`` and ``fine_longest_edge`` of the dense stage, and the fields of the same
+        names. Unknown keys are a ``ValueError`` naming the valid ones."""
         opts = dict(options or {})
         unknown = sorted(set(opts) - set(cls.OPTIONS))
         if unknown:
@@ -120,7 +141,9 @@ class LocalizerConfig:
                     dense = dataclasses.replace(dense, **{key: opts[key]})
         opts.pop("iterations", None)
         opts.pop("fine_longest_edge", None)
-        return cls(dense=dense, **{k: v for k, v in opts.items() if v is not None})
+        photos = PhotoConfig() if opts.pop("photos", True) else None
+        return cls(dense=dense, photos=photos,
+                   **{k: v for k, v in opts.items() if v is not None})
 
     def __post_init__(self) -> None:
         if self.tracking_iterations is not None and self.tracking_iterations < 1:
@@ -143,6 +166,7 @@ class LocalizationResult:
             verification is disabled).
         mode: ``"full"`` (sparse then dense) or ``"tracking"`` (dense from a prior;
             ``sparse`` is None).
+        photo: the photo refinement (None if the map has no photos or it is disabled).
     """
 
     success: bool
@@ -153,6 +177,7 @@ class LocalizationResult:
     timing_ms: dict[str, float]
     verification: Verification | None = None
     mode: str = "full"
+    photo: PhotoResult | None = None
 
     @property
     def confidence(self) -> float:
@@ -168,7 +193,9 @@ class LocalizationResult:
 
     @property
     def num_inliers(self) -> int:
-        """PnP inliers of the stage that gave the pose (dense if it refined, else sparse)."""
+        """PnP inliers of the stage that gave the pose (photo refinement, dense, sparse)."""
+        if self.photo is not None and self.photo.success:
+            return self.photo.num_inliers
         if self.dense is not None and self.dense.refined:
             return self.dense.num_inliers
         return 0 if self.sparse is None else self.sparse.pose.num_inliers
@@ -188,6 +215,8 @@ class LocalizationResult:
                              **_pose_dict(self.sparse.pose.w2c)}
         if self.dense is not None:
             out["dense"] = self.dense.to_dict()
+        if self.photo is not None:
+            out["photo"] = self.photo.to_dict()
         if self.verification is not None:
             out["verification"] = self.verification.to_dict()
         out["num_inliers"] = self.num_inliers
@@ -231,15 +260,6 @@ def _clahe(image: torch.Tensor) -> torch.Tensor:
 QUERY_PREPROCESSING = {"clahe": _clahe}
 
 
-def _resize(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """Antialiased bicubic resize, clamped to [0, 1]. # [H, W, 3] -> # [height, width, 3]"""
-    if image.shape[:2] == (height, width):
-        return image
-    x = F.interpolate(image.permute(2, 0, 1)[None], size=(height, width), mode="bicubic",
-                      antialias=True, align_corners=False)
-    return x[0].permute(1, 2, 0).clamp(0.0, 1.0)
-
-
 class Localizer:
     """A map kept in memory, localizing query images sparse-to-dense.
 
@@ -250,7 +270,8 @@ class Localizer:
                  detector: SceneDetector, extractor: DenseExtractor,
                  map_longest_edge: int | None, config: LocalizerConfig = LocalizerConfig(),
                  *, device: torch.device | str = "cpu",
-                 preprocess: tuple[str, ...] = ()) -> None:
+                 preprocess: tuple[str, ...] = (), photos: PhotoDatabase | None = None,
+                 camera_extent: float = 1.0) -> None:
         unknown = sorted(set(preprocess) - set(QUERY_PREPROCESSING))
         if unknown:
             raise ValueError(f"unknown query preprocessing {unknown}; known: "
@@ -266,6 +287,10 @@ class Localizer:
         self.config = config
         self.device = torch.device(device)
         self._landmark_features = landmarks.features_tensor(self.device)
+        #: the mapping photos' features for the photo refinement (None: the map has none)
+        self.photos = photos
+        #: the mapping cameras' extent (the photo retrieval's distance scale)
+        self.camera_extent = camera_extent
 
     @classmethod
     def from_map(cls, map_dir: str | os.PathLike[str],
@@ -292,8 +317,12 @@ class Localizer:
         if preprocess:
             logger.info("%s: the map's images were preprocessed with %s; queries will be too",
                         map_dir, ", ".join(preprocess))
+        photos = None
+        if loaded.stage("photos") is not None:
+            photos = load_photos(map_dir / loaded.stage("photos")["file"], loaded.feature_dim)
+        extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
-                   device=device, preprocess=preprocess)
+                   device=device, preprocess=preprocess, photos=photos, camera_extent=extent)
 
     def warm_up(self) -> float:
         """Run every stage once, on a view rendered from the map itself, so that the first
@@ -364,7 +393,7 @@ class Localizer:
         img = self._preprocess(_as_image(image))
         camera.check_image_size(img.shape[1], img.shape[0], what="query image")
         cam = camera.with_longest_edge(longest_edge) if longest_edge else camera
-        desc, scores = self._extract(_resize(img, cam.width, cam.height))
+        desc, scores = self._extract(resize_image(img, cam.width, cam.height))
         return desc, scores, cam
 
     def dense_camera(self, camera: Camera) -> Camera:
@@ -392,13 +421,33 @@ class Localizer:
             desc_f = desc
         else:
             t0 = time.perf_counter()
-            desc_f, _ = self._extract(_resize(img, cam_f.width, cam_f.height))
+            desc_f, _ = self._extract(resize_image(img, cam_f.width, cam_f.height))
             synchronize(self.device)
             timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
         dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg, should_stop=should_stop)
         for key in ("rasterization", "dense_matching", "dense_pnp"):
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
+
+    def _refine_with_photos(self, img: torch.Tensor, camera: Camera, w2c: np.ndarray | None,
+                            timing: dict[str, float]) -> PhotoResult | None:
+        """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors);
+        None when the map has no photos or the config disables it. Adds its time to
+        ``timing``."""
+        pcfg = self.config.photos
+        if pcfg is None or self.photos is None or len(self.photos) == 0:
+            return None
+        if w2c is None and not pcfg.descriptor_retrieval:
+            return None
+        t0 = time.perf_counter()
+        cam = photo_camera(camera, self.photos)
+        query = detect_and_describe(self.extractor, resize_image(img, cam.width, cam.height),
+                                    pcfg.max_keypoints, pcfg.nms_radius)
+        photo = refine_with_photos(self.photos, query, cam, w2c, pcfg, self.camera_extent)
+        timing["photo_refinement"] = 1e3 * (time.perf_counter() - t0)
+        if not photo.success:
+            logger.debug("photo refinement: %s", photo.reason)
+        return photo
 
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
@@ -434,7 +483,7 @@ class Localizer:
         longest = self.config.sparse_longest_edge or self.map_longest_edge
         cam_s = camera.with_longest_edge(longest) if longest else camera
         t0 = time.perf_counter()
-        img_s = _resize(img, cam_s.width, cam_s.height)
+        img_s = resize_image(img, cam_s.width, cam_s.height)
         desc, scores = self._extract(img_s)
         synchronize(self.device)
         timing["feature_extraction"] = 1e3 * (time.perf_counter() - t0)
@@ -447,10 +496,12 @@ class Localizer:
                    verification: Verification | None = None) -> LocalizationResult:
             timing["total"] = 1e3 * (time.perf_counter() - t_start)
             return LocalizationResult(success, reason, w2c, sparse, dense, timing,
-                                      verification, mode)
+                                      verification, mode, photo)
 
         sparse: SparseResult | None = None
         dense: DenseResult | None = None
+        photo: PhotoResult | None = None
+        start: np.ndarray | None = None
         if tracking:
             start = prior_w2c
         else:
@@ -460,32 +511,59 @@ class Localizer:
                                      self.config.sparse, detector=self.detector,
                                      score_map=scores, keypoint_mask=textured)
             timing.update(sparse.timing_ms)
-            if not sparse.success:
-                return result(False, f"sparse stage: {sparse.pose.reason}", None)
-            start = sparse.pose.w2c
-        w2c = start
-        if self.config.dense is not None and self.config.dense.iterations > 0:
-            dense = self._refine(img, camera, cam_s, desc, start, timing, tracking,
-                                 should_stop)
-            w2c = dense.w2c
-            if tracking and not dense.refined:
-                return result(False, f"tracking: the dense stage did not refine the prior "
-                                     f"({dense.reason})", None)
+            if sparse.success:
+                start = sparse.pose.w2c
+            else:  # the photos retrieved by descriptors may still find the pose
+                check_stop(should_stop, "the photo refinement")
+                photo = self._refine_with_photos(img, camera, None, timing)
+                if photo is None or not photo.success:
+                    why = "" if photo is None else f"; photo refinement: {photo.reason}"
+                    return result(False, f"sparse stage: {sparse.pose.reason}{why}", None)
+        # the poses to verify, best first: the photo refinement's, the dense stage's, the
+        # sparse stage's (a later stage may walk away from a good earlier pose)
+        candidates: list[tuple[str, np.ndarray]] = []
+        refined = False
+        if start is not None:
+            check_stop(should_stop, "the photo refinement")
+            photo = self._refine_with_photos(img, camera, start, timing)
+            w2c = start
+            run_dense = self.config.dense is not None and self.config.dense.iterations > 0
+            if run_dense and (photo is None or not photo.success or self.config.dense_always):
+                dense = self._refine(img, camera, cam_s, desc, start, timing, tracking,
+                                     should_stop)
+                w2c = dense.w2c
+                if tracking and not dense.refined and not (photo and photo.success):
+                    return result(False, f"tracking: the dense stage did not refine the "
+                                         f"prior ({dense.reason})", None)
+            refined = dense is not None and dense.refined
+            if refined:
+                candidates.append(("dense", w2c))
+            if not tracking:  # the prior itself is never an answer
+                candidates.append(("sparse", start))
+        if photo is not None and photo.success:
+            candidates.insert(0, ("photo", photo.w2c))
+        w2c = candidates[0][1]
         verification = None
         if self.config.verify.enabled:
             check_stop(should_stop, "verification")
-            verification = self._verify(desc, img_s, cam_s, w2c, textured)
-            if (not verification.accepted and not tracking and dense is not None
-                    and dense.refined):
-                # the dense stage may have walked away from a good sparse pose: keep the
-                # sparse pose when it passes where the refined one does not
-                fallback = self._verify(desc, img_s, cam_s, start, textured)
-                fallback = dataclasses.replace(fallback, ms=fallback.ms + verification.ms)
-                if fallback.accepted:
-                    logger.debug("dense pose rejected (%s); keeping the sparse pose",
-                                 verification.reason)
-                    w2c, verification = start, fallback
-                    dense = dataclasses.replace(dense, w2c=w2c.copy(), refined=False)
+            ms = 0.0
+            for name, pose in candidates:
+                verification = self._verify(desc, img_s, cam_s, pose, textured)
+                ms += verification.ms
+                if verification.accepted:
+                    if name != candidates[0][0]:
+                        logger.debug("%s pose rejected; keeping the %s pose",
+                                     candidates[0][0], name)
+                    w2c = pose
+                    break
+            assert verification is not None
+            verification = dataclasses.replace(verification, ms=ms)
+            if name == "sparse" and refined and verification.accepted:
+                dense = dataclasses.replace(dense, w2c=w2c.copy(), refined=False)
+            if name != "photo" and photo is not None and photo.success:
+                photo = dataclasses.replace(photo, success=False, w2c=None,
+                                            reason=f"verification: {candidates[0][0]} pose "
+                                                   f"rejected")
             timing["verification"] = verification.ms
         if verification is not None and not verification.accepted:
             return result(False, f"verification: {verification.reason}", None, verification)

@@ -6,6 +6,8 @@
    ``landmarks.npz``.
 3. ``detector``: the scene-specific detector (:mod:`stdloc.mapping.train_detector`) ->
    ``detector.pt``.
+4. ``photos``: the mapping photos' keypoints and descriptors for the photo refinement
+   (:mod:`stdloc.mapping.photos`) -> ``photos.npz`` (``photos.enabled = false``: none).
 
 A stage whose record in ``map.json`` is complete with the same config is skipped; a changed
 config of a later stage reruns that stage (and the ones after it), while a changed config of
@@ -48,11 +50,13 @@ from stdloc.mapdir import (
     update_stage,
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset
+from stdloc.mapping.photos import PhotoStageConfig, build_photos
 from stdloc.mapping.sample_landmarks import LandmarkConfig, build_landmarks
 from stdloc.mapping.strategy import DensificationStrategy
 from stdloc.mapping.train import train_gaussians
 from stdloc.mapping.train_detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
+from stdloc.photodb import PHOTOS_NPZ, save_photos
 
 __all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MAP_TABLE_KEYS", "MapConfig", "STAGES",
            "build_map", "map_config_from_table",
@@ -62,16 +66,17 @@ logger = logging.getLogger(__name__)
 
 LANDMARKS_NPZ = "landmarks.npz"
 DETECTOR_PT = "detector.pt"
-STAGES = ("gaussians", "landmarks", "detector")
+STAGES = ("gaussians", "landmarks", "detector", "photos")
 
 
 @dataclass(frozen=True)
 class MapConfig:
-    """The configs of the three mapping stages (saved with each stage's record)."""
+    """The configs of the mapping stages (saved with each stage's record)."""
 
     gaussians: GaussianTrainConfig = field(default_factory=GaussianTrainConfig)
     landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
     detector: DetectorTrainConfig = field(default_factory=DetectorTrainConfig)
+    photos: PhotoStageConfig = field(default_factory=PhotoStageConfig)
 
 
 def _presets() -> dict[str, MapConfig]:
@@ -99,16 +104,16 @@ def get_map_preset(name: str, **gaussian_overrides: Any) -> MapConfig:
     preset = MAP_PRESETS[name]
     if not gaussian_overrides:
         return preset
-    return MapConfig(get_preset(name, **gaussian_overrides), preset.landmarks, preset.detector)
+    return dataclasses.replace(preset, gaussians=get_preset(name, **gaussian_overrides))
 
 
 #: The keys of a mapping-settings table (``stdloc map --set/--config``, a bench recipe's
 #: ``[scenes.map]``): a preset, the Gaussian stage's resolution / init / background, and
 #: per-stage tables of config fields.
 MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", "gaussians", "landmarks",
-                  "detector")
+                  "detector", "photos")
 _STAGE_CONFIGS = {"gaussians": GaussianTrainConfig, "landmarks": LandmarkConfig,
-                  "detector": DetectorTrainConfig}
+                  "detector": DetectorTrainConfig, "photos": PhotoStageConfig}
 
 
 def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
@@ -134,8 +139,8 @@ def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
             g[key] = table[key]
     g = toml_tuples(g)
     preset = get_map_preset(table.get("preset", "cpu-quick"))
-    stages = {"gaussians": g, "landmarks": toml_tuples(table.get("landmarks", {})),
-              "detector": toml_tuples(table.get("detector", {}))}
+    stages = {"gaussians": g, **{stage: toml_tuples(table.get(stage, {}))
+                                 for stage in ("landmarks", "detector", "photos")}}
     for stage, overrides in stages.items():
         check_override_types(getattr(preset, stage), overrides, f"{stage} setting")
     return MapConfig(*(dataclasses.replace(getattr(preset, stage), **overrides)
@@ -167,7 +172,7 @@ def clear_map(map_dir: str | os.PathLike[str]) -> None:
     interrupted clear never leaves a map.json describing missing files); other files stay."""
     map_dir = Path(map_dir)
     (map_dir / MAP_JSON).unlink(missing_ok=True)
-    for name in (GAUSSIANS_PLY, LANDMARKS_NPZ, DETECTOR_PT):
+    for name in (GAUSSIANS_PLY, LANDMARKS_NPZ, DETECTOR_PT, PHOTOS_NPZ):
         (map_dir / name).unlink(missing_ok=True)
     for name in (CHECKPOINTS_DIR, CACHE_DIR):
         shutil.rmtree(map_dir / name, ignore_errors=True)
@@ -215,9 +220,11 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
     if "gaussians" in stages:
         train_gaussians(scene, map_dir, config.gaussians, keep_feature_cache=True,
                         progress=progress, device=device, strategy=strategy)
-    later = [s for s in stages if s != "gaussians"]
+    later = [s for s in stages if s in ("landmarks", "detector")]
     if later:
         _later_stages(scene, map_dir, config, later, progress, torch.device(device))
+    if "photos" in stages:
+        _photos_stage(scene, map_dir, config.photos, progress, torch.device(device))
     shutil.rmtree(map_dir / CACHE_DIR, ignore_errors=True)
     if _stage_records(map_dir) == before:  # every stage was complete: nothing was built
         return map_dir
@@ -275,3 +282,29 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
             "config": det_cfg, "network": model.config.to_dict(),
             "metrics": {**metrics, "seconds": time.perf_counter() - t0},
             "finished_at": _now()})
+
+
+def _photos_stage(scene: Scene, map_dir: Path, config: PhotoStageConfig, progress: bool,
+                  device: torch.device) -> None:
+    """The ``photos`` stage (skipped when complete with this config; with ``enabled`` off,
+    an earlier stage's record and file are removed, so the map has no photos)."""
+    cfg = config.to_dict()
+    if not config.enabled:
+        if load_map(map_dir, load_gaussians=False).stage("photos") is not None:
+            meta = read_map_json(map_dir)
+            del meta["stages"]["photos"]
+            save_map_json(map_dir, meta)
+            (map_dir / PHOTOS_NPZ).unlink(missing_ok=True)
+            logger.info("%s: photos disabled; the stage was removed", map_dir)
+        return
+    if _stage_done(map_dir, "photos", cfg):
+        logger.info("%s: photos already built with this config", map_dir)
+        return
+    loaded = load_map(map_dir, load_gaussians=False)
+    extractor = create_extractor(loaded.extractor_name, device=device)
+    extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
+    db, metrics = build_photos(scene.split("train"), extractor, config, progress, extent)
+    path = save_photos(db, map_dir / PHOTOS_NPZ)
+    update_stage(map_dir, "photos", {"status": STAGE_COMPLETE, "file": PHOTOS_NPZ,
+                                     "sha256": file_sha256(path), "config": cfg,
+                                     "metrics": metrics, "finished_at": _now()})

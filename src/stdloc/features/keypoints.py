@@ -1,0 +1,100 @@
+"""Sparse keypoints with sub-pixel positions and descriptors from a dense extractor.
+
+One function for both sides of the photo refinement (:mod:`stdloc.mapping.photos` at mapping
+time, :mod:`stdloc.localize.photos` per query), so the mapping photos and the queries are
+described identically.
+
+Positions are continuous pixel coordinates (pixel centres at +0.5, as
+:func:`stdloc.localize.pnp.estimate_absolute_pose` expects). The integer maximum of the score
+map after non-maximum suppression is moved by the soft-argmax of its 3x3 neighbourhood (ALIKE's
+differentiable keypoint detection uses the same local soft-argmax), and the descriptor is
+sampled bilinearly there (:meth:`~stdloc.features.base.DenseExtractor.sparse_maps`, which
+ALIKE computes without its full-resolution descriptor map).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from stdloc.detector import nms_topk
+from stdloc.features.base import DenseExtractor
+
+__all__ = ["SparseFeatures", "detect_and_describe", "subpixel_offsets"]
+
+#: Temperature of the 3x3 soft-argmax on the score map (ALIKE's scores lie in [0, 1]).
+SOFTARGMAX_TEMPERATURE = 0.02
+
+
+@dataclass(frozen=True, eq=False)
+class SparseFeatures:
+    """Keypoints of one image.
+
+    Attributes:
+        xy: positions in continuous pixel coordinates. # [K, 2] float64
+        descriptors: L2-normalised descriptors. # [K, D] float32
+        scores: detection scores, descending. # [K] float32
+    """
+
+    xy: np.ndarray
+    descriptors: torch.Tensor
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+
+def subpixel_offsets(scores: torch.Tensor, ij: torch.Tensor,
+                     temperature: float = SOFTARGMAX_TEMPERATURE) -> torch.Tensor:
+    """Soft-argmax offsets in [-1, 1] px of the 3x3 neighbourhoods of ``ij``.
+
+    Args:
+        scores: score map. # [h, w]
+        ij: row/column of each keypoint. # [K, 2] int64
+
+    Returns:
+        ``(dx, dy)`` per keypoint. # [K, 2] float32
+    """
+    pad = F.pad(scores.float()[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    dy, dx = torch.meshgrid(torch.arange(3), torch.arange(3), indexing="ij")
+    window = pad[ij[:, :1] + dy.reshape(1, 9), ij[:, 1:] + dx.reshape(1, 9)]  # [K, 9]
+    weights = torch.softmax(window / temperature, dim=1)
+    offsets = torch.stack([dx.reshape(9), dy.reshape(9)], 1).float() - 1.0  # [9, 2]
+    return weights @ offsets
+
+
+@torch.no_grad()
+def detect_and_describe(extractor: DenseExtractor, image: torch.Tensor, max_keypoints: int,
+                        nms_radius: int = 2, mask: np.ndarray | None = None) -> SparseFeatures:
+    """The ``max_keypoints`` strongest keypoints of an image and their descriptors.
+
+    Args:
+        extractor: a dense extractor with a score map (ALIKE, SuperPoint).
+        image: RGB in [0, 1]. # [H, W, 3]
+        max_keypoints: at most this many, by descending score.
+        nms_radius: non-maximum suppression radius in pixels of the score map.
+        mask: valid pixels (False: no keypoint there), of the image's size. # [H, W] bool
+
+    Raises:
+        ValueError: the extractor has no score map.
+    """
+    device = next(extractor.parameters()).device
+    scores, describe = extractor.sparse_maps(image.permute(2, 0, 1)[None].to(device))
+    if scores is None:
+        raise ValueError(f"{type(extractor).__name__} has no keypoint score map; photo "
+                         f"refinement needs an extractor that detects keypoints (ALIKE)")
+    stride = image.shape[1] / scores.shape[1]
+    if mask is not None:
+        m = torch.as_tensor(np.asarray(mask, dtype=bool), device=scores.device)
+        if tuple(m.shape) != tuple(scores.shape):
+            m = F.interpolate(m[None, None].float(), size=tuple(scores.shape),
+                              mode="nearest-exact")[0, 0] > 0.5
+        scores = torch.where(m, scores, torch.zeros_like(scores))
+    kp = nms_topk(scores, nms_radius, max_keypoints, 0.0, 1)
+    xy = (kp.ij.flip(1).float() + 0.5 + subpixel_offsets(scores, kp.ij)) * stride  # [K, 2]
+    descriptors = describe(xy)
+    return SparseFeatures(xy.cpu().numpy().astype(np.float64), descriptors.cpu(),
+                          kp.scores.cpu().numpy().astype(np.float32))

@@ -1,0 +1,287 @@
+"""Photo refinement: the final pose from the query's matches with its nearest mapping photos.
+
+The dense stage aligns the query with feature maps rendered from the map, so its accuracy is
+bounded by the render's sharpness (a map trained for minutes on a CPU is blurrier than the
+photos it was trained on). This stage goes past that bound with the mapping photos themselves,
+as MeshLoc (Panek et al., ECCV 2022) does with a mesh's renders and real images:
+
+1. **Retrieval by pose**: the ``num_photos`` mapping photos nearest the current pose (camera
+   centre distance over the map's camera extent, plus the viewing directions' angle over
+   30 deg). The pose comes from the sparse or dense stage, so no global descriptor is needed.
+   When that fails (or there is no pose: the sparse stage failed), **retrieval by
+   descriptors** ranks every photo by its mutual nearest neighbours with the query among the
+   strongest :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of each (as the SIFT + PnP
+   baseline ranks its mapping images), and the refinement runs again from the best ones.
+2. **Matching**: the query's keypoints (:func:`stdloc.features.keypoints.detect_and_describe`
+   at the photos' resolution) with each photo's (cached at mapping time, :mod:`stdloc.photodb`),
+   mutual nearest neighbours with cosine similarity above ``min_similarity``.
+3. **Lifting**: a query keypoint matched with a photo keypoint that belongs to a track
+   (triangulated across the photos at mapping time, :mod:`stdloc.mapping.photos`) takes that
+   track's 3D point; one matched in at least ``min_views`` photos without a track is
+   triangulated from those photos' keypoints with their known poses (linear DLT), and kept
+   when it reprojects within ``max_triangulation_error_px`` in every one of them. The 3D
+   points come from the photos' geometry, not from the map's rendered depth: on temple-ring
+   (160-px map) the map's depth gave 1.08 mm where points triangulated through the query's
+   matches gave 0.24 mm; on the demo room the tracks took 3.4 mm to 2.3-2.7 mm.
+4. **PnP**: PoseLib LO-RANSAC and refinement on those 2D-3D correspondences at the query's
+   photo resolution.
+
+The stage fails (the earlier pose stands) with fewer than ``ransac.min_inliers`` inliers or
+an inlier ratio below ``min_inlier_ratio`` (a wrong starting pose retrieves photos of another
+part of the scene, whose few chance correspondences do not agree).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from stdloc.cameras import Camera
+from stdloc.configs import ConfigDict, check_keys
+from stdloc.features.keypoints import SparseFeatures
+from stdloc.geometry import triangulate_observations
+from stdloc.localize.matching import batched_mutual_nearest_neighbours, mutual_nearest_neighbours
+from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
+from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
+
+__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "photo_camera",
+           "refine_with_photos", "retrieve_photos"]
+
+#: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
+#: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
+#: temple-ring at 640 px, 2 / 4 / 6 px gave 0.20 / 0.16 / 0.38 mm).
+PHOTO_RANSAC = RansacConfig(max_reproj_error=3.0, min_iterations=100, max_iterations=10000,
+                            min_inliers=20)
+
+
+@dataclass(frozen=True)
+class PhotoConfig(ConfigDict):
+    """Settings of the photo refinement (module docstring).
+
+    Attributes:
+        num_photos: mapping photos matched per query (nearest the current pose). 5: 0.24 mm
+            on temple-ring, 3: 0.34 mm, 8: 0.48 mm (farther photos add wider-baseline matches
+            that agree less).
+        min_similarity: cosine similarity a mutual nearest neighbour needs.
+        max_keypoints: the query's keypoints, strongest first.
+        nms_radius: their non-maximum suppression radius in pixels.
+        min_views: photos a query keypoint must be matched in to be triangulated.
+        max_triangulation_error_px: reprojection error a triangulated point may have in each
+            of its photos (1 px: 0.24 mm on temple-ring; 2 px: 0.30 mm).
+        ransac: the PnP's RANSAC (threshold in pixels at the photos' resolution).
+        min_inlier_ratio: the PnP's inliers over its correspondences below this fail the
+            stage.
+        use_tracks: take the 3D points of the photos' tracks (:mod:`stdloc.mapping.photos`)
+            for the query keypoints matched with a tracked keypoint (False: every point is
+            triangulated through the query's own matches).
+        descriptor_retrieval: when retrieval by pose fails, retry from the photos that share
+            the most matches with the query (on temple-ring this recovers a query whose
+            sparse pose came from the far side of the near-symmetric temple).
+    """
+
+    num_photos: int = 5
+    min_similarity: float = 0.75
+    max_keypoints: int = 2048
+    nms_radius: int = 2
+    min_views: int = 2
+    max_triangulation_error_px: float = 1.0
+    ransac: RansacConfig = field(default_factory=lambda: PHOTO_RANSAC)
+    min_inlier_ratio: float = 0.25
+    use_tracks: bool = True
+    descriptor_retrieval: bool = True
+
+    def __post_init__(self) -> None:
+        checks = {"num_photos": self.num_photos >= 1,
+                  "min_similarity": -1.0 <= self.min_similarity < 1.0,
+                  "max_keypoints": self.max_keypoints >= 8,
+                  "nms_radius": self.nms_radius >= 0,
+                  "min_views": 2 <= self.min_views <= max(2, self.num_photos),
+                  "max_triangulation_error_px": self.max_triangulation_error_px > 0,
+                  "min_inlier_ratio": 0.0 <= self.min_inlier_ratio <= 1.0}
+        bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"invalid PhotoConfig values: {', '.join(bad)}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PhotoConfig:
+        """Inverse of :meth:`to_dict` (the nested ``ransac`` too); unknown keys raise."""
+        data = dict(data)
+        check_keys(cls, data)
+        if isinstance(data.get("ransac"), dict):
+            data["ransac"] = RansacConfig.from_dict(data["ransac"], "PhotoConfig.ransac")
+        return cls(**data)
+
+
+@dataclass(frozen=True, eq=False)
+class PhotoResult:
+    """The photo refinement of one query.
+
+    Attributes:
+        success: the PnP on the photos' points gave an accepted pose.
+        reason: why not ("" on success).
+        w2c: the refined pose, None unless ``success``. # [4, 4]
+        photos: names of the photos matched.
+        retrieval: how they were chosen: ``"pose"`` or ``"descriptors"``.
+        num_matches: query-photo matches over all photos.
+        num_points: triangulated 2D-3D correspondences.
+        pose: the PnP estimate (None if it was not run).
+        ms: the stage's time (keypoints, matching, triangulation, PnP).
+    """
+
+    success: bool
+    reason: str
+    w2c: np.ndarray | None
+    photos: list[str]
+    num_matches: int
+    num_points: int
+    pose: PoseEstimate | None
+    ms: float
+    retrieval: str = "pose"
+
+    @property
+    def num_inliers(self) -> int:
+        """PnP inliers (0 if it was not run)."""
+        return 0 if self.pose is None else self.pose.num_inliers
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {"success": self.success, "reason": self.reason, "photos": list(self.photos),
+                "retrieval": self.retrieval,
+                "num_matches": self.num_matches, "num_points": self.num_points,
+                "num_inliers": self.num_inliers, "ms": self.ms}
+
+
+def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
+                    min_similarity: float) -> np.ndarray:
+    """Indices of the ``k`` photos with the most mutual nearest neighbours among the strongest
+    :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of the query and each photo, most
+    first. # [k']"""
+    q = query.descriptors[:RETRIEVAL_KEYPOINTS]  # [R, D]
+    scores = torch.einsum("rd,fsd->frs", q, db.retrieval_descriptors)  # [F, R, S]
+    batch, _, _ = batched_mutual_nearest_neighbours(scores, min_similarity)
+    counts = np.bincount(batch.numpy(), minlength=len(db))
+    return np.argsort(-counts, kind="stable")[:k]
+
+
+def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
+                  min_similarity: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Each matched query keypoint's matches in the photos.
+
+    Returns:
+        ``(rows # [Q], keypoint # [Q, P], xy # [Q, P, 2], valid # [Q, P], num_matches)``: the
+        ``Q`` query keypoints with at least one match (their rows in ``query``) and, in each of
+        the ``P`` photos, the matched keypoint's global index (-1: none) and position.
+    """
+    n, p = len(query), len(photos)
+    keypoint = np.full((n, p), -1, dtype=np.int64)
+    for slot, f in enumerate(photos):
+        _, desc = db.photo(int(f))
+        if len(desc) == 0:
+            continue
+        qi, pi = mutual_nearest_neighbours(query.descriptors @ desc.T, min_similarity)
+        keypoint[qi.numpy(), slot] = pi.numpy() + db.offsets[f]
+    valid = keypoint >= 0
+    matched = valid.any(axis=1)
+    keypoint, valid = keypoint[matched], valid[matched]
+    xy = db.keypoints[np.maximum(keypoint, 0)].astype(np.float64)
+    return np.nonzero(matched)[0], keypoint, xy, valid, int(valid.sum())
+
+
+def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
+                     config: PhotoConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """The query's 2D-3D correspondences through the photos: a query keypoint matched in
+    ``min_views`` photos is triangulated from them; one that is not (or whose triangulation
+    fails its check) but is matched with a tracked photo keypoint takes that track's point
+    (the nearest such photo's).
+
+    Returns:
+        ``(points2d # [C, 2], points3d # [C, 3], num_matches)``.
+    """
+    rows, keypoint, xy, valid, num_matches = _observations(query, db, photos,
+                                                           config.min_similarity)
+    linked = np.nonzero(valid.sum(axis=1) >= config.min_views)[0]
+    done = np.zeros(len(rows), dtype=bool)
+    p2, p3 = [np.zeros((0, 2))], [np.zeros((0, 3))]
+    if len(linked):
+        proj = db.projections()[photos][None].repeat(len(linked), axis=0)
+        X, ok = triangulate_observations(proj, xy[linked], valid[linked],
+                                         config.max_triangulation_error_px)
+        done[linked[ok]] = True
+        p2.append(query.xy[rows[linked[ok]]])
+        p3.append(X[ok])
+    if config.use_tracks:
+        tracked = db.points[np.maximum(keypoint, 0)].astype(np.float64)  # [Q, P, 3]
+        has_point = valid & np.isfinite(tracked[..., 0])
+        direct = np.nonzero(has_point.any(axis=1) & ~done)[0]
+        p2.append(query.xy[rows[direct]])
+        p3.append(tracked[direct, has_point[direct].argmax(axis=1)])
+    return np.concatenate(p2), np.concatenate(p3), num_matches
+
+
+def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
+                       w2c: np.ndarray | None, config: PhotoConfig,
+                       extent: float) -> PhotoResult:
+    """Refine ``w2c`` # [4, 4] with the mapping photos nearest it, and retry from the photos
+    retrieved by descriptors when that fails (module docstring).
+
+    Args:
+        db: the map's photos.
+        query: the query's keypoints at ``camera``'s resolution.
+        camera: the query's intrinsics at the resolution of ``query``.
+        w2c: the starting pose, or None (retrieval by descriptors only).
+        config: the stage's settings.
+        extent: the map's camera extent (the scale of the retrieval's distances).
+    """
+    t0 = time.perf_counter()
+    result = None
+    if w2c is not None:
+        photos = db.nearest(np.asarray(w2c, dtype=np.float64), config.num_photos, extent)
+        result = _refine_from(db, query, camera, photos, config, "pose")
+    if config.descriptor_retrieval and (result is None or not result.success):
+        photos = retrieve_photos(db, query, config.num_photos, config.min_similarity)
+        retry = _refine_from(db, query, camera, photos, config, "descriptors")
+        if result is None or retry.success:
+            result = retry
+    if result is None:
+        raise ValueError("refine_with_photos: no starting pose and descriptor_retrieval is "
+                         "off: nothing to retrieve the photos by")
+    return dataclasses.replace(result, ms=1e3 * (time.perf_counter() - t0))
+
+
+def _refine_from(db: PhotoDatabase, query: SparseFeatures, camera: Camera, photos: np.ndarray,
+                 config: PhotoConfig, retrieval: str) -> PhotoResult:
+    """Match, triangulate and solve the PnP with the photos ``photos`` # [P] (``ms`` 0: the
+    caller times the whole stage)."""
+    names = [db.names[int(f)] for f in photos]
+
+    def done(reason: str, pose: PoseEstimate | None = None, matches: int = 0,
+             points: int = 0) -> PhotoResult:
+        ok = not reason
+        return PhotoResult(ok, reason, pose.w2c if ok and pose is not None else None, names,
+                           matches, points, pose, 0.0, retrieval)
+
+    p2, p3, num_matches = _correspondences(query, db, photos, config)
+    pose = estimate_absolute_pose(p2, p3, camera, config.ransac)
+    if not pose.success:
+        return done(f"PnP: {pose.reason}", pose, num_matches, len(p2))
+    ratio = pose.num_inliers / max(len(p2), 1)
+    if ratio < config.min_inlier_ratio:
+        return done(f"inlier ratio {ratio:.2f} < {config.min_inlier_ratio} ({pose.num_inliers} "
+                    f"of {len(p2)}): the photos retrieved do not see this view", pose,
+                    num_matches, len(p2))
+    return done("", pose, num_matches, len(p2))
+
+
+def photo_camera(camera: Camera, db: PhotoDatabase) -> Camera:
+    """The query camera at the photos' resolution (their longest side; a query smaller than
+    the photos is upsampled, as they were)."""
+    if max(camera.width, camera.height) != db.longest_edge:
+        return camera.with_longest_edge(db.longest_edge)
+    return camera
+

@@ -1,0 +1,194 @@
+"""The photo refinement: its database format, the triangulation of tracks and query matches,
+the refinement on exact synthetic geometry, and its gain on the demo room's map."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stdloc.cameras import Camera
+from stdloc.features.keypoints import SparseFeatures
+from stdloc.geometry import look_at, perturb_pose, pose_errors, triangulate_observations
+from stdloc.localize.photos import PhotoConfig, refine_with_photos
+from stdloc.mapping.photos import PhotoStageConfig, triangulate_tracks
+from stdloc.photodb import PhotoDatabase, PhotoFormatError, load_photos, save_photos
+
+WIDTH, HEIGHT, F = 320, 240, 300.0
+
+
+def _camera(eye: np.ndarray) -> Camera:
+    return Camera.from_params(F, F, WIDTH / 2, HEIGHT / 2, WIDTH, HEIGHT,
+                              look_at(eye, np.zeros(3)))
+
+
+def _scene(seed: int = 0, num_points: int = 600, num_photos: int = 8):
+    """Points on a box face in front of a ring of cameras, each point with a random unit
+    descriptor: ``(points # [P, 3], descriptors # [P, 16], cameras)``."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform([-1, -1, -0.2], [1, 1, 0.2], size=(num_points, 3))
+    desc = rng.normal(size=(num_points, 16)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    angles = np.linspace(-0.5, 0.5, num_photos)
+    cameras = [_camera(np.array([4 * np.sin(a), -4 * np.cos(a), 1.0])) for a in angles]
+    return points, desc, cameras
+
+
+def _observe(points: np.ndarray, camera: Camera) -> np.ndarray:
+    """Rows of the points inside the image and their pixels. -> ([K], [K, 2])"""
+    cam = camera.w2c[:3, :3] @ points.T + camera.w2c[:3, 3:]  # [3, P]
+    uv = (camera.K @ cam)[:2] / cam[2]
+    inside = (cam[2] > 0) & (uv[0] > 0) & (uv[0] < WIDTH) & (uv[1] > 0) & (uv[1] < HEIGHT)
+    return np.nonzero(inside)[0], uv.T[inside]
+
+
+def _database(points: np.ndarray, desc: np.ndarray, cameras: list[Camera]) -> PhotoDatabase:
+    offsets, kps, descs = [0], [], []
+    for cam in cameras:
+        rows, uv = _observe(points, cam)
+        kps.append(uv.astype(np.float32))
+        descs.append(desc[rows].astype(np.float16))
+        offsets.append(offsets[-1] + len(rows))
+    n = offsets[-1]
+    return PhotoDatabase([f"p{i}.png" for i in range(len(cameras))],
+                         np.array([[WIDTH, HEIGHT]] * len(cameras)),
+                         np.stack([c.K for c in cameras]), np.stack([c.w2c for c in cameras]),
+                         np.array(offsets), np.concatenate(kps), np.concatenate(descs),
+                         np.full((n, 3), np.nan, np.float32), {"test": True})
+
+
+def _query(points: np.ndarray, desc: np.ndarray, camera: Camera) -> SparseFeatures:
+    rows, uv = _observe(points, camera)
+    return SparseFeatures(uv.astype(np.float64), torch.from_numpy(desc[rows]),
+                          np.ones(len(rows), np.float32))
+
+
+def test_photo_database_round_trip_and_clear_errors(tmp_path: Path) -> None:
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras[:3])
+    path = save_photos(db, tmp_path / "photos.npz")
+    back = load_photos(path, feature_dim=16)
+    assert back.names == db.names and back.config == {"test": True}
+    for key in ("sizes", "intrinsics", "w2c", "offsets", "keypoints", "descriptors", "points"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(db, key), err_msg=key)
+    assert back.camera(1).width == WIDTH and np.allclose(back.camera(1).w2c, cameras[1].w2c)
+
+    with pytest.raises(PhotoFormatError, match=r"key 'descriptors': expected shape \(\d+, 32\)"):
+        load_photos(path, feature_dim=32)
+    bad = dataclasses.replace(db, offsets=db.offsets[::-1].copy())
+    with pytest.raises(PhotoFormatError, match="key 'offsets'"):
+        load_photos(save_photos(bad, tmp_path / "bad.npz"))
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files if k != "points"}
+    np.savez(tmp_path / "old.npz", **data)
+    with pytest.raises(PhotoFormatError, match=r"missing keys \['points'\]"):
+        load_photos(tmp_path / "old.npz")
+    (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(PhotoFormatError, match="truncated or corrupt"):
+        load_photos(tmp_path / "cut.npz")
+    with pytest.raises(PhotoFormatError, match="not found"):
+        load_photos(tmp_path / "none.npz")
+
+
+def test_triangulation_recovers_points_and_rejects_a_moved_observation() -> None:
+    points, _, cameras = _scene(num_points=50)
+    proj = np.stack([c.K @ c.w2c[:3] for c in cameras[:4]])  # [V, 3, 4]
+    uv = np.stack([_observe(points, c)[1] for c in cameras[:4]], axis=1)  # all inside
+    assert uv.shape == (50, 4, 2)
+    valid = np.ones((50, 4), dtype=bool)
+    valid[:10, 2:] = False  # two views only for the first ten
+    X, ok = triangulate_observations(np.broadcast_to(proj, (50, 4, 3, 4)), uv, valid, 0.5)
+    assert ok.all()
+    np.testing.assert_allclose(X, points, atol=1e-6)
+    uv[20, 1] += 3.0  # one observation 3 px off: that point fails the 0.5-px check
+    _, ok = triangulate_observations(np.broadcast_to(proj, (50, 4, 3, 4)), uv, valid, 0.5)
+    assert not ok[20] and ok[np.arange(50) != 20].all()
+
+
+def test_tracks_give_every_shared_keypoint_its_point() -> None:
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras)
+    tracked, metrics = triangulate_tracks(db, PhotoStageConfig(track_photos=3), extent=4.0)
+    finite = np.isfinite(tracked[:, 0])
+    assert finite.mean() > 0.95, metrics
+    # each keypoint's true point: photo rows follow _observe's order
+    truth = np.concatenate([points[_observe(points, c)[0]] for c in cameras])
+    np.testing.assert_allclose(tracked[finite], truth[finite], atol=1e-4)
+    none, metrics = triangulate_tracks(db, PhotoStageConfig(track_photos=0), extent=4.0)
+    assert np.isnan(none).all() and metrics["num_tracks"] == 0
+
+
+@pytest.mark.parametrize("use_tracks", [True, False])
+def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: bool) -> None:
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras)
+    if use_tracks:
+        db = dataclasses.replace(db, points=triangulate_tracks(db, PhotoStageConfig(), 4.0)[0])
+    truth = _camera(np.array([0.3, -3.8, 1.2]))
+    query = _query(points, desc, truth)
+    config = PhotoConfig(num_photos=4, use_tracks=use_tracks)
+    rough = perturb_pose(truth.w2c, 0.2, 5.0, np.random.default_rng(1))
+    for start in (rough, None):
+        result = refine_with_photos(db, query, truth, start, config, extent=4.0)
+        assert result.success, result.reason
+        assert result.retrieval == ("pose" if start is not None else "descriptors")
+        rot, trans = pose_errors(result.w2c, truth.w2c)
+        assert rot < 1e-3 and trans < 1e-4, (rot, trans)
+        assert result.num_inliers >= 0.9 * result.num_points > 100
+
+
+def test_refinement_of_an_unrelated_query_fails_with_a_reason() -> None:
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras)
+    other_points, other_desc, _ = _scene(seed=5)
+    truth = _camera(np.array([0.3, -3.8, 1.2]))
+    result = refine_with_photos(db, _query(other_points, other_desc, truth), truth, truth.w2c,
+                                PhotoConfig(), extent=4.0)
+    assert not result.success and result.w2c is None
+    assert "photos" in result.reason or "PnP" in result.reason, result.reason
+
+
+def test_photo_refinement_is_more_accurate_than_the_paper_pipeline(localizer, queries) -> None:
+    """On the demo room's map the final poses with the photo refinement are at least 2x
+    closer than the paper's sparse-to-dense poses (measured: 0.27 vs 1.1 cm median)."""
+    from stdloc.localize import Localizer
+
+    paper = Localizer(localizer.gaussians, localizer.landmarks, localizer.detector,
+                      localizer.extractor, localizer.map_longest_edge,
+                      dataclasses.replace(localizer.config, photos=None))
+    errors = {"photo": [], "paper": []}
+    for frame in queries[::4]:
+        ours, theirs = localizer.localize(frame.image_path, frame.camera), \
+            paper.localize(frame.image_path, frame.camera)
+        assert ours.success and theirs.success and theirs.photo is None
+        assert ours.photo is not None and ours.photo.success, ours.photo
+        assert ours.to_dict()["photo"]["num_inliers"] == ours.num_inliers >= 20
+        errors["photo"].append(pose_errors(ours.w2c, frame.camera.w2c)[1])
+        errors["paper"].append(pose_errors(theirs.w2c, frame.camera.w2c)[1])
+    assert np.median(errors["photo"]) < 0.5 * np.median(errors["paper"]), errors
+    assert np.median(errors["photo"]) < 0.006, errors
+
+
+def test_photos_stage_can_be_disabled_and_rebuilt(small_map: Path, small_room: Path,
+                                                  tmp_path: Path) -> None:
+    from stdloc.data import load_dataset
+    from stdloc.localize import Localizer
+    from stdloc.mapdir import load_map
+    from stdloc.mapping.pipeline import build_map, map_config_from_table
+
+    copy = tmp_path / "map"
+    shutil.copytree(small_map, copy)
+    scene = load_dataset(small_room)
+    record = load_map(copy, load_gaussians=False).stage("photos")
+    assert record["metrics"]["num_tracks"] > 500 and record["config"]["longest_edge"] == 1024
+    build_map(scene, copy, map_config_from_table({"photos": {"enabled": False}}),
+              stages=("photos",), progress=False)
+    assert load_map(copy, load_gaussians=False).stage("photos") is None
+    assert not (copy / "photos.npz").exists() and Localizer.from_map(copy).photos is None
+    build_map(scene, copy, map_config_from_table({}), stages=("photos",), progress=False)
+    again = load_map(copy, load_gaussians=False).stage("photos")
+    assert again["sha256"] == record["sha256"]  # deterministic: the same file again
