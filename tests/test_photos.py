@@ -192,3 +192,25 @@ def test_photos_stage_can_be_disabled_and_rebuilt(small_map: Path, small_room: P
     build_map(scene, copy, map_config_from_table({}), stages=("photos",), progress=False)
     again = load_map(copy, load_gaussians=False).stage("photos")
     assert again["sha256"] == record["sha256"]  # deterministic: the same file again
+
+
+@pytest.mark.parametrize("size", [(96, 128), (75, 101)])
+def test_alike_sparse_path_matches_the_dense_network(size: tuple[int, int]) -> None:
+    """ALIKE's sparse path (score map per level, descriptors only at the points) gives the
+    dense network's scores and, at pixel centres, its descriptors."""
+    from stdloc.features import create_extractor
+    from stdloc.features.base import DenseExtractor
+
+    ext = create_extractor("alike-t")
+    image = torch.rand(1, 3, *size, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        dense = ext(image)
+        scores, describe = ext.sparse_maps(image)
+        ij = torch.tensor([[0, 0], [size[0] // 2, size[1] // 3], [size[0] - 1, size[1] - 1]])
+        got = describe(ij.flip(1).float() + 0.5)  # [3, D]
+        _, generic = DenseExtractor.sparse_maps(ext, image)  # the dense default's sampler
+        also = generic(ij.flip(1).float() + 0.5)
+    torch.testing.assert_close(scores, dense.scores[0, 0], atol=1e-5, rtol=0)
+    want = dense.descriptors[0, :, ij[:, 0], ij[:, 1]].T
+    assert torch.all((got * want).sum(1) > 0.9999)
+    assert torch.all((also * want).sum(1) > 0.9999)

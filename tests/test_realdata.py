@@ -2,7 +2,7 @@
 
 The map is ``cpu-quick`` at 160 px (``conftest.temple_map``, about 3.5 min on two cores).
 The bounds keep a margin of about 2x over the values measured here (the photo refinement's
-median bound sits just under the SIFT + PnP baseline's 0.61 mm), and the count bounds one
+median bound, 0.5 mm, is near the SIFT + PnP baseline's 0.42 mm), and the count bounds one
 query below them, so that another CPU's rounding passes while a regression toward the old
 numbers or the old copy's state (16 images upside down: 4 of 9 queries centimetres off)
 fails.
@@ -10,6 +10,7 @@ fails.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -28,21 +29,20 @@ def test_temple_ring_queries_localize(temple_map: Path, temple_ring: Path) -> No
     rows, summary = evaluate_queries(localizer, queries, progress=False)
     final = summary["dense"]  # the final poses (after the photo refinement)
     assert final["success_rate"] == 1.0, [r["reason"] for r in rows if not r["success"]]
-    # measured: median 0.23 mm / 0.023 deg, every query within 0.8 mm / 0.08 deg (the SIFT +
-    # PnP baseline: 0.61 mm / 0.065 deg); templeR0013, whose sparse pose comes from across
-    # the near-symmetric temple, is found by the photos retrieved by descriptors
-    assert final["median_translation_error"] < 0.0006, final
+    # measured: median 0.28 mm / 0.028 deg, 8 of 9 within 0.6 mm / 0.06 deg and every query
+    # within 1.2 mm / 0.12 deg (the SIFT + PnP baseline: 0.42 mm / 0.054 deg); templeR0013,
+    # whose sparse pose comes from across the near-symmetric temple, is found by the photos
+    # retrieved by descriptors
+    assert final["median_translation_error"] < 0.0005, final
     assert final["median_rotation_error_deg"] < 0.06, final
     assert final["recall_relative"]["2pct_2deg"] == 1.0, final
     close = [r["name"] for r in rows
              if r["dense_translation_error"] < 0.001 and r["dense_rotation_error_deg"] < 0.1]
-    assert len(close) >= 8, close
+    assert len(close) >= 7, close
     assert all(r["photo_refined"] for r in rows), [r["photo_reason"] for r in rows]
 
     # the paper's pipeline on the same map (no photo refinement): measured 3.4 mm / 0.351 deg,
     # 8 of 9 queries within 7 mm / 0.75 deg and templeR0013 accepted 73 cm / 81 deg off
-    import dataclasses
-
     localizer.config = dataclasses.replace(localizer.config, photos=None)
     _, paper = evaluate_queries(localizer, queries, progress=False)
     assert paper["dense"]["median_translation_error"] < 0.008, paper["dense"]

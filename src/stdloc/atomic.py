@@ -1,17 +1,22 @@
-"""Atomic file writes: a reader never sees a half-written file (temp file, fsync, rename)."""
+"""Atomic file writes: a reader never sees a half-written file (temp file, fsync, rename);
+and the checked read of the ``.npz`` files written that way."""
 
 from __future__ import annotations
 
 import json
 import os
 import uuid
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
 from stdloc.jsonio import jsonable
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
+           "read_npz"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
@@ -60,3 +65,18 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     NaN/inf written as null)."""
     return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, sort_keys=True,
                                               allow_nan=False) + "\n")
+
+
+def read_npz(path: str | os.PathLike[str], error: type[Exception], missing: str
+             ) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file (no pickles), or ``error`` naming the file: ``missing``
+    says how to make a file that is not there; an unreadable one is "truncated or corrupt"."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: not found ({missing})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise error(f"{path}: not a readable .npz file, truncated or corrupt ({err}); "
+                    f"rebuild it with `stdloc map`") from err

@@ -24,7 +24,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stdloc.atomic import atomic_write_bytes
+from stdloc.atomic import atomic_write_bytes, read_npz
 
 __all__ = ["LANDMARKS_FORMAT", "LANDMARKS_VERSION", "LandmarkFormatError", "Landmarks",
            "load_landmarks", "save_landmarks"]
@@ -113,14 +112,7 @@ def load_landmarks(path: str | os.PathLike[str], feature_dim: int | None = None)
             or a shape that does not fit (the message names the key and both shapes).
     """
     path = Path(path)
-    if not path.is_file():
-        raise LandmarkFormatError(f"{path}: not found (run `stdloc map` to sample landmarks)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise LandmarkFormatError(f"{path}: not a readable .npz file, truncated or corrupt "
-                                  f"({err}); rebuild it with `stdloc map`") from err
+    data = read_npz(path, LandmarkFormatError, "run `stdloc map` to sample landmarks")
     for key in ("format", "version", "indices", "positions", "features", "scores", "config"):
         if key not in data:
             raise LandmarkFormatError(f"{path}: missing key {key!r}")

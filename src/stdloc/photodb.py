@@ -27,7 +27,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import zipfile
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -36,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stdloc.atomic import atomic_write_bytes
+from stdloc.atomic import atomic_write_bytes, read_npz
 from stdloc.cameras import Camera
 
 __all__ = ["PHOTOS_NPZ", "PhotoDatabase", "PhotoFormatError", "load_photos", "save_photos"]
@@ -167,15 +166,7 @@ def load_photos(path: str | os.PathLike[str], feature_dim: int | None = None) ->
             or an inconsistent shape (the message names the key and both shapes).
     """
     path = Path(path)
-    if not path.is_file():
-        raise PhotoFormatError(f"{path}: not found (run `stdloc map` to build the photos "
-                               f"stage)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise PhotoFormatError(f"{path}: not a readable .npz file, truncated or corrupt "
-                               f"({err}); rebuild it with `stdloc map`") from err
+    data = read_npz(path, PhotoFormatError, "run `stdloc map` to build the photos stage")
     missing = [k for k in _KEYS if k not in data]
     if missing:
         raise PhotoFormatError(f"{path}: missing keys {missing}")

@@ -105,6 +105,24 @@ class _ResBlock(_ConvBlock):
         return F.relu(out + self.downsample(x))
 
 
+def _padded(image: torch.Tensor) -> torch.Tensor:
+    """``image`` zero-padded (bottom/right) to sides that are multiples of 32, channels-last
+    on the CPU. # [B, 3, H, W] -> # [B, 3, H', W']
+
+    oneDNN's 1x1 convolutions on [B, 64, H, W] are ~5x faster channels-last (ALIKE-t at
+    320x240: 16 instead of 75 ms, 2 threads; same results to 1e-5). The copy is fresh:
+    ``x[None]`` of a channels-last view passes the layout check with a batch stride oneDNN
+    does not take for channels-last, and is slow.
+    """
+    h, w = image.shape[-2:]
+    pad_h, pad_w = -h % _PAD_MULTIPLE, -w % _PAD_MULTIPLE
+    if pad_h or pad_w:
+        image = F.pad(image, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
+    if image.device.type == "cpu":
+        image = torch.empty_like(image, memory_format=torch.channels_last).copy_(image)
+    return image
+
+
 class ALIKE(DenseExtractor):
     """ALIKE dense feature network: per-pixel descriptors and keypoint scores, stride 1.
 
@@ -196,13 +214,8 @@ class ALIKE(DenseExtractor):
         if self.convhead1 is not None:
             return super().sparse_maps(image)
         check_image(image)
-        image = image.to(next(self.parameters()).dtype)
         h, w = image.shape[-2:]
-        pad_h, pad_w = -h % _PAD_MULTIPLE, -w % _PAD_MULTIPLE
-        if pad_h or pad_w:
-            image = F.pad(image, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
-        if image.device.type == "cpu":
-            image = torch.empty_like(image, memory_format=torch.channels_last).copy_(image)
+        image = _padded(image.to(next(self.parameters()).dtype))
         size = image.shape[-2:]
         x1 = self.block1(image)
         x2 = self.block2(F.max_pool2d(x1, 2))
@@ -235,16 +248,7 @@ class ALIKE(DenseExtractor):
     def _extract(self, image: torch.Tensor) -> DenseFeatures:
         """Pad to multiples of 32 with zeros (bottom/right), run, crop, normalise."""
         h, w = image.shape[-2:]
-        pad_h, pad_w = -h % _PAD_MULTIPLE, -w % _PAD_MULTIPLE
-        if pad_h or pad_w:
-            image = F.pad(image, (0, pad_w, 0, pad_h), mode="constant", value=0.0)
-        if image.device.type == "cpu":
-            # channels-last: oneDNN's 1x1 convolutions on [B, 64, H, W] are ~5x faster in it
-            # (ALIKE-t at 320x240: 16 instead of 75 ms, 2 threads); same results to 1e-5
-            # (a fresh copy: ``x[None]`` of a channels-last view passes the layout check
-            # with a batch stride oneDNN does not take for channels-last, and is slow)
-            image = torch.empty_like(image, memory_format=torch.channels_last).copy_(image)
-        out = self.dense_maps(image)[..., :h, :w]  # [B, dim + 1, h, w]
+        out = self.dense_maps(_padded(image))[..., :h, :w]  # [B, dim + 1, h, w]
         descriptors = normalize_channels(out[:, :-1])
         scores = torch.sigmoid(out[:, -1:])
         return DenseFeatures(descriptors=descriptors, stride=1, scores=scores)
