@@ -9,8 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from stdloc.cameras import Camera
-from stdloc.configs import check_keys
-from stdloc.localize.pnp import DENSE_RANSAC, RansacConfig
+from stdloc.localize.pnp import DENSE_RANSAC, RansacConfig, with_nested_ransac
 from stdloc.render import BACKENDS
 
 __all__ = ["DENSE_INDOOR", "DENSE_OUTDOOR", "DENSE_PAPER_INDOOR", "DENSE_PAPER_OUTDOOR",
@@ -184,11 +183,7 @@ class DenseConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DenseConfig:
         """Inverse of :meth:`to_dict`; unknown keys (also in ``ransac``) raise ``ValueError``."""
-        data = dict(data)
-        check_keys(cls, data)
-        if isinstance(data.get("ransac"), Mapping):
-            data["ransac"] = RansacConfig.from_dict(data["ransac"], "DenseConfig.ransac")
-        return cls(**data)
+        return with_nested_ransac(cls, data)
 
 
 #: 7-Scenes setting of the paper (4 iterations) with stdloc's tuned defaults.

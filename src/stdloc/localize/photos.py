@@ -42,11 +42,16 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
-from stdloc.configs import ConfigDict, check_keys
+from stdloc.configs import ConfigDict
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import triangulate_observations
 from stdloc.localize.matching import batched_mutual_nearest_neighbours, mutual_nearest_neighbours
-from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
+from stdloc.localize.pnp import (
+    PoseEstimate,
+    RansacConfig,
+    estimate_absolute_pose,
+    with_nested_ransac,
+)
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
 __all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "photo_camera",
@@ -110,11 +115,7 @@ class PhotoConfig(ConfigDict):
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PhotoConfig:
         """Inverse of :meth:`to_dict` (the nested ``ransac`` too); unknown keys raise."""
-        data = dict(data)
-        check_keys(cls, data)
-        if isinstance(data.get("ransac"), dict):
-            data["ransac"] = RansacConfig.from_dict(data["ransac"], "PhotoConfig.ransac")
-        return cls(**data)
+        return with_nested_ransac(cls, data)
 
 
 @dataclass(frozen=True, eq=False)

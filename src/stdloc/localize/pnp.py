@@ -90,6 +90,17 @@ class RansacConfig:
                              f"{self.min_inliers}, got {self.max_sample_points}")
 
 
+def with_nested_ransac(cls: type, data: Mapping[str, Any]) -> Any:
+    """``cls(**data)`` for a stage config holding a ``ransac`` field (the ``from_dict`` of
+    :class:`~stdloc.localize.sparse.SparseConfig`, ``DenseConfig`` and ``PhotoConfig``):
+    unknown keys, also in the nested ``ransac``, raise ``ValueError`` naming ``cls``."""
+    data = dict(data)
+    check_keys(cls, data)
+    if isinstance(data.get("ransac"), Mapping):
+        data["ransac"] = RansacConfig.from_dict(data["ransac"], f"{cls.__name__}.ransac")
+    return cls(**data)
+
+
 #: Paper, sparse stage: 12 px, success probability 0.99999, 1,000-100,000 iterations.
 SPARSE_RANSAC = RansacConfig()
 #: Paper, dense stage: 8-12 px and 100-1,000 iterations; stdloc uses the tighter 8 px since

@@ -32,11 +32,16 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
-from stdloc.configs import check_choice, check_keys
+from stdloc.configs import check_choice
 from stdloc.detector import Keypoints, SceneDetector, nms_topk, sample_descriptors
 from stdloc.device import synchronize
 from stdloc.localize.matching import mutual_nearest_neighbours, top1
-from stdloc.localize.pnp import PoseEstimate, RansacConfig, estimate_absolute_pose
+from stdloc.localize.pnp import (
+    PoseEstimate,
+    RansacConfig,
+    estimate_absolute_pose,
+    with_nested_ransac,
+)
 from stdloc.tensor_ops import as_batch, parabola_vertex
 
 __all__ = ["SparseConfig", "SparseResult", "localize_sparse", "match_landmarks",
@@ -97,11 +102,7 @@ class SparseConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SparseConfig:
         """Inverse of :meth:`to_dict`; unknown keys (also in ``ransac``) raise ``ValueError``."""
-        data = dict(data)
-        check_keys(cls, data)
-        if isinstance(data.get("ransac"), Mapping):
-            data["ransac"] = RansacConfig.from_dict(data["ransac"], "SparseConfig.ransac")
-        return cls(**data)
+        return with_nested_ransac(cls, data)
 
 
 @dataclass(frozen=True, eq=False)
