@@ -45,10 +45,16 @@ SMALL_ROOM = SyntheticConfig()
 
 
 def small_map_config():
-    """The demo's mapping preset (``cpu-quick``): ~4 min on two CPU cores, all three stages."""
+    """The demo's mapping preset (``cpu-quick``) with its scene-specific detector enabled,
+    so the suite covers the detector's keypoints (the demo's own map has none: its test
+    removes the stage from a copy): ~2.5 min on two CPU cores, every stage."""
+    import dataclasses
+
     from stdloc.mapping.pipeline import get_map_preset
 
-    return get_map_preset("cpu-quick")
+    preset = get_map_preset("cpu-quick")
+    return dataclasses.replace(preset, detector=dataclasses.replace(preset.detector,
+                                                                    enabled=True))
 
 
 @pytest.fixture(scope="session")

@@ -195,14 +195,24 @@ def test_sparse_only_config_has_no_dense_block(small_map: Path, queries) -> None
 
 
 def test_localizer_needs_a_complete_map(small_map: Path, tmp_path: Path) -> None:
+    """Landmarks are required; the detector only for ``keypoints="scene"`` (without one,
+    ``"auto"`` takes the extractor's keypoints)."""
     import shutil
+
+    from stdloc.localize import SparseConfig
 
     partial = tmp_path / "map"
     shutil.copytree(small_map, partial)
     meta = json.loads((partial / "map.json").read_text())
     del meta["stages"]["detector"]
     (partial / "map.json").write_text(json.dumps(meta))
-    with pytest.raises(MapFormatError, match="stages.detector"):
+    assert Localizer.from_map(partial).detector is None
+    scene_kp = LocalizerConfig(sparse=SparseConfig(keypoints="scene"))
+    with pytest.raises(MapFormatError, match="stages.detector.*keypoints='scene'"):
+        Localizer.from_map(partial, scene_kp)
+    del meta["stages"]["landmarks"]
+    (partial / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(MapFormatError, match="stages.landmarks"):
         Localizer.from_map(partial)
 
 
@@ -258,7 +268,10 @@ def test_cli_evaluate_writes_summary(small_map: Path, small_room: Path, tmp_path
 def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
                                             tmp_path: Path) -> None:
     """``stdloc demo`` on an output folder that already holds its room and map: it reuses
-    both, localizes every query and writes summary.json, the evaluation and the report."""
+    both, localizes every query and writes summary.json, the evaluation and the report.
+    The suite's map has a scene detector, which the demo's preset leaves out: the demo
+    removes that stage (nothing is retrained) and localizes with the extractor's keypoints
+    (``SparseConfig.keypoints="auto"``) as accurately as the detector's map does."""
     import shutil
 
     from stdloc.demo import DemoConfig, format_table, run_demo
@@ -269,6 +282,8 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     ply_mtime = (out / "map" / "gaussians.ply").stat().st_mtime_ns
     summary = run_demo(DemoConfig(output=out, progress=False))
     assert (out / "map" / "gaussians.ply").stat().st_mtime_ns == ply_mtime  # not rebuilt
+    assert not (out / "map" / "detector.pt").exists()
+    assert "detector" not in json.loads((out / "map" / "map.json").read_text())["stages"]
     written = json.loads((out / "summary.json").read_text())
     assert set(written) >= {"dataset", "render", "mapping", "localization", "report", "config"}
     mapping = written["mapping"]
@@ -276,6 +291,10 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     assert mapping["num_gaussians"] > 0 and mapping["train_seconds"] > 0
     loc = written["localization"]
     assert loc["num_queries"] == SMALL_ROOM.num_test and {"sparse", "dense"} <= set(loc)
+    # the final poses with the extractor's keypoints (with the detector: 2.2 mm / 0.095 deg)
+    assert loc["dense"]["recall"]["2cm_2deg"] >= 0.95  # measured 1.0
+    assert loc["dense"]["median_translation_error"] < 0.005  # measured 2.1 mm
+    assert written["mapping"]["detector_seconds"] == 0.0
     assert (out / "evaluation" / "queries.csv").is_file()
     html = (out / "report" / "report.html").read_text()
     pngs = sorted(p.name for p in (out / "report").glob("fig_*.png"))

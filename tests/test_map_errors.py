@@ -216,8 +216,8 @@ def test_cli_map_settings_from_set_and_config(tiny_synthetic_dataset: Path, tmp_
     keys, checked strictly, applied in order (preset < file < --set < flags) and recorded
     in map.json with the build's time."""
     config = tmp_path / "quick.toml"
-    config.write_text('longest_edge = 64\n[gaussians]\nsteps = 40\n[detector]\nsteps = 9\n'
-                      'hidden = [8, 8, 8]\n')
+    config.write_text('longest_edge = 64\n[gaussians]\nsteps = 40\n[detector]\nenabled = true\n'
+                      'steps = 9\nhidden = [8, 8, 8]\n')
     out = tmp_path / "map"
     rc = main(["map", str(tiny_synthetic_dataset), str(out), "--config", str(config),
                "--set", "steps=15", "--set", "checkpoint_every=0", "--set",

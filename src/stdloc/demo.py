@@ -169,7 +169,7 @@ def _mapping_stage(scene: Scene, config: DemoConfig, map_dir: Path) -> dict:
         "steps": gs["steps"],
         "num_landmarks": lm["num_landmarks"],
         "landmark_seconds": lm["metrics"]["seconds"],
-        "detector_seconds": det["metrics"]["seconds"],
+        "detector_seconds": det["metrics"]["seconds"] if det is not None else 0.0,
         "this_run_seconds": time.perf_counter() - t0,
     }
 

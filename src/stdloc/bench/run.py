@@ -163,7 +163,7 @@ def _check_prebuilt(spec: SceneSpec, scene: Scene) -> None:
     if built is not None and built != scene_fingerprint(scene)["sha256"]:
         raise ValueError(f"scene {spec.name!r}: map_dir {spec.map_dir} holds a map of another "
                          f"scene (built from {meta['scene'].get('root')!r})")
-    missing = [s for s in ("gaussians", "landmarks", "detector")
+    missing = [s for s in ("gaussians", "landmarks")
                if meta.get("stages", {}).get(s, {}).get("status") != "complete"]
     if missing:
         raise ValueError(f"scene {spec.name!r}: map_dir {spec.map_dir} is not a complete map "
@@ -280,7 +280,7 @@ def _mapping_record(cell: _Cell) -> dict[str, Any]:
         # the whole build's wall time (map.json build.total_seconds); older maps: the stages'
         seconds = (meta.get("build") or {}).get("total_seconds") or (
             st["gaussians"]["metrics"]["total_seconds"] + st["landmarks"]["metrics"]["seconds"]
-            + st["detector"]["metrics"]["seconds"])
+            + st.get("detector", {}).get("metrics", {}).get("seconds", 0.0))
         sha = file_sha256(cell.map_dir / MAP_JSON)
     else:
         record = json.loads((cell.map_dir / BASELINE_JSON).read_text(encoding="utf-8"))

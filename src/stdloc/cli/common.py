@@ -75,6 +75,10 @@ def add_localizer_args(p: argparse.ArgumentParser) -> None:
                    help="dense fine resolution (default 640, capped at the image size)")
     p.add_argument("--sparse-longest-edge", type=int, default=None,
                    help="sparse query resolution (default: the map's training resolution)")
+    p.add_argument("--keypoints", choices=["auto", "scene", "extractor"], default=None,
+                   help="sparse keypoints: the scene-specific detector (scene), the "
+                        "extractor's own (extractor), or auto (default: the detector when "
+                        "the map has one)")
 
 
 def localizer_config(args: argparse.Namespace):
@@ -85,7 +89,7 @@ def localizer_config(args: argparse.Namespace):
         "dense": not args.no_dense, "photos": not args.no_photos,
         "iterations": args.iterations,
         "fine_longest_edge": args.fine_longest_edge,
-        "sparse_longest_edge": args.sparse_longest_edge})
+        "sparse_longest_edge": args.sparse_longest_edge, "keypoints": args.keypoints})
 
 
 def add_ray_args(p: argparse.ArgumentParser) -> None:

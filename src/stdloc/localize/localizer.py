@@ -121,14 +121,15 @@ class LocalizerConfig:
     #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
     OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
                "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
-               "dense_always")
+               "dense_always", "keypoints")
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None = None) -> LocalizerConfig:
         """The default config with the flat overrides of :attr:`OPTIONS`: ``dense`` (False:
         no dense stage), ``photos`` (False: no photo refinement, the paper's pipeline),
         ``iterations`` and ``fine_longest_edge`` of the dense stage, and the fields of the same
-        names. Unknown keys are a ``ValueError`` naming the valid ones."""
+        names, and ``keypoints``, the sparse stage's (:attr:`SparseConfig.keypoints`).
+        Unknown keys are a ``ValueError`` naming the valid ones."""
         opts = dict(options or {})
         unknown = sorted(set(opts) - set(cls.OPTIONS))
         if unknown:
@@ -142,7 +143,11 @@ class LocalizerConfig:
         opts.pop("iterations", None)
         opts.pop("fine_longest_edge", None)
         photos = PhotoConfig() if opts.pop("photos", True) else None
-        return cls(dense=dense, photos=photos,
+        sparse = SparseConfig()
+        if opts.get("keypoints") is not None:
+            sparse = dataclasses.replace(sparse, keypoints=opts["keypoints"])
+        opts.pop("keypoints", None)
+        return cls(dense=dense, photos=photos, sparse=sparse,
                    **{k: v for k, v in opts.items() if v is not None})
 
     def __post_init__(self) -> None:
@@ -267,7 +272,7 @@ class Localizer:
     """
 
     def __init__(self, gaussians: FeatureGaussians, landmarks: Landmarks,
-                 detector: SceneDetector, extractor: DenseExtractor,
+                 detector: SceneDetector | None, extractor: DenseExtractor,
                  map_longest_edge: int | None, config: LocalizerConfig = LocalizerConfig(),
                  *, device: torch.device | str = "cpu",
                  preprocess: tuple[str, ...] = (), photos: PhotoDatabase | None = None,
@@ -296,20 +301,30 @@ class Localizer:
     def from_map(cls, map_dir: str | os.PathLike[str],
                  config: LocalizerConfig = LocalizerConfig(), *,
                  device: torch.device | str = "cpu") -> Localizer:
-        """Load a complete map directory (all three stages) and its feature extractor.
+        """Load a complete map directory and its feature extractor. The detector and the
+        photos are optional: without a detector the sparse stage takes the extractor's
+        keypoints (``SparseConfig.keypoints="auto"``), without photos there is no photo
+        refinement.
 
         Raises:
-            MapFormatError: the map misses a stage or a file, or is inconsistent.
+            MapFormatError: the map misses its Gaussians or landmarks, a file, or the detector
+                that ``SparseConfig.keypoints="scene"`` needs; or it is inconsistent.
         """
         map_dir = Path(map_dir)
         loaded = load_map(map_dir, device=device)
-        for stage in ("landmarks", "detector"):
-            if loaded.stage(stage) is None:
-                raise MapFormatError(f"{map_dir / 'map.json'}: missing field 'stages.{stage}' "
-                                     f"(run `stdloc map` to build all stages)")
+        if loaded.stage("landmarks") is None:
+            raise MapFormatError(f"{map_dir / 'map.json'}: missing field 'stages.landmarks' "
+                                 f"(run `stdloc map` to build all stages)")
+        if loaded.stage("detector") is None and config.sparse.keypoints == "scene":
+            raise MapFormatError(f"{map_dir / 'map.json'}: missing field 'stages.detector', "
+                                 f"which SparseConfig.keypoints='scene' needs (build it with "
+                                 f"`stdloc map --set detector.enabled=true`, or use "
+                                 f"keypoints='auto' or 'extractor')")
         landmarks = load_landmarks(map_dir / loaded.stage("landmarks")["file"],
                                    loaded.feature_dim)
-        detector = load_detector(map_dir / loaded.stage("detector")["file"], device)
+        detector = None
+        if loaded.stage("detector") is not None:
+            detector = load_detector(map_dir / loaded.stage("detector")["file"], device)
         extractor = create_extractor(loaded.extractor_name, device=device)
         longest = loaded.stage("gaussians")["config"].get("longest_edge")
         recorded = loaded.meta.get("scene", {}).get("preprocess", [])

@@ -44,8 +44,8 @@ from stdloc.localize.pnp import (
 )
 from stdloc.tensor_ops import as_batch, parabola_vertex
 
-__all__ = ["SparseConfig", "SparseResult", "localize_sparse", "match_landmarks",
-           "refine_keypoints"]
+__all__ = ["SparseConfig", "SparseResult", "keypoint_source", "localize_sparse",
+           "match_landmarks", "refine_keypoints"]
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,10 @@ class SparseConfig:
     """Settings of the sparse stage.
 
     Attributes:
-        keypoints: ``"scene"`` (the scene-specific detector, paper) or ``"extractor"`` (the
-            extractor's own score map: the "generic detector" of the ablation).
+        keypoints: ``"auto"`` (default: the scene-specific detector when the map has one,
+            else the extractor's keypoints), ``"scene"`` (the scene-specific detector, paper)
+            or ``"extractor"`` (the extractor's own score map: the "generic detector" of the
+            ablation).
         matching: ``"top1"`` (paper) or ``"mnn"`` (mutual nearest neighbours).
         min_similarity: matches below this cosine are dropped (None: keep all).
         max_keypoints: keypoints used, by score (None: the detector's own setting, 2,048).
@@ -76,7 +78,7 @@ class SparseConfig:
             5 deg) recall from 90 % to 100 %.
     """
 
-    keypoints: str = "scene"
+    keypoints: str = "auto"
     matching: str = "top1"
     min_similarity: float | None = None
     max_keypoints: int | None = None
@@ -86,7 +88,7 @@ class SparseConfig:
     refine_radius: int = 2
 
     def __post_init__(self) -> None:
-        check_choice("SparseConfig.keypoints", self.keypoints, ("scene", "extractor"))
+        check_choice("SparseConfig.keypoints", self.keypoints, ("auto", "scene", "extractor"))
         check_choice("SparseConfig.matching", self.matching, ("top1", "mnn"))
 
     def to_dict(self) -> dict[str, Any]:
@@ -160,12 +162,20 @@ def match_landmarks(query: torch.Tensor, landmarks: torch.Tensor, method: str = 
     return qi, lm, best
 
 
+def keypoint_source(config: SparseConfig, detector: SceneDetector | None) -> str:
+    """Where the sparse stage's keypoints come from: ``"scene"`` (the scene-specific
+    detector) or ``"extractor"`` (the extractor's score map), resolving ``"auto"``."""
+    if config.keypoints == "auto":
+        return "scene" if detector is not None else "extractor"
+    return config.keypoints
+
+
 def _keypoints(descriptors: torch.Tensor, stride: int, detector: SceneDetector | None,
                score_map: torch.Tensor | None, config: SparseConfig,
                scale: float = 1.0, mask: torch.Tensor | None = None) -> Keypoints:
     """Keypoints from the scene detector or the extractor's score map (NMS radius x scale),
     only where ``mask`` # [h', w'] bool (any size; nearest-resized) allows."""
-    if config.keypoints == "scene":
+    if keypoint_source(config, detector) == "scene":
         if detector is None:
             raise ValueError("SparseConfig.keypoints='scene' needs the scene-specific detector "
                              "(the map's detector.pt)")
@@ -259,8 +269,9 @@ def localize_sparse(descriptors: torch.Tensor, stride: int, camera: Camera,
         landmark_features: L2-normalised landmark features. # [L, D]
         landmark_positions: landmark centres in the world frame. # [L, 3]
         config: the stage settings.
-        detector: the scene-specific detector (``keypoints="scene"``).
-        score_map: the extractor's score map (``keypoints="extractor"``). # [hs, ws]
+        detector: the scene-specific detector (``keypoints="scene"``, or ``"auto"`` with one).
+        score_map: the extractor's score map (``keypoints="extractor"``, or ``"auto"``
+            without a detector). # [hs, ws]
         keypoint_mask: where keypoints may lie (e.g. the query's textured pixels; None:
             anywhere). # [h', w'] bool
 

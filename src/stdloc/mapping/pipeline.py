@@ -5,7 +5,8 @@
 2. ``landmarks``: matching-oriented sampling (:mod:`stdloc.mapping.sample_landmarks`) ->
    ``landmarks.npz``.
 3. ``detector``: the scene-specific detector (:mod:`stdloc.mapping.train_detector`) ->
-   ``detector.pt``.
+   ``detector.pt`` (``detector.enabled = false``: none; queries then take the extractor's
+   keypoints).
 4. ``photos``: the mapping photos' keypoints and descriptors for the photo refinement
    (:mod:`stdloc.mapping.photos`) -> ``photos.npz`` (``photos.enabled = false``: none).
 
@@ -80,13 +81,19 @@ class MapConfig:
 
 
 def _presets() -> dict[str, MapConfig]:
-    # CPU: a narrower detector (a 3x3 conv stack costs ~0.15 s per 160x120 view and step at
-    # widths 64-64-32 on 2 cores, 0.05 s at 32-32-16) trained for 1/60 of the paper's steps
-    cpu_detector = DetectorTrainConfig(steps=500, batch_size=2, hidden=(32, 32, 16))
+    # CPU: no scene detector by default. With the photo refinement the final poses were the
+    # same with the extractor's own keypoints on the room, the object, temple-ring and
+    # herz-jesus-p25 (docs/tuning.md, "What the scene-specific detector buys"), and its
+    # training was 26 % of the demo map's time and 38 % of temple-ring's. Enabled
+    # (--set detector.enabled=true) it is a narrower detector (a 3x3 conv stack costs ~0.15 s
+    # per 160x120 view and step at widths 64-64-32 on 2 cores, 0.05 s at 32-32-16) trained
+    # for 1/60 of the paper's steps.
+    cpu_detector = DetectorTrainConfig(enabled=False, steps=500, batch_size=2,
+                                       hidden=(32, 32, 16))
     return {
         # paper: 30k Feature-GS steps, 16,384 RS anchors, k = 32, detector 30k steps at 1e-3
         "paper": MapConfig(get_preset("paper"), LandmarkConfig(), DetectorTrainConfig()),
-        # CPU: the Gaussians' cpu-quick preset with the CPU detector
+        # CPU: the Gaussians' cpu-quick preset, the CPU detector off
         "cpu-quick": MapConfig(get_preset("cpu-quick"), LandmarkConfig(), cpu_detector),
         # CPU, real scenes: the same, Gaussians densified over a longer window
         "cpu-real": MapConfig(get_preset("cpu-real"), LandmarkConfig(), cpu_detector),
@@ -152,12 +159,14 @@ def _stage_records(map_dir: Path) -> dict[str, Any] | None:
     return read_map_json(map_dir)["stages"] if (map_dir / MAP_JSON).is_file() else None
 
 
-def _stage_done(map_dir: Path, name: str, config: dict[str, Any]) -> bool:
-    """True if stage ``name`` is complete in map.json with this config and its file exists."""
+def _stage_done(map_dir: Path, name: str, config: Any) -> bool:
+    """True if stage ``name`` is complete in map.json with this config (a dataclass; fields
+    its record predates count as their defaults) and its file exists."""
     stage = load_map(map_dir, load_gaussians=False).stage(name)
     if stage is None or stage.get("status") != STAGE_COMPLETE:
         return False
-    if stage.get("config") != config or not (map_dir / stage.get("file", "")).is_file():
+    saved = {**type(config)().to_dict(), **stage.get("config", {})}
+    if saved != config.to_dict() or not (map_dir / stage.get("file", "")).is_file():
         logger.info("stage %s: config or file changed; rerunning it", name)
         return False
     return True
@@ -243,10 +252,13 @@ def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig |
 def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[str],
                   progress: bool, device: torch.device) -> None:
     """Landmarks and/or detector: they share the views, features and Gaussians."""
-    lm_cfg, det_cfg = config.landmarks.to_dict(), config.detector.to_dict()
-    redo_lm = "landmarks" in stages and not _stage_done(map_dir, "landmarks", lm_cfg)
+    det_cfg = config.detector.to_dict()
+    if "detector" in stages and not config.detector.enabled:
+        _remove_stage(map_dir, "detector", DETECTOR_PT)
+        stages = [s for s in stages if s != "detector"]
+    redo_lm = "landmarks" in stages and not _stage_done(map_dir, "landmarks", config.landmarks)
     redo_det = "detector" in stages and (redo_lm or not _stage_done(map_dir, "detector",
-                                                                      det_cfg))
+                                                                      config.detector))
     if not (redo_lm or redo_det):
         logger.info("%s: landmarks and detector already built with these configs", map_dir)
         return
@@ -284,20 +296,25 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
             "finished_at": _now()})
 
 
+def _remove_stage(map_dir: Path, name: str, file: str) -> None:
+    """Remove stage ``name``'s record and file, if the map has them (a disabled stage)."""
+    meta = read_map_json(map_dir)
+    if name in meta.get("stages", {}):
+        del meta["stages"][name]
+        save_map_json(map_dir, meta)
+        logger.info("%s: %s disabled; the stage was removed", map_dir, name)
+    (map_dir / file).unlink(missing_ok=True)
+
+
 def _photos_stage(scene: Scene, map_dir: Path, config: PhotoStageConfig, progress: bool,
                   device: torch.device) -> None:
     """The ``photos`` stage (skipped when complete with this config; with ``enabled`` off,
     an earlier stage's record and file are removed, so the map has no photos)."""
     cfg = config.to_dict()
     if not config.enabled:
-        if load_map(map_dir, load_gaussians=False).stage("photos") is not None:
-            meta = read_map_json(map_dir)
-            del meta["stages"]["photos"]
-            save_map_json(map_dir, meta)
-            (map_dir / PHOTOS_NPZ).unlink(missing_ok=True)
-            logger.info("%s: photos disabled; the stage was removed", map_dir)
+        _remove_stage(map_dir, "photos", PHOTOS_NPZ)
         return
-    if _stage_done(map_dir, "photos", cfg):
+    if _stage_done(map_dir, "photos", config):
         logger.info("%s: photos already built with this config", map_dir)
         return
     loaded = load_map(map_dir, load_gaussians=False)

@@ -50,6 +50,10 @@ class DetectorTrainConfig(ConfigDict):
     """Settings of detector training.
 
     Attributes:
+        enabled: train the detector (the paper). False: the map has no detector, and the
+            sparse stage takes the extractor's own keypoints (``SparseConfig.keypoints``
+            ``"auto"``); with the photo refinement the final poses do not need it
+            (docs/tuning.md, "What the scene-specific detector buys").
         steps: optimisation steps (paper: 30,000).
         lr: initial Adam learning rate (paper: 1e-3), cosine-decayed to 0.
         batch_size: views per step.
@@ -63,6 +67,7 @@ class DetectorTrainConfig(ConfigDict):
         seed: seeds the initialisation and the view order.
     """
 
+    enabled: bool = True
     steps: int = 30_000
     lr: float = 1e-3
     batch_size: int = 4

@@ -5,9 +5,10 @@
 * the localization summary (median errors and recalls per stage) and the per-module median
   milliseconds;
 * for one query (the first whose dense stage refined the pose, else the first localized one),
-  when a :class:`~stdloc.localize.Localizer` is given: the scene-specific detector's
-  keypoints; the sparse matches between the query and the map rendered at the sparse pose
-  (PnP inliers green, outliers red); the query's dense feature map next to the one rendered
+  when a :class:`~stdloc.localize.Localizer` is given: the sparse stage's keypoints (the
+  scene-specific detector's, or the extractor's on a map without one); the sparse matches
+  between the query and the map rendered at the sparse pose (PnP inliers green, outliers
+  red); the query's dense feature map next to the one rendered
   at the final pose (one joint PCA to RGB); the query blended (checkerboard) with the colour
   rendered at the final pose;
 * the cumulative error distributions, the error histograms and a top-down plot of the
@@ -31,6 +32,7 @@ from stdloc.data.frames import Frame
 from stdloc.device import to_numpy
 from stdloc.geometry import project_points
 from stdloc.localize import LocalizationResult, Localizer, load_image
+from stdloc.localize.sparse import keypoint_source
 from stdloc.render import render
 from stdloc.report.images import blend, draw_keypoints, draw_matches, pca_rgb, upscale
 from stdloc.report.page import ReportFigure, write_report
@@ -98,8 +100,9 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
         localizer.config.sparse_longest_edge or localizer.map_longest_edge
         or max(frame.camera.width, frame.camera.height)).width
     to_display = cam.width / sparse_w
+    source = keypoint_source(localizer.config.sparse, localizer.detector)
     figures = [ReportFigure(
-        "Scene-specific detector keypoints",
+        "Scene-specific detector keypoints" if source == "scene" else "Extractor keypoints",
         draw_keypoints(image, to_numpy(sp.keypoints.xy) * to_display, scale=scale),
         f"{len(sp.keypoints)} keypoints (NMS + top-k) on query {frame.name}")]
     if sp.pose.w2c is None:
