@@ -117,7 +117,9 @@ def profile(gaussians: FeatureGaussians, views: list[TrainView], steps: int, war
             ) -> dict[str, float]:
     """Mean milliseconds per step of each part of :data:`PARTS`, the step, and one
     densification event."""
-    config = get_preset("cpu-quick")
+    # every step at the row's resolution: no coarse steps (a coarse step is the row at half
+    # the edge)
+    config = get_preset("cpu-quick", coarse_until=0)
     extent = 1.0
     model = TrainableGaussians(gaussians, learning_rates(config, extent))
     strategy = DefaultDensification(config)

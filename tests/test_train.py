@@ -18,11 +18,12 @@ import pytest
 import scipy.ndimage
 import torch
 
+from stdloc.cameras import Camera
 from stdloc.data.frames import PointCloud
 from stdloc.data.synthetic import load_synthetic
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.features.base import match_feature_resolution
-from stdloc.gaussians import FeatureGaussians
+from stdloc.gaussians import FeatureGaussians, load_ply
 from stdloc.mapdir import CACHE_DIR, CHECKPOINTS_DIR, GAUSSIANS_PLY, MAP_JSON, MapFormatError
 from stdloc.mapdir import load_map as load_map_dir
 from stdloc.mapping import densify as densify_mod
@@ -52,6 +53,7 @@ from stdloc.mapping.losses import (
 )
 from stdloc.mapping.train import (
     camera_extent,
+    coarse_view,
     compute_feature_targets,
     learning_rates,
     load_views,
@@ -86,11 +88,11 @@ def tiny_config(**overrides) -> GaussianTrainConfig:
     """cpu-quick shrunk to 12 steps on the native 80x60 images.
 
     Densification at steps 4 and 8 (window [4, 11)), opacity reset at 8, SH degree +1 every
-    4 steps, a checkpoint every 5 steps.
+    4 steps, a checkpoint every 5 steps, every step at the full 80x60 (no coarse steps).
     """
     base = dict(steps=12, longest_edge=None, sh_degree=1, sh_increase_every=4, densify_from=4,
                 densify_interval=4, densify_until=11, opacity_reset_interval=8,
-                checkpoint_every=5, log_every=4)
+                checkpoint_every=5, log_every=4, coarse_until=0)
     return get_preset("cpu-quick", **{**base, **overrides})
 
 
@@ -233,6 +235,27 @@ def test_presets_and_paper_values() -> None:
     assert paper.position_lr(1, spatial_scale=2.0) == pytest.approx(2 * paper.position_lr(1))
     assert paper.sh_rest_lr == pytest.approx(paper.sh_dc_lr / 20)
     assert paper.densify_grad_threshold == 2e-4 and paper.percent_dense == 0.01
+    assert paper.coarse_until == 0  # 3DGS: every step at the working resolution
+    from stdloc.mapping.pipeline import get_map_preset
+
+    # the paper trains its scene-specific detector; the CPU presets build none
+    assert get_map_preset("paper").detector.enabled
+    assert not get_map_preset("cpu-quick").detector.enabled
+    quick = get_preset("cpu-quick")
+    assert (quick.steps, quick.coarse_until, quick.coarse_factor) == (900, 650, 2)
+    assert quick.resolution_divisor(649) == 2 and quick.resolution_divisor(650) == 1
+
+
+def test_a_record_older_than_a_field_counts_it_as_its_default() -> None:
+    """A map or checkpoint written before ``coarse_until`` existed trained every step at
+    full size: it matches a config with the field's default (0), and only that one."""
+    from stdloc.mapping.checkpoint import config_mismatch
+
+    full_size = get_preset("cpu-quick", coarse_until=0)
+    saved = {k: v for k, v in full_size.to_dict().items()
+             if k not in ("coarse_until", "coarse_factor")}
+    assert config_mismatch(saved, full_size) == []
+    assert config_mismatch(saved, get_preset("cpu-quick")) == ["coarse_until: 0 vs 650"]
 
 
 def test_get_preset_overrides_and_errors() -> None:
@@ -525,6 +548,47 @@ def test_training_learns_colours_and_features(tiny_synthetic_dataset: Path, map_
     assert trained["train_psnr"] > initial["train_psnr"] + 3.0  # measured 15.00 vs 10.99 dB
 
 
+def test_coarse_steps_train_at_the_divided_resolution(tiny_synthetic_dataset: Path,
+                                                     map_dir: Path,
+                                                     alike_t: DenseExtractor) -> None:
+    """The resolution schedule: 30 steps all at half the 80x60 images (coarse_until past the
+    end) still learn colours and features, from the same initial points as
+    test_training_learns_colours_and_features; the steps render 40x30 (the PSNR the loop logs
+    compares like with like)."""
+    scene = load_synthetic(tiny_synthetic_dataset)
+    config = tiny_config(steps=30, densify_until=0, opacity_reset_interval=0, coarse_until=31)
+    assert config.resolution_divisor(30) == 2 and config.resolution_divisor(31) == 1
+    sizes = []
+    train_gaussians(scene, map_dir, config, extractor=alike_t, progress=False,
+                    callback=lambda step, model: sizes.append(step))
+    metrics = load_map_dir(map_dir).stage("gaussians")["metrics"]
+    assert sizes == list(range(1, 31))
+    assert metrics["query_psnr"] > 12.5  # measured 14.53 dB (1 step: 10.56 dB)
+    assert metrics["query_feature_cosine"] > 0.6  # measured 0.708
+
+
+def test_coarse_view_rescales_the_camera_and_area_resizes_the_targets() -> None:
+    K = np.array([[100.0, 0.0, 40.0], [0.0, 100.0, 30.0], [0.0, 0.0, 1.0]])
+    camera = Camera(K, np.eye(4), 80, 60)
+    image = torch.rand(60, 80, 3)
+    target = torch.nn.functional.normalize(torch.randn(60, 80, 16), dim=-1).half()
+    same = coarse_view(camera, image, target, 1, 1)
+    assert same[0] is camera and same[1] is image and same[2] is target
+    cam2, img2, tgt2 = coarse_view(camera, image, target, 1, 2)
+    assert (cam2.width, cam2.height) == (40, 30)
+    np.testing.assert_allclose(cam2.K[:2, :], K[:2, :] / 2)
+    # each coarse pixel is the mean of its 2x2 block; features renormalised to unit length
+    torch.testing.assert_close(img2[3, 5], image[6:8, 10:12].mean(dim=(0, 1)))
+    block = target[6:8, 10:12].float().mean(dim=(0, 1))
+    torch.testing.assert_close(tgt2[3, 5].float(), block / block.norm(), atol=2e-3, rtol=0)
+    assert tgt2.dtype == torch.float16 and tgt2.shape == (30, 40, 16)
+    # a stride-4 extractor's targets follow the coarse image: ceil(30 / 4) x ceil(40 / 4)
+    _, _, tgt4 = coarse_view(camera, image, target[:15, :20], 4, 2)
+    assert tgt4.shape == (8, 10, 16)
+    with pytest.raises(ValueError, match="coarse_factor"):
+        tiny_config(coarse_factor=0)
+
+
 def test_feature_targets_are_cached_on_disk(reference_map: Path, tiny_synthetic_dataset: Path,
                                             alike_t: DenseExtractor) -> None:
     assert len(list((reference_map / CACHE_DIR / "features-alike-t").glob("*.npy"))) == 16 + 6
@@ -665,6 +729,62 @@ def test_resume_after_interruption_matches_uninterrupted(
                     callback=lambda step, model: steps_seen.append(step))
     assert steps_seen == list(range(6, 13))
     assert _ply_bytes(out) == _ply_bytes(reference_map)
+
+
+def test_low_dimensional_features_train_through_a_decoder_and_resume(
+        tiny_synthetic_dataset: Path, alike_t: DenseExtractor, map_dir: Path) -> None:
+    """feature_dim=16 (Feature 3DGS's speed-up module): the Gaussians blend 16 channels, a
+    learned 64 x 16 decoder maps them to ALIKE-t's 64, the map stores the decoded features
+    (rank 16), the config records 16, and a run interrupted after its step-5 checkpoint
+    (which holds the decoder and its Adam state) ends byte-identical to an uninterrupted
+    one."""
+    scene = load_synthetic(tiny_synthetic_dataset)
+    config = tiny_config(steps=30, densify_until=0, opacity_reset_interval=0, feature_dim=16)
+    whole = map_dir.parent / "whole16"
+    shutil.copytree(map_dir / CACHE_DIR, whole / CACHE_DIR)
+    train_gaussians(scene, whole, config, extractor=alike_t, progress=False)
+    loaded = load_map_dir(whole)
+    assert loaded.feature_dim == 64 and loaded.stage("gaussians")["config"]["feature_dim"] == 16
+    features = load_ply(whole / GAUSSIANS_PLY).features.double()
+    assert int(torch.linalg.matrix_rank(features, rtol=1e-6)) == 16
+    metrics = loaded.stage("gaussians")["metrics"]
+    # measured 0.701 (64-D: 0.710, test_training_learns_colours_and_features)
+    assert metrics["query_feature_cosine"] > 0.6
+
+    def interrupt(step: int, model: TrainableGaussians) -> None:
+        if step == 7:
+            raise _InterruptError
+
+    with pytest.raises(_InterruptError):
+        train_gaussians(scene, map_dir, config, extractor=alike_t, progress=False,
+                        callback=interrupt)
+    train_gaussians(scene, map_dir, config, extractor=alike_t, progress=False)
+    assert _ply_bytes(map_dir) == _ply_bytes(whole)
+    with pytest.raises(ValueError, match="feature_dim=65 exceeds the extractor's 64"):
+        train_gaussians(scene, map_dir.parent / "too_wide", tiny_config(feature_dim=65),
+                        extractor=alike_t, progress=False)
+
+
+def test_decoding_a_render_equals_rendering_decoded_features() -> None:
+    """The decoder is linear without a bias and alpha blending is linear, so the map may store
+    decoded per-Gaussian features: the rendered low-dimensional map, decoded, equals the
+    render of the decoded Gaussians."""
+    from stdloc.mapping.decoder import FeatureDecoder
+    from stdloc.render import render
+
+    gen = torch.Generator().manual_seed(0)
+    xyz = torch.rand(400, 3, generator=gen).double().numpy() * 2 - 1 + np.array([0, 0, 4])
+    low = FeatureGaussians.from_point_cloud(PointCloud(xyz, np.full((400, 3), 0.5)), 8,
+                                            sh_degree=0, init_opacity=0.5, seed=1)
+    decoder = FeatureDecoder.initial(64, 8, 1e-2, gen)
+    K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
+    camera = Camera(K, np.eye(4), 64, 48)
+    decoded_render = decoder.decode(render(low, camera).features).detach()
+    render_decoded = render(decoder.decode_gaussians(low), camera).features
+    assert render_decoded.shape == (48, 64, 64)
+    torch.testing.assert_close(decoded_render, render_decoded, atol=1e-5, rtol=1e-4)
+    w = decoder.weight.detach()
+    torch.testing.assert_close(w.t() @ w, torch.eye(8), atol=1e-5, rtol=0)  # orthonormal
 
 
 def test_complete_map_is_not_retrained(reference_map: Path, tiny_synthetic_dataset: Path,

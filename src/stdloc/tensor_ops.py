@@ -49,6 +49,15 @@ def parabola_vertex(lo: torch.Tensor, mid: torch.Tensor, hi: torch.Tensor,
     return torch.where(peaked, off.clamp(-0.5, 0.5), torch.zeros_like(off))
 
 
+def area_resize(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Box-filter (area) resize of a channels-last map, as float32; the map itself when it
+    already has that size. # [H, W, C] -> # [height, width, C]"""
+    if x.shape[:2] == (height, width):
+        return x
+    y = F.interpolate(x.float().permute(2, 0, 1)[None], size=(height, width), mode="area")
+    return y[0].permute(1, 2, 0)
+
+
 def resize_image(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
     """Antialiased bicubic resize of an RGB image, clamped to [0, 1]; the image itself when
     it already has that size. # [H, W, 3] -> # [height, width, 3]"""

@@ -5,7 +5,8 @@ A checkpoint (``MAP_DIR/checkpoints/step_XXXXXXX.pt``, written atomically by
 (:class:`TrainState`): the parameters and Adam state, the densification strategy's state
 (:meth:`~stdloc.mapping.strategy.DensificationStrategy.state_dict`) and name, the generator
 state, the remaining view order, the step, the loop seconds so far, how the Gaussians were
-initialised, plus the config and a fingerprint of the training views (:func:`scene_key`).
+initialised, the feature decoder and its Adam state (low-dimensional features), plus the
+config and a fingerprint of the training views (:func:`scene_key`).
 :func:`load_checkpoint` refuses a checkpoint of another config (other than
 :data:`~stdloc.mapping.config.RUNTIME_FIELDS`), other views or another strategy, so a
 resumed run ends with the same Gaussians as an uninterrupted one.
@@ -26,6 +27,7 @@ from stdloc.atomic import atomic_write
 from stdloc.hashing import views_sha256
 from stdloc.mapdir import CHECKPOINTS_DIR
 from stdloc.mapping.config import RUNTIME_FIELDS, GaussianTrainConfig, learning_rates
+from stdloc.mapping.decoder import FeatureDecoder
 from stdloc.mapping.densify import TrainableGaussians
 from stdloc.mapping.strategy import DefaultDensification, DensificationStrategy
 from stdloc.mapping.views import TrainView
@@ -52,6 +54,7 @@ class TrainState:
     view_queue: list[int]
     elapsed: float  # seconds spent in earlier (interrupted) runs of the loop
     init: dict[str, Any] = field(default_factory=dict)  # how it was initialised
+    decoder: FeatureDecoder | None = None  # low-dimensional features' decoder, if any
 
 
 def scene_key(views: Sequence[TrainView]) -> str:
@@ -94,6 +97,7 @@ def save_checkpoint(map_dir: Path, state: TrainState, config: GaussianTrainConfi
         "view_queue": list(state.view_queue),
         "elapsed": float(elapsed),
         "init": json.dumps(state.init),
+        "decoder": None if state.decoder is None else state.decoder.state_dict(),
     }
     path = checkpoint_dir(map_dir) / f"step_{state.step:07d}.pt"
     atomic_write(path, lambda f: torch.save(payload, f))
@@ -105,8 +109,11 @@ def save_checkpoint(map_dir: Path, state: TrainState, config: GaussianTrainConfi
 
 
 def config_mismatch(saved: dict[str, Any], config: GaussianTrainConfig) -> list[str]:
-    """``field: saved vs now`` for every result-affecting field that differs."""
+    """``field: saved vs now`` for every result-affecting field that differs. A field
+    absent from ``saved`` (a map or checkpoint older than the field) counts as its
+    default, which reproduces what that older version did."""
     now = config.to_dict()
+    saved = {**type(config)().to_dict(), **saved}
     keys = sorted((set(saved) | set(now)) - RUNTIME_FIELDS)
     return [f"{k}: {saved.get(k, '<absent>')!r} vs {now.get(k, '<absent>')!r}"
             for k in keys if saved.get(k, "<absent>") != now.get(k, "<absent>")]
@@ -160,5 +167,9 @@ def load_checkpoint(path: Path, config: GaussianTrainConfig, key: str, extent: f
     strategy.load_state_dict(payload["stats"])
     gen = torch.Generator()
     gen.set_state(payload["generator"].cpu())
+    decoder = None
+    if payload.get("decoder") is not None:
+        decoder = FeatureDecoder.from_state_dict(payload["decoder"], config.feature_lr, device)
     return TrainState(payload["step"], model, strategy, gen, list(payload["view_queue"]),
-                      float(payload["elapsed"]), json.loads(payload.get("init", "{}")))
+                      float(payload["elapsed"]), json.loads(payload.get("init", "{}")),
+                      decoder)

@@ -11,8 +11,10 @@ iterations; every schedule below refers to these numbers.
 Presets (:data:`PRESETS`):
 
 * ``"paper"``: 30k steps with the 3DGS schedules at the images' native resolution.
-* ``"cpu-quick"``: the same method scaled down to finish on the demo synthetic room (60 train
-  views at 160x120) in a few minutes on 2 CPU cores; see the comments in :data:`PRESETS`.
+* ``"cpu-quick"``: the same method scaled down to map the demo synthetic room (60 train
+  views at 160x120) in a minute on 2 CPU cores, with a resolution schedule; see the comments
+  in :data:`PRESETS`.
+* ``"cpu-real"``: ``cpu-quick`` with a longer densification window.
 """
 
 from __future__ import annotations
@@ -60,7 +62,12 @@ class GaussianTrainConfig:
             ``position_lr_final``); in between the rate decays exponentially (log-linear).
         position_lr_max_steps: step at which the means' rate reaches ``position_lr_final``;
             ``None`` means ``steps`` (3DGS uses 30k for 30k steps).
-        feature_lr: learning rate of the per-Gaussian features (paper / Feature 3DGS: 1e-3).
+        feature_dim: the Gaussians' feature dimension. None (default, the paper): the
+            extractor's ``D``. A smaller ``d`` blends ``d`` channels and decodes the rendered
+            map to ``D`` with a learned linear decoder (Feature 3DGS's speed-up module,
+            :mod:`stdloc.mapping.decoder`); the map stores the decoded features.
+        feature_lr: learning rate of the per-Gaussian features (paper / Feature 3DGS: 1e-3),
+            and of the decoder's weights when ``feature_dim`` is set.
         opacity_lr: learning rate of the opacity logits (3DGS: 0.05).
         scaling_lr: learning rate of the log-scales (3DGS: 5e-3).
         rotation_lr: learning rate of the quaternions (3DGS: 1e-3).
@@ -93,6 +100,12 @@ class GaussianTrainConfig:
         max_gaussians: a budget: a densification clones and splits at most as many of its
             candidates as keep the count at or below this, those with the largest gradients
             first; pruning still applies. ``None`` (default): no budget, as in 3DGS.
+        coarse_until: a resolution schedule: steps below this one train at the working
+            resolution divided by ``coarse_factor`` (images and feature targets area-resized,
+            K rescaled), the later ones at the working resolution. 0 (default, 3DGS): every
+            step at the working resolution.
+        coarse_factor: how much smaller the coarse steps' images are (2: a quarter of the
+            pixels).
         background: RGB colour in [0, 1] behind the Gaussians; None (default): the
             dataset's (``Scene.info["background"]``: the colour a Blender/nerfstudio RGBA
             set was composited on, white by default), else black (3DGS's default). Training
@@ -119,6 +132,7 @@ class GaussianTrainConfig:
     position_lr_init: float = 1.6e-4
     position_lr_final: float = 1.6e-6
     position_lr_max_steps: int | None = None
+    feature_dim: int | None = None
     feature_lr: float = 1e-3
     opacity_lr: float = 0.05
     scaling_lr: float = 5e-3
@@ -139,6 +153,8 @@ class GaussianTrainConfig:
     prune_world_size: float = 0.1
     max_screen_size: float | None = None
     max_gaussians: int | None = None
+    coarse_until: int = 0
+    coarse_factor: int = 2
     background: tuple[float, float, float] | None = None
     init: str = "auto"
     num_random_points: int = 20_000
@@ -182,6 +198,9 @@ class GaussianTrainConfig:
             "prune_world_size": self.prune_world_size > 0.0,
             "max_screen_size": self.max_screen_size is None or self.max_screen_size > 0,
             "max_gaussians": self.max_gaussians is None or self.max_gaussians >= 1,
+            "feature_dim": self.feature_dim is None or self.feature_dim >= 1,
+            "coarse_until": self.coarse_until >= 0,
+            "coarse_factor": self.coarse_factor >= 1,
             "background": self.background is None or len(self.background) == 3,
             "init": self.init in ("auto", "dataset", "triangulate", "random"),
             "num_random_points": self.num_random_points >= 100,
@@ -206,6 +225,10 @@ class GaussianTrainConfig:
         t = min(max(step / self.lr_max_steps, 0.0), 1.0)
         log_lr = (1.0 - t) * math.log(self.position_lr_init) + t * math.log(self.position_lr_final)
         return math.exp(log_lr) * spatial_scale
+
+    def resolution_divisor(self, step: int) -> int:
+        """How much smaller than the working resolution ``step`` renders (1: not at all)."""
+        return self.coarse_factor if step < self.coarse_until else 1
 
     def active_sh_degree(self, step: int) -> int:
         """SH degree rendered at ``step``: one more every ``sh_increase_every`` steps."""
@@ -286,8 +309,9 @@ RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
 # views at 160x120, 20k SfM points) to finish in <= 5 min on 2 CPU cores and still reach
 # >= 25 dB query PSNR and >= 0.80 feature cosine. Measured on the demo room (see
 # benchmarks/train_bench.py); what changes from "paper" and why:
-#   * 1000 steps (1/30 of 30k); the means' lr still decays 100x over the whole run, as 3DGS's
-#     does over its 30k steps. Past ~1000 steps query PSNR stays flat (1500 steps: +0.0 dB).
+#   * 900 steps (1/33 of 30k); the means' lr still decays 100x over the whole run, as 3DGS's
+#     does over its 30k steps. Past ~1000 full-size steps query PSNR stays flat (1500
+#     steps: +0.0 dB).
 #   * densification: the 3DGS rule and threshold (2e-4 NDC) at steps 100, 200 and 300
 #     (interval 100, window [100, 350)). Scaling 3DGS's window [500, 15k) every 100 to this
 #     run length would densify every 3 steps; each densification splits most of the
@@ -303,8 +327,14 @@ RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
 #   * SH degree 0: the demo room is Lambertian, and the 45 higher-band coefficients per
 #     Gaussian cost Adam and shading time for nothing; sh_increase_every is scaled (1000/30).
 #   * native resolution (160 px longest edge, the demo images).
+#   * a resolution schedule: steps 1-649 at half the working resolution (a quarter of the
+#     pixels), the last 251 at it, 900 steps in all (was 1,000, every one at full size). On
+#     the demo room alone on 2 cores: Gaussian training 81 -> 51 s, query PSNR 25.09 ->
+#     25.05 dB, final poses 0.21 cm / 0.10 deg either way (docs/tuning.md, "A map in a
+#     minute"); 1,000 steps with the first 500 coarse gave 25.33 dB in 63 s.
 _CPU_QUICK = GaussianTrainConfig(
-    steps=1000,
+    steps=900,
+    coarse_until=650,
     longest_edge=160,
     extractor="alike-t",
     sh_degree=0,
@@ -328,7 +358,8 @@ _CPU_QUICK = GaussianTrainConfig(
 # triangulated points, cpu-quick's three early densifications leave the map blurry: on
 # temple-ring at 320 px (benchmarks/ablation_mapping.py) the dense median went from
 # 3.73 mm / 0.385 deg to 1.3 mm / 0.19 deg (sparse 70 -> 33 mm, query PSNR 20.7 -> 21.5 dB),
-# at 12.3 instead of ~8 min of training on 2 idle cores. Measured on temple-ring only.
+# at 12.3 instead of ~8 min of training on 2 idle cores. Measured on temple-ring only, before
+# the photo refinement and the resolution schedule (which it inherits: steps 1-649 coarse).
 _CPU_REAL = dataclasses.replace(_CPU_QUICK, steps=1500, densify_until=900)
 
 _PRESETS: dict[str, GaussianTrainConfig] = {

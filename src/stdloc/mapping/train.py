@@ -22,12 +22,17 @@ What happens, in order:
    :meth:`FeatureGaussians.from_point_cloud`, feature dimension = the extractor's).
 4. Each step renders one training view (views in a random order, a new permutation per pass,
    as 3DGS) and minimises ``1.0 [(1 - 0.2) L1 + 0.2 D-SSIM](rgb) + 1.0 L1(features)``
-   (:func:`~stdloc.mapping.losses.feature_gs_loss`) with Adam and the 3DGS schedules. The
+   (:func:`~stdloc.mapping.losses.feature_gs_loss`) with Adam and the 3DGS schedules (with
+   :attr:`GaussianTrainConfig.feature_dim` set, the rendered low-dimensional features are
+   decoded first, :mod:`stdloc.mapping.decoder`, and the map stores decoded features). The
    Gaussians change only through the hooks of a densification strategy
    (:mod:`stdloc.mapping.strategy`; default: :class:`DefaultDensification`, 3DGS's
    densification and opacity resets at the config's steps, :mod:`stdloc.mapping.densify`).
    Unlike 3DGS, the Adam step of a densification step is taken before densifying (3DGS
-   densifies first and so skips that step's update of the replaced tensors).
+   densifies first and so skips that step's update of the replaced tensors). Steps below
+   :attr:`GaussianTrainConfig.coarse_until` train at the working resolution divided by
+   :attr:`~GaussianTrainConfig.coarse_factor` (:func:`coarse_view`: K rescaled, the image and
+   the targets area-resized), the rest at the working resolution.
 5. Held-out (test split) views are rendered at the working resolution for the metrics
    (:mod:`stdloc.mapping.view_metrics`).
 6. ``gaussians.ply`` is written (atomically), then ``map.json`` (atomically, last: its
@@ -80,6 +85,7 @@ from stdloc.mapping.checkpoint import (
     scene_key,
 )
 from stdloc.mapping.config import GaussianTrainConfig, get_preset, learning_rates
+from stdloc.mapping.decoder import FeatureDecoder
 from stdloc.mapping.densify import TrainableGaussians
 from stdloc.mapping.gaussians_record import existing_result, scene_fingerprint, write_map
 from stdloc.mapping.initialize import initial_points
@@ -96,6 +102,7 @@ from stdloc.mapping.views import (
     masked_prediction,
 )
 from stdloc.render import render
+from stdloc.tensor_ops import area_resize
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -148,18 +155,27 @@ def camera_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
 def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
                    extent: float, device: torch.device, work_dir: Path,
                    strategy: DensificationStrategy, progress: bool = True) -> TrainState:
-    """Gaussians from the initial points, a fresh optimizer, generator and strategy state."""
+    """Gaussians from the initial points, a fresh optimizer, generator and strategy state
+    (and, with :attr:`GaussianTrainConfig.feature_dim` below the extractor's
+    ``feature_dim``, a fresh decoder)."""
     points, record = initial_points(scene, config.init, work_dir, seed=config.seed,
                                     num_random=config.num_random_points, progress=progress)
     shutil.rmtree(work_dir, ignore_errors=True)  # the SIFT database is not needed any more
     gen = torch.Generator().manual_seed(config.seed)
     feature_seed = int(torch.randint(0, 2**62, (1,), generator=gen))
-    g = FeatureGaussians.from_point_cloud(points, feature_dim, sh_degree=config.sh_degree,
+    dim = feature_dim if config.feature_dim is None else config.feature_dim
+    if dim > feature_dim:
+        raise ValueError(f"GaussianTrainConfig.feature_dim={dim} exceeds the extractor's "
+                         f"{feature_dim} dimensions")
+    g = FeatureGaussians.from_point_cloud(points, dim, sh_degree=config.sh_degree,
                                           init_opacity=config.init_opacity,
                                           seed=feature_seed).to(device)
     model = TrainableGaussians(g, learning_rates(config, extent))
     strategy.initialize_state(model)
-    return TrainState(0, model, strategy, gen, [], 0.0, record)
+    decoder = None
+    if dim < feature_dim:
+        decoder = FeatureDecoder.initial(feature_dim, dim, config.feature_lr, gen, device)
+    return TrainState(0, model, strategy, gen, [], 0.0, record, decoder)
 
 
 def _next_view(state: TrainState, num_views: int) -> int:
@@ -169,24 +185,54 @@ def _next_view(state: TrainState, num_views: int) -> int:
     return state.view_queue.pop(0)
 
 
-def _train_step(state: TrainState, view: TrainView, target: torch.Tensor, stride: int,
-                config: GaussianTrainConfig, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """One optimisation step (render, loss, backward, Adam; the strategy's hooks around them).
+def coarse_view(camera: Camera, image: torch.Tensor, target: torch.Tensor, stride: int,
+                divisor: int) -> tuple[Camera, torch.Tensor, torch.Tensor]:
+    """A training view at ``1 / divisor`` of its resolution (a coarse step): the camera
+    rescaled, the image and the feature targets area-resized (the targets L2-renormalised).
+
+    Args:
+        camera: the view's camera at the working resolution.
+        image: its RGB. # [H, W, 3]
+        target: its feature targets. # [ceil(H / stride), ceil(W / stride), D]
+        stride: image pixels per target pixel.
+        divisor: the resolution divisor (1: the inputs themselves).
 
     Returns:
-        ``(loss, rendered rgb)``, detached (the caller computes PSNR when it logs).
+        ``(camera, image # [H', W', 3], target # [ceil(H' / stride), ceil(W' / stride), D])``.
+    """
+    if divisor == 1:
+        return camera, image, target
+    w, h = max(1, round(camera.width / divisor)), max(1, round(camera.height / divisor))
+    small = area_resize(target, -(-h // stride), -(-w // stride))
+    small = torch.nn.functional.normalize(small, dim=-1).to(target.dtype)
+    return camera.rescaled(w, h), area_resize(image, h, w), small
+
+
+def _train_step(state: TrainState, view: TrainView, target: torch.Tensor, stride: int,
+                config: GaussianTrainConfig, extent: float
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One optimisation step (render, loss, backward, Adam; the strategy's hooks around them),
+    at the step's resolution (:meth:`GaussianTrainConfig.resolution_divisor`).
+
+    Returns:
+        ``(loss, rendered rgb, target rgb)``, detached (the caller computes PSNR when it
+        logs).
     """
     step = state.step + 1
     model = state.model
     model.set_lr("means", config.position_lr(step, extent))
-    out = render(model.gaussians(), view.camera, backend=config.backend,
+    image = view.image_on("cpu")
+    camera, image, target = coarse_view(view.camera, image, target, stride,
+                                        config.resolution_divisor(step))
+    out = render(model.gaussians(), camera, backend=config.backend,
                  sh_degree=config.active_sh_degree(step), background=config.background)
-    info = StepInfo(out, view.camera, extent, state.generator)
+    info = StepInfo(out, camera, extent, state.generator)
     state.strategy.step_pre_backward(model, step, info)
     with _region("train.losses"):
-        image = view.image_on(out.rgb.device)  # only this step's view moves to the device
+        image = image.to(out.rgb.device)  # only this step's view moves to the device
         target = target.to(out.rgb.device, non_blocking=True)
-        feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
+        feats = out.features if state.decoder is None else state.decoder.decode(out.features)
+        feats = match_feature_resolution(feats, stride, tuple(target.shape[:2]))
         rgb = masked_prediction(out.rgb, image, view.mask)
         feats = masked_prediction(feats, target, view.mask)
         terms = feature_gs_loss(rgb, image, feats, target, lambda_dssim=config.lambda_dssim,
@@ -197,10 +243,12 @@ def _train_step(state: TrainState, view: TrainView, target: torch.Tensor, stride
     with _region("train.adam"):
         model.optimizer.step()
         model.optimizer.zero_grad(set_to_none=True)
+        if state.decoder is not None:
+            state.decoder.step()
     with _region("train.densify"):
         state.strategy.step_post_backward(model, step, info)
     state.step = step
-    return terms.total.detach(), out.rgb.detach()
+    return terms.total.detach(), out.rgb.detach(), image
 
 
 def _run_loop(state: TrainState, views: Sequence[TrainView], targets: Sequence[torch.Tensor],
@@ -214,10 +262,11 @@ def _run_loop(state: TrainState, views: Sequence[TrainView], targets: Sequence[t
     try:
         while state.step < config.steps:
             idx = _next_view(state, len(views))
-            loss, rgb = _train_step(state, views[idx], targets[idx], stride, config, extent)
+            loss, rgb, image = _train_step(state, views[idx], targets[idx], stride, config,
+                                           extent)
             bar.update(1)
             if state.step % config.log_every == 0 or state.step == config.steps:
-                loss, step_psnr = float(loss), float(psnr(rgb, views[idx].image_on(rgb.device)))
+                loss, step_psnr = float(loss), float(psnr(rgb, image))
                 bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{step_psnr:.2f}",
                                 n=len(state.model), refresh=False)
                 logger.debug("step %d: loss %.4f psnr %.2f n %d", state.step, loss, step_psnr,
@@ -309,6 +358,10 @@ def train_gaussians(
         return map_dir
     t_start = time.perf_counter()
     logger.info("training Feature Gaussians into %s with config:\n%s", map_dir, config.to_json())
+    if config.coarse_until > config.steps and config.coarse_factor > 1:
+        logger.warning("coarse_until=%d is past steps=%d: every step trains at 1/%d of the "
+                       "working resolution (set coarse_until below steps, or 0)",
+                       config.coarse_until, config.steps, config.coarse_factor)
     train_frames, test_frames = scene.split("train"), scene.split("test")
     if not train_frames:
         raise ValueError(f"scene {scene.root} has no training frames")
@@ -342,6 +395,8 @@ def train_gaussians(
                              key, progress, callback)
 
     gaussians = state.model.detached()
+    if state.decoder is not None:  # the map holds the decoded features (mapping.decoder)
+        gaussians = state.decoder.decode_gaussians(gaussians)
     t_eval = time.perf_counter()
     test_targets = compute_feature_targets(extractor, test_views, cache_dir, False)
     metrics = {
