@@ -1023,9 +1023,13 @@ def test_localize_sparse_failures_and_errors():
         localize_sparse(desc[:, :-1], STRIDE, camera, feats, world,
                         SparseConfig(keypoints="extractor"), score_map=score[:-1])
     with pytest.raises(ValueError, match="keypoints='scene' needs the scene-specific detector"):
-        localize_sparse(desc, STRIDE, camera, feats, world, SparseConfig())
+        localize_sparse(desc, STRIDE, camera, feats, world, SparseConfig(keypoints="scene"))
     with pytest.raises(ValueError, match="keypoints='extractor' needs the extractor's score"):
         localize_sparse(desc, STRIDE, camera, feats, world, SparseConfig(keypoints="extractor"))
+    # the default, "auto", takes the extractor's keypoints when there is no detector
+    with pytest.raises(ValueError, match="keypoints='auto' without a scene detector takes the "
+                                         "extractor's keypoints and needs the extractor's score"):
+        localize_sparse(desc, STRIDE, camera, feats, world, SparseConfig())
     with pytest.raises(ValueError, match="SparseConfig.matching: expected 'top1' or 'mnn'"):
         SparseConfig(matching="ratio")
     # all-noise descriptors: no pose, with a reason

@@ -185,7 +185,9 @@ def _keypoints(descriptors: torch.Tensor, stride: int, detector: SceneDetector |
         score_stride = stride
     else:
         if score_map is None:
-            raise ValueError("SparseConfig.keypoints='extractor' needs the extractor's score "
+            which = ("'extractor'" if config.keypoints == "extractor"
+                     else "'auto' without a scene detector takes the extractor's keypoints and")
+            raise ValueError(f"SparseConfig.keypoints={which} needs the extractor's score "
                              "map, and this extractor has none")
         heat = score_map
         radius, k, threshold = config.nms_radius, 2048, 0.0
