@@ -194,6 +194,8 @@ _METHOD = '[[methods]]\nname = "stdloc"\n'
     (_SCENE + 'map_dir = "m"\n[scenes.map]\npreset = "paper"\n' + _METHOD,
      "give 'map_dir' (a map built before) or [scenes.map]"),
     (_SCENE + "[scenes.map]\nsteps = 5\n" + _METHOD, "scenes[0].map: unknown fields ['steps']"),
+    (_SCENE + "[scenes.map]\nphotos = 5\n" + _METHOD,
+     "scenes[0].map.photos: expected a table of photos config fields"),
     (_SCENE + '[[methods]]\nname = "x"\nkind = "orb"\n',
      "methods[0].kind: expected stdloc | sift-pnp, got 'orb'"),
     (_SCENE + _METHOD + "localizer = {iteration = 2}\n",
@@ -235,7 +237,16 @@ def test_bad_mapping_override_fails_before_any_work(tmp_path: Path,
     assert not (tmp_path / "out" / "maps").exists()
 
 
-@pytest.mark.parametrize("name", ["demo", "realdata", "7scenes", "cambridge"])
+def test_a_recipe_map_table_takes_every_stage_of_stdloc_map(tmp_path: Path) -> None:
+    """[scenes.map] and a method's map take the keys of ``stdloc map --set/--config``, the
+    photos and detector tables included."""
+    recipe = parse_recipe(_SCENE + "[scenes.map]\nphotos = {enabled = false}\n"
+                          + _METHOD + "map = {detector = {enabled = true}}\n", "my.toml")
+    assert recipe.scenes[0].map == {"photos": {"enabled": False}}
+    assert recipe.methods[0].map == {"detector": {"enabled": True}}
+
+
+@pytest.mark.parametrize("name", ["demo", "object", "realdata", "7scenes", "cambridge"])
 def test_shipped_recipes_parse(name: str) -> None:
     recipe = load_recipe(REPO / "recipes" / f"{name}.toml")
     kinds = {m.kind for m in recipe.methods}

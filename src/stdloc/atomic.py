@@ -7,7 +7,7 @@ import json
 import os
 import uuid
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -16,7 +16,7 @@ import numpy as np
 from stdloc.jsonio import jsonable
 
 __all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_write_text",
-           "read_npz"]
+           "npz_json_object", "read_npz"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
@@ -65,6 +65,19 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     NaN/inf written as null)."""
     return atomic_write_text(path, json.dumps(jsonable(obj), indent=2, sort_keys=True,
                                               allow_nan=False) + "\n")
+
+
+def npz_json_object(data: Mapping[str, np.ndarray], path: str | os.PathLike[str], key: str,
+                    error: type[Exception]) -> dict[str, Any]:
+    """The JSON object stored as a string under ``key`` of an ``.npz`` file's arrays (e.g. the
+    config a stage saved), or ``error`` naming the file and key."""
+    try:
+        value = json.loads(str(data[key]))
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: key {key!r}: not valid JSON ({err})") from err
+    if not isinstance(value, dict):
+        raise error(f"{path}: key {key!r}: expected a JSON object, got {type(value).__name__}")
+    return value
 
 
 def read_npz(path: str | os.PathLike[str], error: type[Exception], missing: str

@@ -9,7 +9,15 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-__all__ = ["ConfigDict", "check_choice", "check_keys", "check_override_types", "toml_tuples"]
+__all__ = ["MAP_STAGE_TABLES", "MAP_TABLE_KEYS", "ConfigDict", "check_choice", "check_keys",
+           "check_override_types", "record_with_defaults", "toml_tuples"]
+
+#: The mapping stages whose config fields a mapping-settings table holds as sub-tables.
+MAP_STAGE_TABLES = ("gaussians", "landmarks", "detector", "photos")
+#: The keys of a mapping-settings table (``stdloc map --set/--config``, a bench recipe's
+#: ``[scenes.map]``): a preset, the Gaussian stage's resolution / init / background, and
+#: per-stage tables of config fields (:func:`stdloc.mapping.pipeline.map_config_from_table`).
+MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", *MAP_STAGE_TABLES)
 
 
 class ConfigDict:
@@ -32,6 +40,13 @@ class ConfigDict:
         """Inverse of :meth:`to_dict`; unknown keys are a ``ValueError``."""
         check_keys(cls, data)
         return cls(**dict(data))
+
+
+def record_with_defaults(config: ConfigDict, saved: Mapping[str, Any]) -> dict[str, Any]:
+    """A config as ``saved`` (a map's or checkpoint's record), the fields it lacks filled
+    with the defaults of ``config``'s class: a record older than a field counts it as its
+    default, which reproduces what that older version did."""
+    return {**type(config)().to_dict(), **saved}
 
 
 def check_keys(cls: type, data: Mapping[str, Any], what: str | None = None) -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stdloc.atomic import atomic_write_bytes, read_npz
+from stdloc.atomic import atomic_write_bytes, npz_json_object, read_npz
 
 __all__ = ["LANDMARKS_FORMAT", "LANDMARKS_VERSION", "LandmarkFormatError", "Landmarks",
            "load_landmarks", "save_landmarks"]
@@ -128,13 +128,7 @@ def load_landmarks(path: str | os.PathLike[str], feature_dim: int | None = None)
                                     or data["features"].shape[1] != feature_dim):
         raise LandmarkFormatError(f"{path}: key 'features': expected shape (L, {feature_dim}) "
                                   f"(the map's feature dimension), got {data['features'].shape}")
-    try:
-        config = json.loads(str(data["config"]))
-    except json.JSONDecodeError as err:
-        raise LandmarkFormatError(f"{path}: key 'config': not valid JSON ({err})") from err
-    if not isinstance(config, dict):
-        raise LandmarkFormatError(f"{path}: key 'config': expected a JSON object, got "
-                                  f"{type(config).__name__}")
+    config = npz_json_object(data, path, "config", LandmarkFormatError)
     try:
         return Landmarks(indices=data["indices"], positions=data["positions"],
                          features=data["features"], scores=data["scores"], config=config)

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stdloc.atomic import atomic_write_bytes, read_npz
+from stdloc.atomic import atomic_write_bytes, npz_json_object, read_npz
 from stdloc.cameras import Camera
 
 __all__ = ["PHOTOS_NPZ", "PhotoDatabase", "PhotoFormatError", "load_photos", "save_photos"]
@@ -187,10 +187,7 @@ def load_photos(path: str | os.PathLike[str], feature_dim: int | None = None) ->
     if offsets[0] != 0 or offsets[-1] != n_points or (np.diff(offsets) < 0).any():
         raise PhotoFormatError(f"{path}: key 'offsets': expected a non-decreasing sequence "
                                f"from 0 to {n_points} (the keypoints' count)")
-    try:
-        config = json.loads(str(data["config"]))
-    except json.JSONDecodeError as err:
-        raise PhotoFormatError(f"{path}: key 'config': not valid JSON ({err})") from err
+    config = npz_json_object(data, path, "config", PhotoFormatError)
     return PhotoDatabase([str(n) for n in data["names"]], data["sizes"], data["intrinsics"],
                          data["w2c"], offsets, data["keypoints"], data["descriptors"],
                          data["points"], config)

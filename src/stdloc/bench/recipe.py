@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stdloc.configs import MAP_STAGE_TABLES, MAP_TABLE_KEYS
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -63,8 +65,6 @@ METHOD_KINDS = ("stdloc", "sift-pnp")
 _FORMATS = ("auto", "colmap", "7scenes", "cambridge", "blender", "synthetic")
 _SYNTHETIC = ("room", "object")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
-_MAP_KEYS = ("preset", "longest_edge", "init", "background", "gaussians", "landmarks",
-             "detector")
 
 
 class RecipeError(ValueError):
@@ -182,14 +182,14 @@ def _name(r: _Reader, seen: set[str]) -> str:
 def _map_table(r: _Reader, key: str) -> dict[str, Any]:
     table = r.get(key, dict, "a table of mapping settings", default={})
     m = _Reader(r.file, f"{r.where}.{key}", table)
-    m.check_keys(_MAP_KEYS)
+    m.check_keys(MAP_TABLE_KEYS)
     m.get("preset", str, "a preset name (cpu-quick, cpu-real, paper)")
     m.get("longest_edge", int, "a positive integer")
     m.get("init", str, "auto, dataset, triangulate or random")
     bg = m.get("background", list, "[r, g, b] in [0, 1]")
     if bg is not None and (len(bg) != 3 or not all(isinstance(x, (int, float)) for x in bg)):
         m.fail("background", "[r, g, b] in [0, 1]", bg)
-    for stage in ("gaussians", "landmarks", "detector"):
+    for stage in MAP_STAGE_TABLES:
         m.get(stage, dict, f"a table of {stage} config fields")
     return dict(table)
 

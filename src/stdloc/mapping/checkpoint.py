@@ -24,6 +24,7 @@ from typing import Any
 import torch
 
 from stdloc.atomic import atomic_write
+from stdloc.configs import record_with_defaults
 from stdloc.hashing import views_sha256
 from stdloc.mapdir import CHECKPOINTS_DIR
 from stdloc.mapping.config import RUNTIME_FIELDS, GaussianTrainConfig, learning_rates
@@ -113,7 +114,7 @@ def config_mismatch(saved: dict[str, Any], config: GaussianTrainConfig) -> list[
     absent from ``saved`` (a map or checkpoint older than the field) counts as its
     default, which reproduces what that older version did."""
     now = config.to_dict()
-    saved = {**type(config)().to_dict(), **saved}
+    saved = record_with_defaults(config, saved)
     keys = sorted((set(saved) | set(now)) - RUNTIME_FIELDS)
     return [f"{k}: {saved.get(k, '<absent>')!r} vs {now.get(k, '<absent>')!r}"
             for k in keys if saved.get(k, "<absent>") != now.get(k, "<absent>")]

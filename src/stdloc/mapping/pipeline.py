@@ -33,7 +33,13 @@ from typing import Any
 
 import torch
 
-from stdloc.configs import check_keys, check_override_types, toml_tuples
+from stdloc.configs import (
+    MAP_TABLE_KEYS,
+    check_keys,
+    check_override_types,
+    record_with_defaults,
+    toml_tuples,
+)
 from stdloc.data.frames import Scene
 from stdloc.detector import save_detector
 from stdloc.features import create_extractor
@@ -45,6 +51,7 @@ from stdloc.mapdir import (
     GAUSSIANS_PLY,
     MAP_JSON,
     STAGE_COMPLETE,
+    LoadedMap,
     load_map,
     read_map_json,
     save_map_json,
@@ -114,11 +121,6 @@ def get_map_preset(name: str, **gaussian_overrides: Any) -> MapConfig:
     return dataclasses.replace(preset, gaussians=get_preset(name, **gaussian_overrides))
 
 
-#: The keys of a mapping-settings table (``stdloc map --set/--config``, a bench recipe's
-#: ``[scenes.map]``): a preset, the Gaussian stage's resolution / init / background, and
-#: per-stage tables of config fields.
-MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", "gaussians", "landmarks",
-                  "detector", "photos")
 _STAGE_CONFIGS = {"gaussians": GaussianTrainConfig, "landmarks": LandmarkConfig,
                   "detector": DetectorTrainConfig, "photos": PhotoStageConfig}
 
@@ -159,14 +161,14 @@ def _stage_records(map_dir: Path) -> dict[str, Any] | None:
     return read_map_json(map_dir)["stages"] if (map_dir / MAP_JSON).is_file() else None
 
 
-def _stage_done(map_dir: Path, name: str, config: Any) -> bool:
-    """True if stage ``name`` is complete in map.json with this config (a dataclass; fields
-    its record predates count as their defaults) and its file exists."""
-    stage = load_map(map_dir, load_gaussians=False).stage(name)
+def _stage_done(loaded: LoadedMap, name: str, config: Any) -> bool:
+    """True if stage ``name`` is complete in the map's map.json with this config (a
+    dataclass; fields its record predates count as their defaults) and its file exists."""
+    stage = loaded.stage(name)
     if stage is None or stage.get("status") != STAGE_COMPLETE:
         return False
-    saved = {**type(config)().to_dict(), **stage.get("config", {})}
-    if saved != config.to_dict() or not (map_dir / stage.get("file", "")).is_file():
+    saved = record_with_defaults(config, stage.get("config", {}))
+    if saved != config.to_dict() or not (loaded.path / stage.get("file", "")).is_file():
         logger.info("stage %s: config or file changed; rerunning it", name)
         return False
     return True
@@ -256,8 +258,9 @@ def _later_stages(scene: Scene, map_dir: Path, config: MapConfig, stages: list[s
     if "detector" in stages and not config.detector.enabled:
         _remove_stage(map_dir, "detector", DETECTOR_PT)
         stages = [s for s in stages if s != "detector"]
-    redo_lm = "landmarks" in stages and not _stage_done(map_dir, "landmarks", config.landmarks)
-    redo_det = "detector" in stages and (redo_lm or not _stage_done(map_dir, "detector",
+    built = load_map(map_dir, load_gaussians=False)
+    redo_lm = "landmarks" in stages and not _stage_done(built, "landmarks", config.landmarks)
+    redo_det = "detector" in stages and (redo_lm or not _stage_done(built, "detector",
                                                                       config.detector))
     if not (redo_lm or redo_det):
         logger.info("%s: landmarks and detector already built with these configs", map_dir)
@@ -314,10 +317,10 @@ def _photos_stage(scene: Scene, map_dir: Path, config: PhotoStageConfig, progres
     if not config.enabled:
         _remove_stage(map_dir, "photos", PHOTOS_NPZ)
         return
-    if _stage_done(map_dir, "photos", config):
+    loaded = load_map(map_dir, load_gaussians=False)
+    if _stage_done(loaded, "photos", config):
         logger.info("%s: photos already built with this config", map_dir)
         return
-    loaded = load_map(map_dir, load_gaussians=False)
     extractor = create_extractor(loaded.extractor_name, device=device)
     extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
     db, metrics = build_photos(scene.split("train"), extractor, config, progress, extent)
