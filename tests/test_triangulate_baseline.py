@@ -331,6 +331,29 @@ def test_baseline_reloads_from_its_folder(baseline: SiftPnPLocalizer, baseline_d
         SiftPnPLocalizer.load(train, baseline_dir / "missing", SiftPnPConfig())
 
 
+def test_baseline_loads_while_another_process_holds_its_database(
+        baseline: SiftPnPLocalizer, baseline_dir: Path, room) -> None:
+    """Ray actors load the same baseline at once, and opening a COLMAP database takes
+    SQLite's lock: a process holding it for 0.5 s (a real exclusive lock) delays the load,
+    which retries, instead of failing with "No registered database factory succeeded"."""
+    import subprocess
+    import sys
+
+    db_path = str(baseline.triangulation.database_path)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sqlite3, sys, time\n"
+        "con = sqlite3.connect(sys.argv[1], isolation_level=None)\n"
+        "con.execute('BEGIN EXCLUSIVE'); print('locked', flush=True)\n"
+        "time.sleep(0.5); con.execute('COMMIT')\n"), db_path],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        loaded = SiftPnPLocalizer.load(room.split("train"), baseline_dir, SiftPnPConfig())
+    finally:
+        holder.wait(timeout=30)
+    assert loaded.num_points == baseline.num_points
+
+
 def test_blank_and_noise_images_fail_with_a_reason(baseline: SiftPnPLocalizer, room) -> None:
     cam = room.split("test")[0].camera
     grey = np.full((cam.height, cam.width, 3), 128, dtype=np.uint8)

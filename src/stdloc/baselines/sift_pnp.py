@@ -125,11 +125,31 @@ class SiftPnPConfig(ConfigDict):
         return cls(**data)
 
 
+#: Tries at opening the SIFT database, and the first wait between them (doubled each time).
+_DB_OPEN_TRIES, _DB_OPEN_WAIT_S = 6, 0.1
+
+
+def _open_database(path: str | os.PathLike[str]) -> pycolmap.Database:
+    """``pycolmap.Database.open``, retried a few times: opening creates the tables if they
+    are missing, so it takes SQLite's write lock, and two processes loading the same baseline
+    at once (Ray actors) can find it held ("No registered database factory succeeded")."""
+    for attempt in range(_DB_OPEN_TRIES - 1):
+        try:
+            return pycolmap.Database.open(str(path))
+        except RuntimeError as err:
+            logger.debug("%s: database busy (%s); retrying", path, err)
+            time.sleep(_DB_OPEN_WAIT_S * 2 ** attempt)
+    try:
+        return pycolmap.Database.open(str(path))
+    except RuntimeError as err:
+        raise RuntimeError(f"{path}: cannot open the SIFT database ({err})") from err
+
+
 def _map_images(tri: TriangulationResult) -> list[_MapImage]:
     """Every mapping image's descriptors and keypoint -> point3D ids, from the database."""
     rec = tri.reconstruction
     images = []
-    with pycolmap.Database.open(tri.database_path) as db:
+    with _open_database(tri.database_path) as db:
         for image_id in sorted(rec.images):
             kps = np.asarray(db.read_keypoints(image_id), dtype=np.float32)
             desc = np.asarray(db.read_descriptors(image_id).data, dtype=np.uint8)
