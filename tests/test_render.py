@@ -376,3 +376,16 @@ def test_unit_feature_gaussians_render_the_same(backend):
         assert torch.allclose(getattr(out, name), getattr(ref, name), rtol=1e-12,
                               atol=1e-12), name
     assert type(unit.select(torch.arange(10))) is FeatureGaussians
+
+
+def test_gather_rows_equals_indexing_values_and_gradients():
+    from stdloc.render.fused import gather_rows
+
+    x = torch.randn(50, 3, 4, dtype=torch.float64, requires_grad=True)
+    index = torch.tensor([7, 0, 49, 12, 3])
+    assert torch.equal(gather_rows(x, index), x[index])
+    g = torch.randn(5, 3, 4, dtype=torch.float64)
+    (a,) = torch.autograd.grad(gather_rows(x, index), x, g)
+    (b,) = torch.autograd.grad(x[index], x, g)
+    assert torch.equal(a, b) and a[1].abs().sum() == 0
+    assert torch.autograd.gradcheck(lambda t: gather_rows(t, index), (x,), eps=1e-6, atol=1e-8)

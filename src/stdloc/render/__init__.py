@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 from stdloc.cameras import Camera
 from stdloc.gaussians import FeatureGaussians
-from stdloc.render.fused import normalize_last_dim
+from stdloc.render.fused import gather_rows, normalize_last_dim
 from stdloc.render.projection import Projected, bin_tiles, project_gaussians
 from stdloc.render.sh import eval_sh
 
@@ -186,13 +186,14 @@ def render(
                            tile_size=tile_size)
             visible = proj.visible
             vis = torch.nonzero(visible).squeeze(1)  # only these are shaded and composited
-            sub = Projected(proj.means2d[vis], proj.conics[vis], proj.depths[vis],
-                            proj.radii[vis], proj.rects[vis], proj.tiles_x, proj.tiles_y)
+            sub = Projected(gather_rows(proj.means2d, vis), gather_rows(proj.conics, vis),
+                            gather_rows(proj.depths, vis), proj.radii[vis], proj.rects[vis],
+                            proj.tiles_x, proj.tiles_y)
         with _region("render.shading"):
             colors = _channels(gaussians, vis, w2c, sh_degree, render_features,
                                normalize_features, render_rgb)
         out, alpha = _rasterize(sub, torch.cat([colors, sub.depths[:, None]], -1),
-                                torch.sigmoid(gaussians.opacity_logits[vis]),
+                                torch.sigmoid(gather_rows(gaussians.opacity_logits, vis)),
                                 bg if render_rgb else None, camera.width, camera.height,
                                 tile_size, backend)
         depth_sum = out[..., -1]
@@ -219,13 +220,13 @@ def _channels(gaussians: FeatureGaussians, index: torch.Tensor | None, w2c: torc
     features.
 
     Args:
-        index: Gaussians to shade (all if None). # [M]
+        index: Gaussians to shade (all if None), without repeats. # [M]
 
     Returns:
         # [M, 3 (if render_rgb) + D (if render_features)]
     """
     def pick(t: torch.Tensor) -> torch.Tensor:
-        return t if index is None else t[index]
+        return t if index is None else gather_rows(t, index)
 
     channels = []
     if render_rgb:

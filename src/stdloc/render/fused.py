@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["normalize_last_dim"]
+__all__ = ["gather_rows", "normalize_last_dim"]
 
 
 class _NormalizeLastDim(torch.autograd.Function):
@@ -26,3 +26,32 @@ class _NormalizeLastDim(torch.autograd.Function):
 def normalize_last_dim(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """``F.normalize(x, dim=-1)`` with a fused backward. # [..., D] -> # [..., D]"""
     return _NormalizeLastDim.apply(x, eps)
+
+
+class _GatherRows(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = x.shape[0]
+        return x.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        out = g.new_zeros((ctx.rows, *g.shape[1:]))
+        return out.index_copy_(0, index, g), None
+
+
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for an index without repeats (the visible Gaussians), whose backward
+    copies the gradient rows into place instead of accumulating them (``x[index]``'s
+    ``index_put_`` with accumulation), about 2x faster on the CPU.
+
+    Args:
+        x: # [N, ...]
+        index: distinct rows, int64. # [M]
+
+    Returns:
+        # [M, ...]
+    """
+    return _GatherRows.apply(x, index)

@@ -213,6 +213,11 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     scalar_t* gs = g_scales.data_ptr<scalar_t>();
     at::parallel_for(0, n, 2048, [&](int64_t begin, int64_t end) {
       for (int64_t i = begin; i < end; ++i) {
+        // every gradient is linear in these: a Gaussian that got none (not visible, most of
+        // a map in a given view) keeps zeros without recomputing its projection
+        if (gm2[2 * i] == 0 && gm2[2 * i + 1] == 0 && gco[3 * i] == 0 && gco[3 * i + 1] == 0 &&
+            gco[3 * i + 2] == 0 && gde[i] == 0)
+          continue;
         const Fwd f = forward_one(mu + 3 * i, q + 4 * i, s + 3 * i, cam);
         const bool in_depth = f.tcam[2] > cam.near && f.tcam[2] < cam.far;
         double gt[3] = {0, 0, double(gde[i])};  // d depth / d t = e_z (always)

@@ -19,7 +19,10 @@
 //   * tiles are interleaved over threads (at::parallel_for), a fixed assignment so that the
 //     backward's per-thread gradient sums are deterministic;
 //   * the backward replays compositing front to back with running sums in double, so no
-//     division by (1 - alpha) is needed to recover T; gradients go to per-thread buffers.
+//     division by (1 - alpha) is needed to recover T; like the forward it walks a row's
+//     candidates once each over the pixels they reach (vectorized alphas), which keeps every
+//     pixel's order and every Gaussian's order of summation; gradients go to per-thread
+//     buffers allocated on the calling thread.
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -135,13 +138,15 @@ inline bool eval_alpha(const Prim<scalar_t>& p, scalar_t px, scalar_t py, scalar
 }
 
 // eval_alpha at the pixel centres xs[0..n) of row py: out[k] = the alpha, or 0 where
-// eval_alpha skips the pixel. xs and out hold at least n rounded up to 8 entries.
+// eval_alpha skips the pixel, and (if gs is not null) gs[k] = exp(power) there. xs, out and gs
+// hold at least n rounded up to 8 entries.
 template <typename scalar_t>
 inline void row_alphas(const Prim<scalar_t>& p, const scalar_t* __restrict__ xs, int64_t n,
-                       scalar_t py, scalar_t* __restrict__ out) {
+                       scalar_t py, scalar_t* __restrict__ out, scalar_t* __restrict__ gs) {
   for (int64_t k = 0; k < n; ++k) {
-    scalar_t dx, dy, g, alpha;
+    scalar_t dx, dy, g = 0, alpha;
     out[k] = eval_alpha(p, xs[k], py, dx, dy, g, alpha) ? alpha : scalar_t(0);
+    if (gs) gs[k] = g;
   }
 }
 
@@ -168,7 +173,7 @@ inline __m256 exp_nonpositive8(__m256 x) {
 // row_alphas for float, 8 pixels at a time (the tail lanes are computed and ignored).
 template <>
 inline void row_alphas<float>(const Prim<float>& p, const float* __restrict__ xs, int64_t n,
-                              float py, float* __restrict__ out) {
+                              float py, float* __restrict__ out, float* __restrict__ gs) {
   const float dy = p.my - py;
   const __m256 mx = _mm256_set1_ps(p.mx), ex = _mm256_set1_ps(p.ex);
   const __m256 a = _mm256_set1_ps(p.a), b_dy = _mm256_set1_ps(p.b * dy);
@@ -182,16 +187,31 @@ inline void row_alphas<float>(const Prim<float>& p, const float* __restrict__ xs
     // power = -0.5 (a dx^2 + c dy^2) - b dx dy, as power_at
     const __m256 power = _mm256_fnmadd_ps(
         b_dy, dx, _mm256_mul_ps(half, _mm256_fmadd_ps(_mm256_mul_ps(a, dx), dx, c_dy2)));
-    const __m256 alpha = _mm256_min_ps(
-        amax, _mm256_mul_ps(o, exp_nonpositive8(_mm256_min_ps(power, zero))));
+    const __m256 g = exp_nonpositive8(_mm256_min_ps(power, zero));
+    const __m256 alpha = _mm256_min_ps(amax, _mm256_mul_ps(o, g));
     __m256 keep = _mm256_cmp_ps(_mm256_and_ps(dx, abs_mask), ex, _CMP_LE_OQ);
     keep = _mm256_and_ps(keep, _mm256_cmp_ps(power, zero, _CMP_LE_OQ));
     keep = _mm256_and_ps(keep, _mm256_cmp_ps(power, pmin, _CMP_GE_OQ));
     keep = _mm256_and_ps(keep, _mm256_cmp_ps(alpha, amin, _CMP_GE_OQ));
     _mm256_storeu_ps(out + k, _mm256_and_ps(alpha, keep));
+    if (gs) _mm256_storeu_ps(gs + k, g);
   }
 }
 #endif
+
+// The pixels [xa, xb] of the row [x_lo, x_hi) whose centre may lie within mx -+ ex (with a
+// pixel of margin; eval_alpha decides exactly). xa > xb when there are none.
+template <typename scalar_t>
+inline void row_reach(const Prim<scalar_t>& p, int64_t x_lo, int64_t x_hi, int64_t& xa,
+                      int64_t& xb) {
+  xa = x_lo;
+  xb = x_hi - 1;
+  const double reach_lo = double(p.mx) - double(p.ex), reach_hi = double(p.mx) + p.ex;
+  if (std::isfinite(reach_lo) && std::isfinite(reach_hi)) {
+    xa = std::max(xa, int64_t(std::floor(reach_lo - 0.5)) - 1);
+    xb = std::min(xb, int64_t(std::ceil(reach_hi - 0.5)) + 1);
+  }
+}
 
 template <typename scalar_t>
 inline double dot(const scalar_t* __restrict__ x, const scalar_t* __restrict__ y, int64_t n) {
@@ -253,15 +273,12 @@ void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colo
         if (n_done == n_px) break;
         const int64_t gi = list[j];
         const Prim<scalar_t>& p = prims[gi];
-        int64_t xa = x_lo, xb = x_hi - 1;  // pixels whose centre may lie within mx -+ ex
-        const double reach_lo = double(p.mx) - double(p.ex), reach_hi = double(p.mx) + p.ex;
-        if (std::isfinite(reach_lo) && std::isfinite(reach_hi)) {
-          xa = std::max(xa, int64_t(std::floor(reach_lo - 0.5)) - 1);
-          xb = std::min(xb, int64_t(std::ceil(reach_hi - 0.5)) + 1);
-        }
+        int64_t xa, xb;
+        row_reach(p, x_lo, x_hi, xa, xb);
         const scalar_t* __restrict__ col = colors + gi * C;
         if (xa > xb) continue;
-        row_alphas(p, xs.data() + (xa - x_lo), xb - xa + 1, py, alphas.data());
+        row_alphas(p, xs.data() + (xa - x_lo), xb - xa + 1, py, alphas.data(),
+                   static_cast<scalar_t*>(nullptr));
         for (int64_t x = xa; x <= xb; ++x) {
           const int64_t k = x - x_lo;
           const scalar_t alpha = alphas[x - xa];
@@ -291,88 +308,126 @@ void forward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colo
   });
 }
 
+// Per-pixel state of one row in the backward replay.
+struct PixelReplay {
+  int64_t last;         // list index one past the last Gaussian composited here
+  double total, tail;   // sum_c G_c (out_c - T_final bg_c); dL/dT_final * T_final
+  double prefix, T;     // running sum_i w_i (G . c_i) and transmittance, front to back
+};
+
+// Gradient buffers of one thread slot: colours [N, C] in scalar_t, and the geometry (2 mean,
+// 3 conic, 1 opacity) [N, 6] in double since they sum many signed terms.
+template <typename scalar_t>
+struct SlotGrads {
+  scalar_t* colors;
+  double* geo;
+};
+
 template <typename scalar_t>
 void backward_impl(const std::vector<Prim<scalar_t>>& prims, const scalar_t* colors,
                    const int64_t* ranges, const int64_t* list, const scalar_t* bg, int64_t C,
                    const Grid& grid, const scalar_t* out, const scalar_t* t_final,
                    const int32_t* last_contrib, const scalar_t* g_out, const scalar_t* g_alpha,
-                   int64_t n, scalar_t* g_means, scalar_t* g_conics, scalar_t* g_colors,
-                   scalar_t* g_opac) {
+                   const std::vector<SlotGrads<scalar_t>>& slots) {
   const int64_t n_tiles = grid.tiles_x * grid.tiles_y;
-  const int64_t n_slots = std::max<int64_t>(1, at::get_num_threads());
-  // Per-slot buffers: colour gradients in scalar_t, geometry (2 mean, 3 conic, 1 opacity) in
-  // double since they sum many signed terms.
-  std::vector<std::vector<scalar_t>> gcol(n_slots);
-  std::vector<std::vector<double>> ggeo(n_slots);
+  const int64_t n_slots = int64_t(slots.size());
   for_each_tile(n_tiles, n_slots, [&](int64_t tile, int64_t slot) {
-    if (gcol[slot].empty()) {
-      gcol[slot].assign(n * C, scalar_t(0));
-      ggeo[slot].assign(n * 6, 0.0);
-    }
-    scalar_t* __restrict__ bc = gcol[slot].data();
-    double* bgeo = ggeo[slot].data();
+    scalar_t* __restrict__ bc = slots[slot].colors;
+    double* __restrict__ bgeo = slots[slot].geo;
     thread_local std::vector<int64_t> cand;
     const int64_t x_lo = (tile % grid.tiles_x) * grid.tile;
     const int64_t y_lo = (tile / grid.tiles_x) * grid.tile;
     const int64_t x_hi = std::min(x_lo + grid.tile, grid.width);
     const int64_t y_hi = std::min(y_lo + grid.tile, grid.height);
+    const int64_t n_px = x_hi - x_lo;
+    const int64_t n_pad = 2 * ((n_px + 7) / 8 * 8);
     const int64_t start = ranges[tile];
+    std::vector<scalar_t> xs(n_pad), alphas(n_pad), gs(n_pad);
+    std::vector<PixelReplay> px(n_px);
+    for (int64_t k = 0; k < n_pad; ++k) xs[k] = scalar_t(x_lo + k) + scalar_t(0.5);
     for (int64_t y = y_lo; y < y_hi; ++y) {
       const scalar_t py = scalar_t(y) + scalar_t(0.5);
-      row_candidates(prims, list, start, ranges[tile + 1], double(py), double(x_lo),
-                     double(x_hi), cand);
-      for (int64_t x = x_lo; x < x_hi; ++x) {
-        const int64_t pix = y * grid.width + x;
-        const int64_t last = start + last_contrib[pix];
-        if (last == start) continue;  // nothing composited here: no Gaussian gets gradient
-        const scalar_t px = scalar_t(x) + scalar_t(0.5);
-        const scalar_t* __restrict__ G = g_out + pix * C;
+      int64_t row_last = start;
+      for (int64_t k = 0; k < n_px; ++k) {
+        const int64_t pix = y * grid.width + x_lo + k;
+        PixelReplay& r = px[k];
+        r.last = start + last_contrib[pix];
+        row_last = std::max(row_last, r.last);
+        if (r.last == start) continue;  // nothing composited here: no Gaussian gets gradient
+        const scalar_t* G = g_out + pix * C;
         const double Tf = t_final[pix];
         double total = 0, bgdot = 0;
         for (int64_t c = 0; c < C; ++c) {
           total += double(G[c]) * (double(out[pix * C + c]) - Tf * bg[c]);
           bgdot += double(G[c]) * bg[c];
         }
-        const double tail = Tf * (bgdot - double(g_alpha[pix]));  // dL/dT_final * T_final
-        double prefix = 0, T = 1;
-        for (const int64_t j : cand) {
-          if (j >= last) break;
-          const int64_t gi = list[j];
-          const Prim<scalar_t>& p = prims[gi];
-          scalar_t dx, dy, g, alpha;
-          if (!eval_alpha(p, px, py, dx, dy, g, alpha)) continue;
-          const double w = double(alpha) * T;
-          const scalar_t* __restrict__ col = colors + gi * C;
+        r.total = total;
+        r.tail = Tf * (bgdot - double(g_alpha[pix]));
+        r.prefix = 0;
+        r.T = 1;
+      }
+      if (row_last == start) continue;
+      row_candidates(prims, list, start, ranges[tile + 1], double(py), double(x_lo),
+                     double(x_hi), cand);
+      // Replay the row's candidates front to back over the pixels each can reach, as the
+      // forward splats them: each pixel sees its Gaussians in compositing order, and each
+      // Gaussian's gradient sums its pixels in the same order as a per-pixel loop would.
+      for (const int64_t j : cand) {
+        if (j >= row_last) break;
+        const int64_t gi = list[j];
+        const Prim<scalar_t>& p = prims[gi];
+        int64_t xa, xb;
+        row_reach(p, x_lo, x_hi, xa, xb);
+        if (xa > xb) continue;
+        row_alphas(p, xs.data() + (xa - x_lo), xb - xa + 1, py, alphas.data(), gs.data());
+        const scalar_t* __restrict__ col = colors + gi * C;
+        scalar_t* __restrict__ dst = bc + gi * C;
+        double* ge = bgeo + gi * 6;
+        for (int64_t x = xa; x <= xb; ++x) {
+          const int64_t k = x - x_lo;
+          const scalar_t alpha = alphas[x - xa];
+          PixelReplay& r = px[k];
+          if (alpha == scalar_t(0) || j >= r.last) continue;
+          const scalar_t* __restrict__ G = g_out + (y * grid.width + x) * C;
+          const double w = double(alpha) * r.T;
           const double gdc = dot(G, col, C);
           const scalar_t ws = scalar_t(w);
-          scalar_t* __restrict__ dst = bc + gi * C;
           for (int64_t c = 0; c < C; ++c) dst[c] += ws * G[c];
-          prefix += w * gdc;
-          const double d_alpha = T * gdc - (total - prefix + tail) / (1.0 - double(alpha));
+          r.prefix += w * gdc;
+          const double d_alpha =
+              r.T * gdc - (r.total - r.prefix + r.tail) / (1.0 - double(alpha));
+          const double g = gs[x - xa];
           if (double(p.o) * g < kAlphaMax) {  // alpha not clamped
-            double* ge = bgeo + gi * 6;
+            const double dx = double(p.mx - (scalar_t(x) + scalar_t(0.5)));
+            const double dy = double(p.my - py);
             const double d_power = d_alpha * alpha;
             ge[0] += d_power * (-double(p.a) * dx - double(p.b) * dy);
             ge[1] += d_power * (-double(p.c) * dy - double(p.b) * dx);
-            ge[2] += d_power * (-0.5 * double(dx) * dx);
-            ge[3] += d_power * (-double(dx) * dy);
-            ge[4] += d_power * (-0.5 * double(dy) * dy);
+            ge[2] += d_power * (-0.5 * dx * dx);
+            ge[3] += d_power * (-dx * dy);
+            ge[4] += d_power * (-0.5 * dy * dy);
             ge[5] += d_alpha * g;
           }
-          T *= 1.0 - double(alpha);
+          r.T *= 1.0 - double(alpha);
         }
       }
     }
   });
-  // Reduce the per-slot buffers.
+}
+
+// Sums the slots' gradients into the outputs; slot 0's colours are g_colors itself.
+template <typename scalar_t>
+void reduce_slots(const std::vector<SlotGrads<scalar_t>>& slots, int64_t n, int64_t C,
+                  scalar_t* g_means, scalar_t* g_conics, scalar_t* g_colors, scalar_t* g_opac) {
   at::parallel_for(0, n, 1024, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       double geo[6] = {0, 0, 0, 0, 0, 0};
-      for (int64_t s = 0; s < n_slots; ++s) {
-        if (gcol[s].empty()) continue;
-        const scalar_t* src = gcol[s].data() + i * C;
-        for (int64_t c = 0; c < C; ++c) g_colors[i * C + c] += src[c];
-        for (int k = 0; k < 6; ++k) geo[k] += ggeo[s][i * 6 + k];
+      for (size_t s = 0; s < slots.size(); ++s) {
+        if (s > 0) {
+          const scalar_t* src = slots[s].colors + i * C;
+          for (int64_t c = 0; c < C; ++c) g_colors[i * C + c] += src[c];
+        }
+        for (int k = 0; k < 6; ++k) geo[k] += slots[s].geo[i * 6 + k];
       }
       g_means[2 * i] = scalar_t(geo[0]);
       g_means[2 * i + 1] = scalar_t(geo[1]);
@@ -436,16 +491,27 @@ std::vector<torch::Tensor> rasterize_backward(
   auto g_conics = torch::zeros_like(conics);
   auto g_colors = torch::zeros_like(colors);
   auto g_opac = torch::zeros_like(opac);
+  // Slot buffers are allocated here, on the calling thread, so that they come from (and go
+  // back to) its heap rather than a worker thread's.
+  const int64_t n_slots = std::max<int64_t>(1, at::get_num_threads());
+  auto extra_colors = torch::zeros({std::max<int64_t>(n_slots - 1, 0), n, C}, colors.options());
+  auto geo = torch::zeros({n_slots, n, 6}, colors.options().dtype(torch::kDouble));
   AT_DISPATCH_FLOATING_TYPES(colors.scalar_type(), "rasterize_backward", [&] {
     const auto prims = make_prims(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
                                   opac.data_ptr<scalar_t>(), n);
+    std::vector<SlotGrads<scalar_t>> slots(n_slots);
+    for (int64_t s = 0; s < n_slots; ++s) {
+      slots[s].colors = s == 0 ? g_colors.data_ptr<scalar_t>()
+                               : extra_colors.data_ptr<scalar_t>() + (s - 1) * n * C;
+      slots[s].geo = geo.data_ptr<double>() + s * n * 6;
+    }
     backward_impl(prims, colors.data_ptr<scalar_t>(), ranges.data_ptr<int64_t>(),
                   list.data_ptr<int64_t>(), bg.data_ptr<scalar_t>(), C, grid,
                   out.data_ptr<scalar_t>(), t_final.data_ptr<scalar_t>(),
                   last.data_ptr<int32_t>(), g_out.data_ptr<scalar_t>(),
-                  g_alpha.data_ptr<scalar_t>(), n, g_means.data_ptr<scalar_t>(),
-                  g_conics.data_ptr<scalar_t>(), g_colors.data_ptr<scalar_t>(),
-                  g_opac.data_ptr<scalar_t>());
+                  g_alpha.data_ptr<scalar_t>(), slots);
+    reduce_slots(slots, n, C, g_means.data_ptr<scalar_t>(), g_conics.data_ptr<scalar_t>(),
+                 g_colors.data_ptr<scalar_t>(), g_opac.data_ptr<scalar_t>());
   });
   return {g_means, g_conics, g_colors, g_opac};
 }
