@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from stdloc.data import load_dataset
 from stdloc.evaluate import write_json
 from stdloc.gaussians import FeatureGaussians
+from stdloc.heap import retained_heap
 from stdloc.imageio import read_rgb
 from stdloc.mapdir import load_map
 from stdloc.mapping.checkpoint import TrainState
@@ -159,6 +160,14 @@ def profile(gaussians: FeatureGaussians, views: list[TrainView], steps: int, war
     return out
 
 
+def _profile_as_training(gaussians: FeatureGaussians, views: list[TrainView],
+                         args: argparse.Namespace) -> dict[str, float]:
+    """:func:`profile` with the heap retained, as :func:`~stdloc.mapping.train.train_gaussians`
+    runs its steps (``$STDLOC_RETAIN_HEAP=0``: glibc's defaults)."""
+    with retained_heap():
+        return profile(gaussians, views, args.steps, args.warmup)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -187,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             pairs = tile_pairs(g, views)
             row = {"edge": edge, "width": views[0].camera.width,
                    "height": views[0].camera.height, "gaussians": count, "feature_dim": dim,
-                   "tile_pairs": pairs, "ms": profile(g, views, args.steps, args.warmup),
+                   "tile_pairs": pairs, "ms": _profile_as_training(g, views, args),
                    "raster_fwd_floor_ms": floor_ms(pairs, 3 + dim + 1, gflops)}
             rows.append(row)
             ms = row["ms"]

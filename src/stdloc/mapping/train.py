@@ -75,6 +75,7 @@ from stdloc.data.frames import Scene
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.features.base import match_feature_resolution
 from stdloc.gaussians import FeatureGaussians
+from stdloc.heap import retained_heap
 from stdloc.mapdir import CACHE_DIR
 from stdloc.mapping.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -391,8 +392,9 @@ def train_gaussians(
     else:
         state = _initial_state(scene, config, extractor.descriptor_dim, extent, device,
                                map_dir / CACHE_DIR / "triangulation", strategy, progress)
-    loop_seconds = _run_loop(state, views, targets, extractor.stride, config, extent, map_dir,
-                             key, progress, callback)
+    with retained_heap():  # the steps free and reallocate the same tensors (stdloc.heap)
+        loop_seconds = _run_loop(state, views, targets, extractor.stride, config, extent,
+                                 map_dir, key, progress, callback)
 
     gaussians = state.model.detached()
     if state.decoder is not None:  # the map holds the decoded features (mapping.decoder)

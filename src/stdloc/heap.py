@@ -1,0 +1,107 @@
+"""Keep freed memory in the process heap during a training loop (glibc only).
+
+A training step allocates and frees the same large tensors every step: images' worth of
+channels in the raster's backward, one ``[N, D]`` gradient per parameter. glibc serves blocks
+above its mmap threshold with a fresh ``mmap`` and returns them to the kernel on ``free``, and
+trims the heap's top once it holds more than 128 kB free, so every step faults those pages
+in again. On the 2-core machine this was measured at 17-49k page faults per step at 320 px
+and up to a quarter of the step (``docs/tuning.md``, "Page faults").
+
+:func:`retained_heap` sets glibc's ``mallopt`` for the block so that the heap serves every
+size and keeps what is freed (no mmap, no trimming), then restores glibc's defaults and gives
+the free memory back (``malloc_trim``). It changes no result, only where memory comes from.
+Elsewhere than glibc (macOS, musl) it does nothing. ``$STDLOC_RETAIN_HEAP=0`` turns it off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import functools
+import logging
+import os
+import platform
+import threading
+from collections.abc import Iterator
+
+__all__ = ["RETAIN_HEAP_ENV", "retained_heap"]
+
+log = logging.getLogger(__name__)
+
+#: Environment switch: ``0`` leaves glibc's allocator settings alone in :func:`retained_heap`.
+RETAIN_HEAP_ENV = "STDLOC_RETAIN_HEAP"
+
+# mallopt parameters and glibc's defaults for them (malloc.h, malloc.c)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -2, -3, -4
+_DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_TOP_PAD: 0, _M_MMAP_THRESHOLD: 128 * 1024,
+             _M_MMAP_MAX: 65536}
+#: While retained: no mmap for any block, no trimming below 2 GiB free (mallopt's largest
+#: value), and 64 MiB of slack whenever the heap grows.
+_RETAINED = {_M_MMAP_MAX: 0, _M_TRIM_THRESHOLD: 2**31 - 1, _M_TOP_PAD: 64 * 2**20}
+
+
+def _enabled() -> bool:
+    value = os.environ.get(RETAIN_HEAP_ENV, "1").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on"):
+        raise ValueError(f"${RETAIN_HEAP_ENV}: expected 0 or 1, got {value!r}")
+    return value in ("1", "true", "on")
+
+
+@functools.lru_cache(maxsize=1)
+def _glibc() -> ctypes.CDLL | None:
+    """glibc, when this process runs on it and it has ``mallopt``, else None."""
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+
+
+def _set(libc: ctypes.CDLL, values: dict[int, int]) -> bool:
+    return all(libc.mallopt(ctypes.c_int(k), ctypes.c_int(v)) == 1 for k, v in values.items())
+
+
+class _Nesting:
+    """How many :func:`retained_heap` blocks are open in this process: the allocator is
+    process-wide, so only the outermost block sets and restores it."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.depth = 0
+        self.active = False  # whether the outermost block's settings took
+
+
+_NESTING = _Nesting()
+
+
+@contextlib.contextmanager
+def retained_heap() -> Iterator[bool]:
+    """Run the block with glibc keeping freed memory in the heap; yields whether it does.
+
+    Re-entrant (and thread-safe): an inner block leaves the outer block's settings in place.
+    """
+    libc = _glibc() if _enabled() else None
+    if libc is None:
+        yield False
+        return
+    with _NESTING.lock:
+        outer = _NESTING.depth == 0
+        if outer:
+            _NESTING.active = _set(libc, _RETAINED)
+            if not _NESTING.active:
+                _set(libc, _DEFAULTS)
+                log.debug("mallopt refused the retained-heap settings; glibc's defaults stay")
+        ok = _NESTING.active
+        _NESTING.depth += 1
+    try:
+        yield ok
+    finally:
+        with _NESTING.lock:
+            _NESTING.depth -= 1
+            if outer and ok:
+                _NESTING.active = False
+                _set(libc, _DEFAULTS)
+                libc.malloc_trim(ctypes.c_size_t(0))
