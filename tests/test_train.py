@@ -182,6 +182,18 @@ def test_l1_and_psnr_known_values() -> None:
         l1_loss(a, b[:2])
 
 
+def test_l1_loss_gradients_equal_autograds() -> None:
+    gen = torch.Generator().manual_seed(1)
+    a = torch.randn(6, 7, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(6, 7, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    ours = torch.autograd.grad(3.0 * l1_loss(a, b), (a, b))
+    ref = torch.autograd.grad(3.0 * (a - b).abs().mean(), (a, b))
+    assert all(torch.equal(x, y) for x, y in zip(ours, ref, strict=True))
+    assert torch.autograd.gradcheck(l1_loss, (a, b), eps=1e-6, atol=1e-8)
+    (only_pred,) = torch.autograd.grad(l1_loss(a, b.detach()), (a,))
+    assert torch.allclose(only_pred, ours[0] / 3.0, rtol=1e-15, atol=0)
+
+
 def test_feature_gs_loss_is_the_papers_combination() -> None:
     gen = torch.Generator().manual_seed(3)
     rgb, gt = torch.rand(16, 16, 3, generator=gen), torch.rand(16, 16, 3, generator=gen)
@@ -242,7 +254,7 @@ def test_presets_and_paper_values() -> None:
     assert get_map_preset("paper").detector.enabled
     assert not get_map_preset("cpu-quick").detector.enabled
     quick = get_preset("cpu-quick")
-    assert (quick.steps, quick.coarse_until, quick.coarse_factor) == (900, 650, 2)
+    assert (quick.steps, quick.coarse_until, quick.coarse_factor) == (1000, 650, 2)
     assert quick.resolution_divisor(649) == 2 and quick.resolution_divisor(650) == 1
 
 

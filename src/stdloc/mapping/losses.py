@@ -45,10 +45,30 @@ _C1 = 0.01**2
 _C2 = 0.03**2
 
 
+class _L1Mean(torch.autograd.Function):
+    """``mean(|pred - target|)`` in one temporary: the backward is ``sign(pred - target) g / n``
+    from the saved difference, without autograd's chain of sub, abs and sgn buffers."""
+
+    @staticmethod
+    def forward(ctx, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        diff = pred - target
+        ctx.save_for_backward(diff)
+        ctx.target_grad = target.requires_grad
+        return diff.abs().mean()
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (diff,) = ctx.saved_tensors
+        grad = diff.sign().mul_(g / diff.numel())
+        return grad, (-grad if ctx.target_grad else None)
+
+
 def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean absolute difference over all elements (scalar); shapes must match."""
+    """Mean absolute difference over all elements (scalar); shapes must match.
+
+    Differentiable w.r.t. both (a subgradient of 0 where they are equal, as ``abs``)."""
     _check_same_shape(pred, target, "l1_loss")
-    return (pred - target).abs().mean()
+    return _L1Mean.apply(pred, target)
 
 
 def _gaussian_1d(size: int, sigma: float, dtype: torch.dtype,

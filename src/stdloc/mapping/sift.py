@@ -132,7 +132,7 @@ def descriptor_tensor(descriptors: np.ndarray | torch.Tensor) -> torch.Tensor:
 
 def match_descriptors(desc1: np.ndarray | torch.Tensor, desc2: np.ndarray | torch.Tensor,
                       max_ratio: float = 0.8, max_distance: float = 0.7,
-                      chunk: int = 4096) -> np.ndarray:
+                      chunk: int = 4096, threads: int | None = None) -> np.ndarray:
     """COLMAP's SIFT matching rule: mutual nearest neighbours passing the ratio test both ways.
 
     The distance of two descriptors is the angle ``acos(d1 . d2)`` of their unit versions
@@ -146,6 +146,7 @@ def match_descriptors(desc1: np.ndarray | torch.Tensor, desc2: np.ndarray | torc
         max_ratio: ratio test threshold.
         max_distance: largest accepted angle in radians.
         chunk: rows of ``desc1`` scored at once (bounds memory to ``chunk x M`` floats).
+        threads: torch threads of the similarity products (None: the current number).
 
     Returns:
         ``(index in desc1, index in desc2)`` rows, sorted by the first. # [K, 2] int64
@@ -158,9 +159,10 @@ def match_descriptors(desc1: np.ndarray | torch.Tensor, desc2: np.ndarray | torc
     if n < 2 or m < 2:  # the ratio test needs a second neighbour on both sides
         return np.zeros((0, 2), dtype=np.int64)
     # two products (a b^T and b a^T) instead of one: top-k along a strided dimension is
-    # several times slower than the second product. One thread: at these sizes OpenMP's
-    # synchronisation cost more than it gained on two busy cores (2-3x slower with two).
-    with torch_threads(1):
+    # several times slower than the second product (and a transposed copy no faster). The
+    # products use the caller's torch threads: on 2 idle cores, two 8.7k x 8.7k matchings
+    # take 0.69 s with two threads against 1.28 s with one (docs/tuning.md, "A faster step").
+    with torch_threads(threads):
         row_top, row_arg = _best_two(a, b, chunk)
         col_top, col_arg = _best_two(b, a, chunk)
     row_ok = _ratio_ok(row_top.numpy(), max_ratio, max_distance)  # [N]

@@ -112,8 +112,8 @@ class TriangulationConfig(ConfigDict):
         max_reproj_error_px: largest reprojection error a kept point may have (native pixels);
             also the epipolar tolerance of the match verification.
         seed: seed of COLMAP's triangulator and bundle adjustment.
-        num_threads: threads of COLMAP's SIFT and triangulation (the descriptor matching
-            runs on one torch thread: :func:`match_descriptors`).
+        num_threads: threads of COLMAP's SIFT and triangulation, and the torch threads of
+            the descriptor matching (:func:`match_descriptors`).
         max_ratio: ratio test of the descriptor matching (COLMAP's 0.8).
         max_distance: largest descriptor angle of a match in radians (COLMAP's 0.7).
         min_num_matches: verified matches a pair needs to enter triangulation (COLMAP's 15).
@@ -244,7 +244,8 @@ def _match_pairs(db_path: Path, frames: Sequence[Frame], features: Sequence[Sift
     checks: list[PairCheck] = []
     with pycolmap.Database.open(db_path) as db:
         for i, j in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
-            matches = match_descriptors(desc[i], desc[j], config.max_ratio, config.max_distance)
+            matches = match_descriptors(desc[i], desc[j], config.max_ratio, config.max_distance,
+                                        threads=config.num_threads)
             db.write_matches(i + 1, j + 1, matches.astype(np.uint32))
             xy1, xy2 = features[i].xy[matches[:, 0]], features[j].xy[matches[:, 1]]
             dist = epipolar_distances(frames[i].camera, frames[j].camera, xy1, xy2)
