@@ -309,8 +309,8 @@ RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
 # views at 160x120, 20k SfM points) to finish in <= 5 min on 2 CPU cores and still reach
 # >= 25 dB query PSNR and >= 0.80 feature cosine. Measured on the demo room (see
 # benchmarks/train_bench.py); what changes from "paper" and why:
-#   * 900 steps (1/33 of 30k); the means' lr still decays 100x over the whole run, as 3DGS's
-#     does over its 30k steps. Past ~1000 full-size steps query PSNR stays flat (1500
+#   * 1,000 steps (1/30 of 30k); the means' lr still decays 100x over the whole run, as
+#     3DGS's does over its 30k steps. Past ~1000 full-size steps query PSNR stays flat (1500
 #     steps: +0.0 dB).
 #   * densification: the 3DGS rule and threshold (2e-4 NDC) at steps 100, 200 and 300
 #     (interval 100, window [100, 350)). Scaling 3DGS's window [500, 15k) every 100 to this
@@ -328,12 +328,13 @@ RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
 #     Gaussian cost Adam and shading time for nothing; sh_increase_every is scaled (1000/30).
 #   * native resolution (160 px longest edge, the demo images).
 #   * a resolution schedule: steps 1-649 at half the working resolution (a quarter of the
-#     pixels), the last 251 at it, 900 steps in all (was 1,000, every one at full size). On
-#     the demo room alone on 2 cores: Gaussian training 81 -> 51 s, query PSNR 25.09 ->
-#     25.05 dB, final poses 0.21 cm / 0.10 deg either way (docs/tuning.md, "A map in a
-#     minute"); 1,000 steps with the first 500 coarse gave 25.33 dB in 63 s.
+#     pixels), the last 351 at it. On the demo room alone on 2 cores (docs/tuning.md, "A
+#     map in a minute" and "A faster step"): 1,000 full-size steps trained in 81 s at 25.09
+#     dB; 900 steps with 649 coarse in 51 s at 25.05 dB; after the faster step of issue 24,
+#     those 900 steps take 40 s but land at 24.88 dB (another rounding of the same math
+#     takes another path), and 1,000 with 649 coarse take 47 s at 25.25 dB.
 _CPU_QUICK = GaussianTrainConfig(
-    steps=900,
+    steps=1000,
     coarse_until=650,
     longest_edge=160,
     extractor="alike-t",
