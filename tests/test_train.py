@@ -775,6 +775,53 @@ def test_low_dimensional_features_train_through_a_decoder_and_resume(
     with pytest.raises(ValueError, match="feature_dim=65 exceeds the extractor's 64"):
         train_gaussians(scene, map_dir.parent / "too_wide", tiny_config(feature_dim=65),
                         extractor=alike_t, progress=False)
+    _check_low_dim_rendering(whole, alike_t)
+
+
+def _check_low_dim_rendering(map_dir: Path, extractor: DenseExtractor) -> None:
+    """A low-dimensional map records its decoder; localization renders the 16 channels and
+    decodes them as training did, or (``low_dim_features=False``) the stored 64."""
+    from stdloc.gaussians import encode_features
+    from stdloc.landmarks import Landmarks
+    from stdloc.localize import Localizer, LocalizerConfig
+    from stdloc.render import render
+
+    loaded = load_map_dir(map_dir)
+    weight = torch.tensor(loaded.stage("gaussians")["feature_decoder"])
+    assert weight.shape == (64, 16)
+    low, w = encode_features(loaded.gaussians, weight)
+    assert low.feature_dim == 16
+    torch.testing.assert_close(low.features @ w.t(), loaded.gaussians.features, atol=1e-5,
+                               rtol=1e-4)
+    K = np.array([[80.0, 0.0, 40.0], [0.0, 80.0, 30.0], [0.0, 0.0, 1.0]])
+    cam = Camera(K, _look_at_centre(loaded.gaussians), 80, 60)
+    out = render(low, cam, render_rgb=False, feature_decoder=w)
+    assert out.features.shape == (60, 80, 64)
+    ref = torch.nn.functional.normalize(render(low, cam, render_rgb=False).features @ w.t(),
+                                        dim=-1)
+    torch.testing.assert_close(out.features, ref)
+    covered = out.alpha > 0.5
+    assert covered.any()
+    torch.testing.assert_close(out.features.norm(dim=-1)[covered],
+                               torch.ones(int(covered.sum())))
+    with pytest.raises(ValueError, match=r"feature_decoder must be \[D, 16\]"):
+        render(low, cam, feature_decoder=w.t())
+    n = 4
+    landmarks = Landmarks(np.arange(n), np.zeros((n, 3), np.float32),
+                          np.eye(n, 64, dtype=np.float32), np.ones(n, np.float32))
+    for flag, dim in ((True, 16), (False, 64)):
+        loc = Localizer(loaded.gaussians, landmarks, None, extractor, 80,
+                        LocalizerConfig(low_dim_features=flag), feature_decoder=weight)
+        assert loc.gaussians.feature_dim == dim and loc.feature_dim == 64
+        assert (loc.feature_decoder is not None) == flag
+
+
+def _look_at_centre(gaussians: FeatureGaussians) -> np.ndarray:
+    """A world-to-camera pose 1 m from the Gaussians' centre, looking at it."""
+    from stdloc.geometry import look_at
+
+    centre = gaussians.means.detach().double().mean(0).numpy()
+    return look_at(centre + np.array([0.0, -1.0, 0.2]), centre)
 
 
 def test_decoding_a_render_equals_rendering_decoded_features() -> None:

@@ -21,6 +21,7 @@ vector appended as ``feat_0 .. feat_{D-1}`` (see :func:`ply_property_names`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -42,6 +43,7 @@ __all__ = [
     "SH_C0",
     "FeatureGaussians",
     "PlyFormatError",
+    "encode_features",
     "load_ply",
     "num_sh_coeffs",
     "ply_property_names",
@@ -315,3 +317,27 @@ def load_ply(path: str | os.PathLike[str], dtype: torch.dtype = torch.float32,
                             log_scales=t(arrays.log_scales),
                             opacity_logits=t(arrays.opacity_logits), sh=t(arrays.sh),
                             features=t(arrays.features))
+
+
+def encode_features(gaussians: FeatureGaussians, weight: torch.Tensor
+                    ) -> tuple[FeatureGaussians, torch.Tensor]:
+    """Back from a low-dimensional map's stored decoded features to the ``d``-dim ones it
+    was trained with (:mod:`stdloc.mapping.decoder`).
+
+    The decoder has full column rank, so ``f = W^+ (W f)`` recovers each Gaussian's feature
+    (up to float rounding).
+
+    Args:
+        gaussians: a low-dimensional map as stored (decoded ``D``-dim features). # [N, D]
+        weight: its decoder. # [D, d]
+
+    Returns:
+        ``(gaussians with d-dim features, weight on their device and dtype)``.
+    """
+    features = gaussians.features.detach()
+    w = torch.as_tensor(weight).to(device=features.device, dtype=torch.float64)
+    if w.dim() != 2 or w.shape[0] != features.shape[1] or not 1 <= w.shape[1] <= w.shape[0]:
+        raise ValueError(f"feature decoder must be [{features.shape[1]}, d] with d <= "
+                         f"{features.shape[1]}, got {list(w.shape)}")
+    low = (features.double() @ torch.linalg.pinv(w).t()).to(features.dtype)
+    return dataclasses.replace(gaussians, features=low), w.to(features.dtype)

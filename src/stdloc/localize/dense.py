@@ -208,7 +208,8 @@ class DenseResult:
 
 
 def _check_inputs(gaussians: FeatureGaussians, query_features: torch.Tensor, camera: Camera,
-                  init_w2c: np.ndarray) -> np.ndarray:
+                  init_w2c: np.ndarray, feature_decoder: torch.Tensor | None = None
+                  ) -> np.ndarray:
     """Validate the inputs of :func:`refine_dense`; return ``init_w2c`` as float64 [4, 4]."""
     if not isinstance(query_features, torch.Tensor) or query_features.dim() != 3:
         got = (tuple(query_features.shape) if hasattr(query_features, "shape")
@@ -216,9 +217,10 @@ def _check_inputs(gaussians: FeatureGaussians, query_features: torch.Tensor, cam
         raise ValueError(f"query_features must be a tensor [D, H, W], got {got}")
     dim, H, W = query_features.shape
     camera.check_image_size(W, H, "query_features")
-    if dim != gaussians.feature_dim:
+    map_dim = gaussians.feature_dim if feature_decoder is None else feature_decoder.shape[0]
+    if dim != map_dim:
         raise ValueError(f"query_features have D={dim} channels but the map's features have "
-                         f"D={gaussians.feature_dim}")
+                         f"D={map_dim}")
     w2c = np.asarray(init_w2c, dtype=np.float64)
     if w2c.shape != (4, 4):
         raise ValueError(f"init_w2c must have shape (4, 4), got {w2c.shape}")
@@ -234,6 +236,7 @@ def refine_dense(
     config: DenseConfig = DENSE_INDOOR,
     *,
     should_stop: StopCheck | None = None,
+    feature_decoder: torch.Tensor | None = None,
 ) -> DenseResult:
     """Refine a pose by iterated dense matching against the rendered feature field.
 
@@ -245,6 +248,8 @@ def refine_dense(
         init_w2c: initial world-to-camera pose, e.g. the sparse stage's. # [4, 4]
         config: dense-stage settings.
         should_stop: checked before each iteration (:mod:`stdloc.localize.cancel`).
+        feature_decoder: the decoder of a low-dimensional map (the Gaussians then hold its
+            ``d``-dim features; see :func:`stdloc.render.render`). # [D, d]
 
     Returns:
         A :class:`DenseResult`; never raises for a failed refinement (see the module
@@ -255,7 +260,7 @@ def refine_dense(
             differs from the map's, or ``init_w2c`` is not a finite rigid 4x4 transform.
         LocalizationCancelledError: ``should_stop`` answered True.
     """
-    w2c = _check_inputs(gaussians, query_features, camera, init_w2c)
+    w2c = _check_inputs(gaussians, query_features, camera, init_w2c, feature_decoder)
     if max(camera.width, camera.height) != config.fine_longest_edge:
         logger.debug("dense stage at %dx%d, config.fine_longest_edge=%d", camera.width,
                      camera.height, config.fine_longest_edge)
@@ -267,7 +272,8 @@ def refine_dense(
     query_flat = channels_last(query)  # [Hf*Wf, D], shared by all iterations
     for i in range(config.iterations):
         check_stop(should_stop, f"dense iteration {i + 1}")
-        it, it_matches = _iterate(gaussians, query, camera, w2c, config, query_flat)
+        it, it_matches = _iterate(gaussians, query, camera, w2c, config, query_flat,
+                                  feature_decoder)
         iterations.append(it)
         matches = it_matches if it_matches is not None else matches
         logger.debug("dense iteration %d: %d matches, %d inliers, %s", i + 1, it.num_matches,
@@ -279,7 +285,8 @@ def refine_dense(
 
 
 def _iterate(gaussians: FeatureGaussians, query: torch.Tensor, camera: Camera,
-             w2c: np.ndarray, config: DenseConfig, query_flat: torch.Tensor | None = None
+             w2c: np.ndarray, config: DenseConfig, query_flat: torch.Tensor | None = None,
+             feature_decoder: torch.Tensor | None = None
              ) -> tuple[DenseIteration, DenseMatches | None]:
     """One render -> match -> PnP iteration from ``w2c`` (``query_flat``: the query as a
     channels-last table, computed if None)."""
@@ -296,7 +303,8 @@ def _iterate(gaussians: FeatureGaussians, query: torch.Tensor, camera: Camera,
     t0 = time.perf_counter()
     with torch.no_grad():
         out = render(gaussians, camera.with_pose(w2c), backend=config.backend,
-                     render_features=True, normalize_features=True, render_rgb=False)
+                     render_features=True, normalize_features=True, render_rgb=False,
+                     feature_decoder=feature_decoder)
         synchronize(device)
         t1 = time.perf_counter()
         timing["rasterization"] = (t1 - t0) * 1e3

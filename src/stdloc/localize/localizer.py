@@ -52,7 +52,7 @@ from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.features.keypoints import detect_and_describe
-from stdloc.gaussians import FeatureGaussians
+from stdloc.gaussians import FeatureGaussians, encode_features
 from stdloc.geometry import look_at, rotmat_to_quat
 from stdloc.imageio import read_rgb
 from stdloc.landmarks import Landmarks, load_landmarks
@@ -106,6 +106,11 @@ class LocalizerConfig:
         dense_always: run the dense stage even when the photo refinement succeeded (off by
             default: the dense stage then runs only when it fails; the refinement starts
             from the sparse pose either way). Its pose is what verification falls back to.
+        low_dim_features: on a map trained with low-dimensional features
+            (``GaussianTrainConfig.feature_dim``, :mod:`stdloc.mapping.decoder`), the dense
+            stage and verification render its ``d`` channels and decode them, as training
+            rendered them (default). False: they render the ``D``-dim decoded features the
+            map stores. No effect on other maps.
     """
 
     sparse_longest_edge: int | None = None
@@ -117,11 +122,12 @@ class LocalizerConfig:
     tracking_iterations: int | None = 1
     photos: PhotoConfig | None = field(default_factory=PhotoConfig)
     dense_always: bool = False
+    low_dim_features: bool = True
 
     #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
     OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
                "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
-               "dense_always", "keypoints")
+               "dense_always", "keypoints", "low_dim_features")
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None = None) -> LocalizerConfig:
@@ -276,11 +282,17 @@ class Localizer:
                  map_longest_edge: int | None, config: LocalizerConfig = LocalizerConfig(),
                  *, device: torch.device | str = "cpu",
                  preprocess: tuple[str, ...] = (), photos: PhotoDatabase | None = None,
-                 camera_extent: float = 1.0) -> None:
+                 camera_extent: float = 1.0,
+                 feature_decoder: torch.Tensor | None = None) -> None:
         unknown = sorted(set(preprocess) - set(QUERY_PREPROCESSING))
         if unknown:
             raise ValueError(f"unknown query preprocessing {unknown}; known: "
                              f"{list(QUERY_PREPROCESSING)}")
+        #: the low-dimensional map's decoder the dense stage and verification render with
+        #: (None: they render the map's own features) # [D, d]
+        self.feature_decoder: torch.Tensor | None = None
+        if feature_decoder is not None and config.low_dim_features:
+            gaussians, self.feature_decoder = encode_features(gaussians, feature_decoder)
         #: the map, features normalised once (rendered several times per query)
         self.gaussians = gaussians.with_unit_features()
         #: preprocessing the map's images had, applied to every query (e.g. ``("clahe",)``)
@@ -296,6 +308,14 @@ class Localizer:
         self.photos = photos
         #: the mapping cameras' extent (the photo retrieval's distance scale)
         self.camera_extent = camera_extent
+
+    @property
+    def feature_dim(self) -> int:
+        """The dimension of the map's rendered features (the extractor's): the decoder's
+        output on a low-dimensional map rendered as such."""
+        if self.feature_decoder is not None:
+            return int(self.feature_decoder.shape[0])
+        return int(self.gaussians.feature_dim)
 
     @classmethod
     def from_map(cls, map_dir: str | os.PathLike[str],
@@ -336,8 +356,10 @@ class Localizer:
         if loaded.stage("photos") is not None:
             photos = load_photos(map_dir / loaded.stage("photos")["file"], loaded.feature_dim)
         extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
+        decoder = loaded.stage("gaussians").get("feature_decoder")
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
-                   device=device, preprocess=preprocess, photos=photos, camera_extent=extent)
+                   device=device, preprocess=preprocess, photos=photos, camera_extent=extent,
+                   feature_decoder=None if decoder is None else torch.tensor(decoder))
 
     def warm_up(self) -> float:
         """Run every stage once, on a view rendered from the map itself, so that the first
@@ -383,7 +405,7 @@ class Localizer:
         """:func:`verify_pose` of ``w2c`` with this map and config (``textured``: the query's
         texture mask, computed once per query)."""
         return verify_pose(self.gaussians, desc, self.extractor.stride, image, camera, w2c,
-                           self.config.verify, textured)
+                           self.config.verify, textured, self.feature_decoder)
 
     @torch.no_grad()
     def _extract(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -439,7 +461,8 @@ class Localizer:
             desc_f, _ = self._extract(resize_image(img, cam_f.width, cam_f.height))
             synchronize(self.device)
             timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
-        dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg, should_stop=should_stop)
+        dense = refine_dense(self.gaussians, desc_f, cam_f, w2c, dcfg, should_stop=should_stop,
+                             feature_decoder=self.feature_decoder)
         for key in ("rasterization", "dense_matching", "dense_pnp"):
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense

@@ -151,7 +151,8 @@ def _confidence(margin: float, config: VerifyConfig) -> float:
 def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: int,
                 image: torch.Tensor, camera: Camera, w2c: np.ndarray,
                 config: VerifyConfig = VerifyConfig(),
-                textured: torch.Tensor | None = None) -> Verification:
+                textured: torch.Tensor | None = None,
+                feature_decoder: torch.Tensor | None = None) -> Verification:
     """Check a pose against the whole query (module docstring).
 
     Args:
@@ -164,6 +165,8 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
         config: thresholds.
         textured: the query's :func:`texture_mask` at ``(h, w)`` if already computed
             (else computed here from ``image``). # [h, w] bool
+        feature_decoder: the decoder of a low-dimensional map (:func:`stdloc.render.render`).
+            # [D, d]
 
     Returns:
         The :class:`Verification`.
@@ -172,7 +175,7 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
     D, h, w = descriptors.shape
     out = render(gaussians, camera.with_pose(np.asarray(w2c, np.float64)),
                  backend=config.backend, render_features=True, normalize_features=True,
-                 render_rgb=False)
+                 render_rgb=False, feature_decoder=feature_decoder)
     feats = match_feature_resolution(out.features, stride, (h, w))  # [h, w, D]
     alpha = out.alpha
     if stride != 1:

@@ -6,11 +6,15 @@ Gaussian carries a ``d``-dimensional feature and the rasterizer blends ``d`` cha
 rendered map into the extractor's ``D`` dimensions before the feature loss, and is trained with
 the Gaussians (its own Adam, at the features' learning rate).
 
-Alpha blending is linear and the decoder has no bias, so decoding a rendered map equals
-rendering the decoded per-Gaussian features: ``W (sum_i w_i f_i) = sum_i w_i (W f_i)``. The map
-therefore stores the decoded ``D``-dimensional features (:meth:`FeatureDecoder.decode_gaussians`)
-and everything downstream (landmarks, detector targets, the dense stage, verification) reads
-the map as before; ``map.json`` records the trained dimension in the Gaussians' config.
+The map stores the decoded ``D``-dimensional features (:meth:`FeatureDecoder.decode_gaussians`),
+so landmarks, photos and the viewer read it as any map, and ``map.json`` records the decoder
+(``stages.gaussians.feature_decoder``, ``D x d``). The render normalises each Gaussian's
+feature before blending and each pixel after (the paper's two-step normalisation), which does
+not commute with a trained decoder; so the query-view metrics, the dense stage and the
+verification render the ``d`` channels as training did and decode them
+(:func:`stdloc.render.render`'s ``feature_decoder``; the ``d``-dim features come back from the
+stored ones through the decoder's pseudo-inverse, :func:`stdloc.gaussians.encode_features`).
+``LocalizerConfig.low_dim_features=False`` renders the stored ``D``-dim features instead.
 """
 
 from __future__ import annotations
@@ -95,3 +99,4 @@ class FeatureDecoder:
     def __repr__(self) -> str:
         return (f"FeatureDecoder(d={self.in_dim} -> D={self.out_dim}, "
                 f"|W|={float(self.weight.detach().norm()) / math.sqrt(self.in_dim):.3f})")
+

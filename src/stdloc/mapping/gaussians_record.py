@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from stdloc.data.frames import Scene, frames_sha256
 from stdloc.features import DenseExtractor
@@ -93,8 +94,12 @@ def _scene_bounds(gaussians: FeatureGaussians, center: np.ndarray,
 def write_map(map_dir: Path, gaussians: FeatureGaussians, extractor: DenseExtractor,
               config: GaussianTrainConfig, strategy: DensificationStrategy,
               views: Sequence[TrainView], center: np.ndarray, extent: float,
-              metrics: dict[str, Any], fingerprint: dict[str, Any]) -> None:
-    """gaussians.ply, then map.json (the completion marker), then drop the checkpoints."""
+              metrics: dict[str, Any], fingerprint: dict[str, Any],
+              feature_decoder: torch.Tensor | None = None) -> None:
+    """gaussians.ply, then map.json (the completion marker), then drop the checkpoints.
+
+    ``feature_decoder``: the ``D x d`` decoder of a low-dimensional map, recorded in the stage
+    as ``feature_decoder`` (``gaussians`` hold the decoded features). # [D, d]"""
     json_path = map_dir / MAP_JSON
     json_path.unlink(missing_ok=True)  # never let an old map.json describe a new PLY
     ply_path = save_ply(gaussians, map_dir / GAUSSIANS_PLY)
@@ -115,5 +120,7 @@ def write_map(map_dir: Path, gaussians: FeatureGaussians, extractor: DenseExtrac
         "metrics": metrics,
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
+    if feature_decoder is not None:
+        meta["stages"][STAGE]["feature_decoder"] = feature_decoder.detach().cpu().double().tolist()
     save_map_json(map_dir, meta)
     shutil.rmtree(checkpoint_dir(map_dir), ignore_errors=True)

@@ -397,13 +397,12 @@ def train_gaussians(
                                  map_dir, key, progress, callback)
 
     gaussians = state.model.detached()
-    if state.decoder is not None:  # the map holds the decoded features (mapping.decoder)
-        gaussians = state.decoder.decode_gaussians(gaussians)
+    decoder = None if state.decoder is None else state.decoder.weight.detach()
     t_eval = time.perf_counter()
     test_targets = compute_feature_targets(extractor, test_views, cache_dir, False)
-    metrics = {
+    metrics = {  # low-dimensional maps are rendered as training and localization render them
         **map_metrics(gaussians, views, targets, test_views, test_targets, extractor.stride,
-                      config),
+                      config, feature_decoder=decoder),
         "num_gaussians": len(gaussians),
         "steps": config.steps,
         "train_seconds": loop_seconds,
@@ -412,8 +411,10 @@ def train_gaussians(
         "total_seconds": time.perf_counter() - t_start,
         "init": state.init,
     }
+    if state.decoder is not None:  # the map holds the decoded features (mapping.decoder)
+        gaussians = state.decoder.decode_gaussians(gaussians)
     write_map(map_dir, gaussians, extractor, config, strategy, views, center, extent, metrics,
-              fingerprint)
+              fingerprint, decoder)
     if cache_dir is not None and not keep_feature_cache:
         shutil.rmtree(cache_dir, ignore_errors=True)
     logger.info("Feature Gaussians done: %s", json.dumps(metrics))

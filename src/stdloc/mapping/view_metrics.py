@@ -47,6 +47,7 @@ def evaluate_gaussians(
     backend: str = "auto",
     background: Sequence[float] = (0.0, 0.0, 0.0),
     alpha_threshold: float = ALPHA_THRESHOLD,
+    feature_decoder: torch.Tensor | None = None,
 ) -> dict[str, Any]:
     """Render views at their working resolution; PSNR and feature cosine against the images.
 
@@ -63,13 +64,16 @@ def evaluate_gaussians(
         backend: render backend.
         background: RGB background.
         alpha_threshold: coverage threshold of ``feature_cosine``.
+        feature_decoder: the decoder of low-dimensional ``gaussians``
+            (:func:`stdloc.render.render`). # [D, d]
 
     Returns:
         ``{"psnr", "feature_cosine", "feature_cosine_all", "num_views"}`` (None without views).
     """
     psnrs, cos_masked, cos_all = [], [], []
     for view, target in zip(views, targets, strict=True):
-        out = render(gaussians, view.camera, backend=backend, background=background)
+        out = render(gaussians, view.camera, backend=backend, background=background,
+                     feature_decoder=feature_decoder)
         target = target.to(out.rgb.device)
         psnrs.append(float(psnr(out.rgb.clamp(0.0, 1.0), view.image_on(out.rgb.device))))
         feats = match_feature_resolution(out.features, stride, tuple(target.shape[:2]))
@@ -88,7 +92,8 @@ def evaluate_gaussians(
 def map_metrics(gaussians: FeatureGaussians, views: Sequence[TrainView],
                 targets: Sequence[torch.Tensor], test_views: Sequence[TrainView],
                 test_targets: Sequence[torch.Tensor], stride: int,
-                config: GaussianTrainConfig) -> dict[str, Any]:
+                config: GaussianTrainConfig,
+                feature_decoder: torch.Tensor | None = None) -> dict[str, Any]:
     """The quality entries of the stage's ``map.json`` metrics.
 
     Held-out (``query_*``) metrics over ``test_views``; training ones over at most
@@ -100,9 +105,10 @@ def map_metrics(gaussians: FeatureGaussians, views: Sequence[TrainView],
         test_views: the held-out views, and ``test_targets`` their features.
         stride: the extractor's stride.
         config: the training config (render backend and background).
+        feature_decoder: the decoder of low-dimensional ``gaussians``. # [D, d]
     """
     kw: dict[str, Any] = {"stride": stride, "backend": config.backend,
-                          "background": config.background}
+                          "background": config.background, "feature_decoder": feature_decoder}
     query = evaluate_gaussians(gaussians, test_views, test_targets, **kw)
     every = max(1, len(views) // _TRAIN_EVAL_VIEWS)
     train = evaluate_gaussians(gaussians, views[::every], targets[::every], **kw)

@@ -50,7 +50,8 @@ class RenderOutput:
 
     Attributes:
         rgb: colour, or None when rendered without (``render_rgb=False``). # [H, W, 3]
-        features: rendered features (normalised per pixel if requested), or None. # [H, W, D]
+        features: rendered features (normalised per pixel if requested; decoded to the
+            decoder's ``D`` when rendered with one), or None. # [H, W, D]
         depth: expected camera depth ``sum(w z) / alpha`` (0 where alpha < 1e-6). # [H, W]
         alpha: accumulated opacity. # [H, W]
         means2d: screen-space centres; holds ``.grad`` after backward (densification). # [N, 2]
@@ -137,6 +138,7 @@ def render(
     far: float = 1e10,
     eps2d: float = 0.3,
     tile_size: int = 16,
+    feature_decoder: torch.Tensor | None = None,
 ) -> RenderOutput:
     """Render colour, features, depth and alpha of Feature Gaussians from one camera.
 
@@ -155,11 +157,20 @@ def render(
         far: far clipping plane (camera z).
         eps2d: screen-space low-pass filter in pixels^2 (3DGS: 0.3).
         tile_size: tile size in pixels (16 as in 3DGS).
+        feature_decoder: for low-dimensional Feature Gaussians (``d`` channels,
+            :mod:`stdloc.mapping.decoder`), the ``D x d`` decoder: the ``d`` channels are
+            rendered (normalised as ``normalize_features`` says, as training renders them),
+            then decoded to ``D`` and, with ``normalize_features``, normalised again per
+            pixel. # [D, d]
 
     Returns:
         A :class:`RenderOutput`.
     """
     means = gaussians.means
+    if feature_decoder is not None and feature_decoder.shape[1:] != (gaussians.feature_dim,):
+        raise ValueError(f"feature_decoder must be [D, {gaussians.feature_dim}] for these "
+                         f"Gaussians' {gaussians.feature_dim}-dim features, got "
+                         f"{list(feature_decoder.shape)}")
     backend = resolve_backend(backend, means.device)
     K, w2c = camera_tensors(camera, means)
     bg = torch.zeros(3, dtype=means.dtype, device=means.device)
@@ -209,6 +220,10 @@ def render(
         features = out[..., first:first + gaussians.feature_dim]
         if normalize_features:
             features = normalize_last_dim(features)
+        if feature_decoder is not None:
+            features = features @ feature_decoder.to(features.dtype).t()
+            if normalize_features:
+                features = normalize_last_dim(features)
     rgb = out[..., :3] if render_rgb else None
     return RenderOutput(rgb, features, depth, alpha, means2d, radii, visible, backend)
 

@@ -123,7 +123,8 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     fcam = _feature_camera(localizer, frame.camera)
     qdesc, _, fcam = localizer.query_features(full, frame.camera,
                                               max(fcam.width, fcam.height))
-    final = render(localizer.gaussians, fcam.with_pose(result.w2c))
+    final = render(localizer.gaussians, fcam.with_pose(result.w2c),
+                   feature_decoder=localizer.feature_decoder)
     q_rgb, r_rgb = pca_rgb([to_numpy(qdesc.permute(1, 2, 0)), to_numpy(final.features)],
                            [None, to_numpy(final.alpha > 0.5)])
     fscale = max(1, DISPLAY_LONGEST_EDGE // max(fcam.width, fcam.height))

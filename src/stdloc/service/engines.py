@@ -50,7 +50,7 @@ def localizer_info(localizer: Localizer) -> dict[str, Any]:
     dense = localizer.config.dense
     return {"num_gaussians": len(localizer.gaussians),
             "num_landmarks": int(len(localizer.landmarks.positions)),
-            "feature_dim": int(localizer.gaussians.feature_dim),
+            "feature_dim": localizer.feature_dim,
             "extractor": localizer.extractor.name,
             "longest_edge": localizer.map_longest_edge,
             "tracking": dense is not None and dense.iterations > 0}
