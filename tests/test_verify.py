@@ -100,6 +100,24 @@ def test_initial_points_methods(tiny_synthetic_dataset: Path, tmp_path: Path) ->
         initial_points(scene, "sfm", tmp_path)
 
 
+def test_initial_triangulation_takes_the_mapping_settings(tiny_synthetic_dataset: Path,
+                                                          tmp_path: Path) -> None:
+    """GaussianTrainConfig.init_max_num_features / init_max_image_size reach the initial
+    triangulation: fewer SIFT features per image, fewer points."""
+    from stdloc.mapping.config import get_preset
+
+    scene = load_dataset(tiny_synthetic_dataset)
+    pts, rec = initial_points(scene, "triangulate", tmp_path / "default", progress=False)
+    assert rec["method"] == "triangulate" and len(pts) >= 50  # measured 56 points
+    # 24 features per image leave too few points: the setting reached the triangulation
+    with pytest.raises(ValueError, match=r"points triangulated \(min_num_points=50|no image "
+                                         r"pair kept"):
+        initial_points(scene, "triangulate", tmp_path / "few", progress=False,
+                       triangulation={"max_num_features": 24})
+    with pytest.raises(ValueError, match="init_max_num_features=10"):
+        get_preset("cpu-quick", init_max_num_features=10)
+
+
 def test_object_scene_reads_as_blender_on_white(tmp_path: Path) -> None:
     from stdloc.data.formats import load_dataset
     from stdloc.data.synthetic_object import (

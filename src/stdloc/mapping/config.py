@@ -115,6 +115,11 @@ class GaussianTrainConfig:
             ``"auto"`` (the dataset's points, else triangulation with the known poses, else
             random), ``"dataset"``, ``"triangulate"`` or ``"random"``.
         num_random_points: number of points of a random initialisation.
+        init_max_image_size: longest image side the initial triangulation's SIFT runs at
+            (:class:`stdloc.mapping.triangulate.TriangulationConfig.max_image_size`).
+        init_max_num_features: SIFT features per image of the initial triangulation
+            (``TriangulationConfig.max_num_features``); its matching cost grows with the
+            square.
         backend: render backend (:func:`stdloc.render.render`): ``"auto"``, ``"cpu"``,
             ``"torch"`` or ``"gsplat"``.
         checkpoint_every: write a resumable checkpoint every this many steps (0: never). Does
@@ -158,6 +163,8 @@ class GaussianTrainConfig:
     background: tuple[float, float, float] | None = None
     init: str = "auto"
     num_random_points: int = 20_000
+    init_max_image_size: int = 1024
+    init_max_num_features: int = 8192
     backend: str = "auto"
     checkpoint_every: int = 5000
     log_every: int = 10
@@ -204,6 +211,8 @@ class GaussianTrainConfig:
             "background": self.background is None or len(self.background) == 3,
             "init": self.init in ("auto", "dataset", "triangulate", "random"),
             "num_random_points": self.num_random_points >= 100,
+            "init_max_image_size": self.init_max_image_size >= 64,
+            "init_max_num_features": self.init_max_num_features >= 64,
             "backend": self.backend in ("auto", "cpu", "torch", "gsplat"),
             "checkpoint_every": self.checkpoint_every >= 0,
             "log_every": self.log_every >= 1,
@@ -333,6 +342,10 @@ RUNTIME_FIELDS = frozenset({"checkpoint_every", "log_every"})
 #     dB; 900 steps with 649 coarse in 51 s at 25.05 dB; after the faster step of issue 24,
 #     those 900 steps take 40 s but land at 24.88 dB (another rounding of the same math
 #     takes another path), and 1,000 with 649 coarse take 47 s at 25.25 dB.
+#   * the initial triangulation (scenes without points) keeps 4,096 SIFT features per image
+#     (the field's default, 8,192, is the SIFT + PnP baseline's): herz-jesus-p25's matching
+#     is 4x cheaper (triangulation 109 -> 55 s, 22.8k -> 14.7k points) at the same final
+#     pose (5.57 mm / 0.0315 deg); temple-ring (1.5k features per image) is unchanged.
 _CPU_QUICK = GaussianTrainConfig(
     steps=1000,
     coarse_until=650,
@@ -350,6 +363,7 @@ _CPU_QUICK = GaussianTrainConfig(
     densify_until=350,
     densify_interval=100,
     opacity_reset_interval=0,
+    init_max_num_features=4096,
     checkpoint_every=250,
     log_every=10,
 )

@@ -49,7 +49,8 @@ def _random(scene: Scene, num: int, seed: int) -> PointCloud:
 
 
 def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
-                   num_random: int = 20_000, progress: bool = True
+                   num_random: int = 20_000, progress: bool = True,
+                   triangulation: dict[str, Any] | None = None
                    ) -> tuple[PointCloud, dict[str, Any]]:
     """The initial points of ``scene`` by ``method`` (module docstring).
 
@@ -60,6 +61,8 @@ def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
         seed: seed of random points and triangulation.
         num_random: number of random points.
         progress: show triangulation's progress bars.
+        triangulation: :class:`~stdloc.mapping.triangulate.TriangulationConfig` fields to
+            set (the rest, and ``seed``, as given).
 
     Returns:
         ``(points, record)``; ``record["method"]`` is the method actually used.
@@ -82,7 +85,7 @@ def initial_points(scene: Scene, method: str, work_dir: Path, *, seed: int = 0,
         return pts, {"method": "random", "num_points": len(pts)}
     from stdloc.mapping.triangulate import TriangulationConfig, triangulate_frames
 
-    tri_cfg = TriangulationConfig(seed=seed)
+    tri_cfg = TriangulationConfig(**{"seed": seed, **(triangulation or {})})
     try:
         result = triangulate_frames(scene.split("train"), Path(work_dir), tri_cfg,
                                     progress=progress)

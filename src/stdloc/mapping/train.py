@@ -159,8 +159,10 @@ def _initial_state(scene: Scene, config: GaussianTrainConfig, feature_dim: int,
     """Gaussians from the initial points, a fresh optimizer, generator and strategy state
     (and, with :attr:`GaussianTrainConfig.feature_dim` below the extractor's
     ``feature_dim``, a fresh decoder)."""
-    points, record = initial_points(scene, config.init, work_dir, seed=config.seed,
-                                    num_random=config.num_random_points, progress=progress)
+    points, record = initial_points(
+        scene, config.init, work_dir, seed=config.seed, num_random=config.num_random_points,
+        progress=progress, triangulation={"max_image_size": config.init_max_image_size,
+                                          "max_num_features": config.init_max_num_features})
     shutil.rmtree(work_dir, ignore_errors=True)  # the SIFT database is not needed any more
     gen = torch.Generator().manual_seed(config.seed)
     feature_seed = int(torch.randint(0, 2**62, (1,), generator=gen))
