@@ -116,6 +116,13 @@ def test_initial_triangulation_takes_the_mapping_settings(tiny_synthetic_dataset
                        triangulation={"max_num_features": 24})
     with pytest.raises(ValueError, match="init_max_num_features=10"):
         get_preset("cpu-quick", init_max_num_features=10)
+    # the field defaults are TriangulationConfig's (config.py does not import pycolmap)
+    from stdloc.mapping.config import GaussianTrainConfig
+    from stdloc.mapping.triangulate import TriangulationConfig
+
+    base, tri = GaussianTrainConfig(), TriangulationConfig()
+    assert (base.init_max_image_size, base.init_max_num_features) == (tri.max_image_size,
+                                                                      tri.max_num_features)
 
 
 def test_object_scene_reads_as_blender_on_white(tmp_path: Path) -> None:

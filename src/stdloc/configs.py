@@ -1,8 +1,10 @@
-"""Serialisation shared by the stage configs (frozen dataclasses saved with every map)."""
+"""Serialisation shared by the stage configs (frozen dataclasses saved with every map), and
+the on/off switches read from the environment (:func:`env_switch`)."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -10,7 +12,7 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 __all__ = ["MAP_STAGE_TABLES", "MAP_TABLE_KEYS", "ConfigDict", "check_choice", "check_keys",
-           "check_override_types", "record_with_defaults", "toml_tuples"]
+           "check_override_types", "env_switch", "record_with_defaults", "toml_tuples"]
 
 #: The mapping stages whose config fields a mapping-settings table holds as sub-tables.
 MAP_STAGE_TABLES = ("gaussians", "landmarks", "detector", "photos")
@@ -92,3 +94,16 @@ def check_override_types(current: Any, overrides: Mapping[str, Any], what: str) 
 def toml_tuples(d: Mapping[str, Any]) -> dict[str, Any]:
     """A TOML table's arrays as tuples (the configs' sequence fields are tuples)."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def env_switch(name: str, default: bool = True) -> bool:
+    """The on/off switch ``$name``: ``1``/``true``/``on`` or ``0``/``false``/``off`` (any case),
+    ``default`` when unset.
+
+    Raises:
+        ValueError: another value, naming the variable and what it got.
+    """
+    value = os.environ.get(name, "1" if default else "0").strip().lower()
+    if value not in ("0", "1", "false", "true", "off", "on"):
+        raise ValueError(f"${name}: expected 0 or 1, got {value!r}")
+    return value in ("1", "true", "on")

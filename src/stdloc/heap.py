@@ -5,12 +5,14 @@ channels in the raster's backward, one ``[N, D]`` gradient per parameter. glibc 
 above its mmap threshold with a fresh ``mmap`` and returns them to the kernel on ``free``, and
 trims the heap's top once it holds more than 128 kB free, so every step faults those pages
 in again. On the 2-core machine this was measured at 17-49k page faults per step at 320 px
-and up to a quarter of the step (``docs/tuning.md``, "Page faults").
+and up to a quarter of the step (``docs/tuning.md``, "A faster step").
 
 :func:`retained_heap` sets glibc's ``mallopt`` for the block so that the heap serves every
-size and keeps what is freed (no mmap, no trimming), then restores glibc's defaults and gives
-the free memory back (``malloc_trim``). It changes no result, only where memory comes from.
-Elsewhere than glibc (macOS, musl) it does nothing. ``$STDLOC_RETAIN_HEAP=0`` turns it off.
+size and keeps what is freed (no mmap, no trimming), then sets glibc's default values back
+and gives the free memory back (``malloc_trim``). (Once ``mallopt`` has set them, glibc no
+longer raises its mmap threshold dynamically; it stays at the default 128 kB.) It changes
+no result, only where memory comes from. Elsewhere than glibc (macOS, musl) it does nothing.
+``$STDLOC_RETAIN_HEAP=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ import ctypes
 import ctypes.util
 import functools
 import logging
-import os
 import platform
 import threading
 from collections.abc import Iterator
+
+from stdloc.configs import env_switch
 
 __all__ = ["RETAIN_HEAP_ENV", "retained_heap"]
 
@@ -39,13 +42,6 @@ _DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_TOP_PAD: 0, _M_MMAP_THRESHOLD: 12
 #: While retained: no mmap for any block, no trimming below 2 GiB free (mallopt's largest
 #: value), and 64 MiB of slack whenever the heap grows.
 _RETAINED = {_M_MMAP_MAX: 0, _M_TRIM_THRESHOLD: 2**31 - 1, _M_TOP_PAD: 64 * 2**20}
-
-
-def _enabled() -> bool:
-    value = os.environ.get(RETAIN_HEAP_ENV, "1").strip().lower()
-    if value not in ("0", "1", "false", "true", "off", "on"):
-        raise ValueError(f"${RETAIN_HEAP_ENV}: expected 0 or 1, got {value!r}")
-    return value in ("1", "true", "on")
 
 
 @functools.lru_cache(maxsize=1)
@@ -83,7 +79,7 @@ def retained_heap() -> Iterator[bool]:
 
     Re-entrant (and thread-safe): an inner block leaves the outer block's settings in place.
     """
-    libc = _glibc() if _enabled() else None
+    libc = _glibc() if env_switch(RETAIN_HEAP_ENV) else None
     if libc is None:
         yield False
         return

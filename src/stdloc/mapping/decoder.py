@@ -99,4 +99,3 @@ class FeatureDecoder:
     def __repr__(self) -> str:
         return (f"FeatureDecoder(d={self.in_dim} -> D={self.out_dim}, "
                 f"|W|={float(self.weight.detach().norm()) / math.sqrt(self.in_dim):.3f})")
-

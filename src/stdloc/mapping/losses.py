@@ -53,14 +53,13 @@ class _L1Mean(torch.autograd.Function):
     def forward(ctx, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         diff = pred - target
         ctx.save_for_backward(diff)
-        ctx.target_grad = target.requires_grad
         return diff.abs().mean()
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         (diff,) = ctx.saved_tensors
         grad = diff.sign().mul_(g / diff.numel())
-        return grad, (-grad if ctx.target_grad else None)
+        return grad, (-grad if ctx.needs_input_grad[1] else None)
 
 
 def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from types import ModuleType
 
 import torch
 
+from stdloc.configs import env_switch
 from stdloc.render.projection import Projected
 
 __all__ = ["NativeBuildError", "bin_tiles_cpu", "load_extension", "native_available",
@@ -37,13 +38,6 @@ class NativeBuildError(RuntimeError):
 SIMD_ENV = "STDLOC_NATIVE_SIMD"
 
 
-def _simd_enabled() -> bool:
-    value = os.environ.get(SIMD_ENV, "1").strip().lower()
-    if value not in ("0", "1", "false", "true", "off", "on"):
-        raise ValueError(f"${SIMD_ENV}: expected 0 or 1, got {value!r}")
-    return value in ("1", "true", "on")
-
-
 def _cpu_flags() -> list[str]:
     """``-mavx2 -mfma`` where this CPU has both (x86-64 Linux) and ``$STDLOC_NATIVE_SIMD`` is
     not ``0``, else nothing.
@@ -53,7 +47,7 @@ def _cpu_flags() -> list[str]:
     differently). The flags are part of the build command, so on a machine whose CPU lacks
     them a cached build made elsewhere is rebuilt (ninja tracks the command), not loaded.
     """
-    return ["-mavx2", "-mfma"] if _simd_enabled() and _has_avx2_fma() else []
+    return ["-mavx2", "-mfma"] if env_switch(SIMD_ENV) and _has_avx2_fma() else []
 
 
 @functools.lru_cache(maxsize=1)
