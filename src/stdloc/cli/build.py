@@ -39,16 +39,31 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     add_synthetic_args(p)
     p.add_argument("--lighting-change", type=float, default=d.query_lighting_change,
                    help="strength of the lighting change applied to query images (0 = none)")
+    p.add_argument("--rooms", type=_rooms, default=d.rooms, metavar="RxC",
+                   help="a building of R rows x C columns of rooms joined by doors, the "
+                        "mapping views and queries split over its rooms and doors (default "
+                        "1x1: the single room)")
     p.set_defaults(func=_run_synth)
+
+
+def _rooms(text: str) -> tuple[int, int]:
+    """``RxC`` (e.g. ``2x3``) as ``(R, C)``."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) >= 1 for p in parts):
+        raise argparse.ArgumentTypeError(f"expected ROWSxCOLUMNS such as 2x3, got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def _run_synth(args: argparse.Namespace) -> int:
     from stdloc.data.synthetic import generate, load_synthetic
 
-    config = synthetic_config(args, query_lighting_change=args.lighting_change)
+    config = synthetic_config(args, query_lighting_change=args.lighting_change,
+                              rooms=args.rooms)
     root = generate(args.out_dir, config)
     scene = load_synthetic(root)
-    print(f"synthetic room in {root}: {len(scene.split('train'))} mapping views, "
+    what = ("synthetic room" if config.num_rooms == 1 else
+            f"synthetic building of {config.rooms[0]}x{config.rooms[1]} rooms")
+    print(f"{what} in {root}: {len(scene.split('train'))} mapping views, "
           f"{len(scene.split('test'))} queries at {config.width}x{config.height}, "
           f"{len(scene.points)} points")
     return 0

@@ -35,6 +35,10 @@ class SyntheticConfig:
         min_clearance: every camera centre keeps at least this distance to every surface (m).
         query_lighting_change: strength in ``[0, 1]`` of a deterministic global lighting change
             (darker, warmer) applied to query images; ``0`` (or ``False``) turns it off.
+        rooms: ``(rows, columns)`` of a building of rooms of ``room_size`` each, joined by a
+            door in every wall between neighbours (:mod:`stdloc.data.synthetic.building`);
+            ``num_train`` and ``num_test`` are then split over the rooms and the doors.
+            ``(1, 1)``: the single room.
     """
 
     seed: int = 0
@@ -51,8 +55,12 @@ class SyntheticConfig:
     num_points: int = 20000
     min_clearance: float = 0.25
     query_lighting_change: float = 0.0
+    rooms: tuple[int, int] = (1, 1)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "rooms", tuple(int(v) for v in self.rooms))
+        if len(self.rooms) != 2 or min(self.rooms) < 1:
+            raise ValueError(f"rooms must be (rows, columns) >= 1, got {self.rooms}")
         for name in ("room_size", "box_size_range", "box_height_range"):
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         object.__setattr__(self, "query_lighting_change", float(self.query_lighting_change))
@@ -73,6 +81,11 @@ class SyntheticConfig:
         bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid SyntheticConfig values: {', '.join(bad)}")
+
+    @property
+    def num_rooms(self) -> int:
+        """Rooms of the building (1: the single room)."""
+        return self.rooms[0] * self.rooms[1]
 
     @property
     def focal(self) -> float:

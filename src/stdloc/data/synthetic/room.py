@@ -9,6 +9,7 @@ import numpy as np
 
 from stdloc.cameras import Camera
 from stdloc.data.frames import PointCloud
+from stdloc.data.synthetic.building import building_extent, room_centres, wall_boxes
 from stdloc.data.synthetic.config import SyntheticConfig
 from stdloc.data.synthetic.textures import (
     TEXTURE_IMAGES,
@@ -225,11 +226,18 @@ class SyntheticRoom:
 
     @classmethod
     def _from_rng(cls, config: SyntheticConfig, rng: np.random.Generator) -> SyntheticRoom:
-        """Build the room drawing layout and texture cells from ``rng`` (in that order)."""
-        size = np.asarray(config.room_size)
-        lo = np.array([-size[0] / 2, -size[1] / 2, 0.0])
-        hi = np.array([size[0] / 2, size[1] / 2, size[2]])
-        boxes = _place_boxes(config, rng)
+        """Build the room (or building) drawing layout and texture cells from ``rng`` (in
+        that order)."""
+        if config.num_rooms > 1:
+            lo, hi = building_extent(config)
+            furniture = [_place_boxes(config, rng) + np.append(c, 0.0)
+                         for c in room_centres(config)]
+            boxes = np.concatenate(furniture + [wall_boxes(config)])
+        else:
+            size = np.asarray(config.room_size)
+            lo = np.array([-size[0] / 2, -size[1] / 2, 0.0])
+            hi = np.array([size[0] / 2, size[1] / 2, size[2]])
+            boxes = _place_boxes(config, rng)
         atlas = _build_atlas(TEXTURE_IMAGES)
         faces = _build_faces(lo, hi, boxes, atlas, config.max_cell_size, rng)
         return cls(config, lo, hi, boxes, faces, atlas)
@@ -245,12 +253,15 @@ class SyntheticRoom:
             d = np.minimum(d, sdf)
         return d
 
-    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def cast(self, origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
         """First surface hit of rays from ``origin`` (inside the free space).
 
         Args:
             origin: common ray origin. # [3]
             dirs: ray directions (any length). # [N, 3]
+            boxes: indices of the boxes the rays can reach (None: all); the others are not
+                tested (:meth:`_boxes_in_view`).
 
         Returns:
             ``(t, face)``: hit parameter along ``dirs`` (the hit is ``origin + t * dirs``) # [N]
@@ -264,7 +275,8 @@ class SyntheticRoom:
             t = np.minimum(np.minimum(t_axis[0], t_axis[1]), t_axis[2])
             axis = np.where(t_axis[0] == t, 0, np.where(t_axis[1] == t, 1, 2))
             face = 2 * axis + (np.choose(axis, D) > 0)  # moving up an axis exits at its max
-            for b, (lo, hi) in enumerate(self.boxes):
+            for b in range(len(self.boxes)) if boxes is None else boxes:
+                lo, hi = self.boxes[b]
                 t1, t2 = (lo[:, None] - o) * inv, (hi[:, None] - o) * inv
                 near, far = np.minimum(t1, t2), np.maximum(t1, t2)
                 t_near = np.maximum(np.maximum(near[0], near[1]), near[2])
@@ -332,6 +344,7 @@ class SyntheticRoom:
                              "free space (outside the room or inside a box)")
         H, W = camera.height, camera.width
         uv = pixel_centers(W, H, np.zeros(0)).reshape(-1, 2)
+        in_view = self._boxes_in_view(camera)
         centre = camera.center
         focal = math.sqrt(camera.fx * camera.fy)
         rgb = np.empty((H * W, 3), dtype=np.float32)
@@ -340,7 +353,7 @@ class SyntheticRoom:
             sl = slice(s, s + _CHUNK)
             # camera-frame points at z = 1, so t along the world rays is the camera z of the hit
             rays = lift_pixels(uv[sl], np.ones(len(uv[sl])), camera.K, np.eye(4)) @ camera.R
-            t, face = self.cast(centre, rays)
+            t, face = self.cast(centre, rays, in_view)
             D = np.ascontiguousarray(rays.T)  # [3, n]
             norm = np.sqrt(D[0] * D[0] + D[1] * D[1] + D[2] * D[2])
             cos = np.abs(np.choose(face % 6 // 2, D)) / norm  # all faces are axis-aligned
@@ -352,6 +365,23 @@ class SyntheticRoom:
         if lighting:
             rgb = _apply_lighting(rgb, lighting)
         return rgb, depth.reshape(H, W)
+
+    def _boxes_in_view(self, camera: Camera) -> np.ndarray:
+        """Indices of the boxes that may meet the camera's view frustum: a box whose eight
+        corners all lie behind the camera or outside one side of the image is left out (no
+        ray through a pixel reaches it, so the render is the same). # [B'] int64"""
+        if len(self.boxes) == 0:
+            return np.zeros(0, dtype=np.int64)
+        corner = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])
+        pts = np.where(corner[None].astype(bool), self.boxes[:, 1:2], self.boxes[:, :1])
+        cam = pts @ camera.R.T + camera.t  # [B, 8, 3] camera frame
+        x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
+        outside = ((z <= 0).all(1)
+                   | (x * camera.fx < -camera.cx * z).all(1)
+                   | (x * camera.fx > (camera.width - camera.cx) * z).all(1)
+                   | (y * camera.fy < -camera.cy * z).all(1)
+                   | (y * camera.fy > (camera.height - camera.cy) * z).all(1))
+        return np.nonzero(~outside)[0]
 
     def sample_points(self, num: int, cameras: list[Camera],
                       rng: np.random.Generator) -> PointCloud:
