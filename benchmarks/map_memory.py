@@ -39,7 +39,8 @@ print(json.dumps({"peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_
                   "peak_cuda_bytes": cuda, "wall_s": time.perf_counter() - t0,
                   "gaussians": meta["gaussians"]["metrics"],
                   "landmarks_s": meta["landmarks"]["metrics"]["seconds"],
-                  "detector_s": meta["detector"]["metrics"]["seconds"]}))
+                  "detector_s": meta.get("detector", {}).get("metrics", {}).get("seconds"),
+                  "photos_s": meta.get("photos", {}).get("metrics", {}).get("seconds")}))
 """
 
 
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         r["rss_ratio"] = r["peak_rss_mb"] / base
         print(f"{r['num_views']:>6} {r['peak_rss_mb']:>12.0f} {r['rss_ratio']:>10.2f} "
               f"{r['seconds_per_step']:>8.3f} {r['feature_extraction_s']:>9.0f} "
-              f"{r['landmarks_s']:>11.0f} {r['detector_s']:>10.0f} {r['wall_s']:>7.0f}")
+              f"{r['landmarks_s']:>11.0f} {r['detector_s'] or 0:>10.0f} {r['wall_s']:>7.0f}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"rows": rows}, indent=1))

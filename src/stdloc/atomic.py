@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import uuid
 import zipfile
 from collections.abc import Callable, Mapping
@@ -80,16 +81,51 @@ def npz_json_object(data: Mapping[str, np.ndarray], path: str | os.PathLike[str]
     return value
 
 
-def read_npz(path: str | os.PathLike[str], error: type[Exception], missing: str
-             ) -> dict[str, np.ndarray]:
+def read_npz(path: str | os.PathLike[str], error: type[Exception], missing: str,
+             mmap_min_bytes: int | None = None) -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` file (no pickles), or ``error`` naming the file: ``missing``
-    says how to make a file that is not there; an unreadable one is "truncated or corrupt"."""
+    says how to make a file that is not there; an unreadable one is "truncated or corrupt".
+
+    Args:
+        mmap_min_bytes: arrays stored uncompressed (``np.savez``) of at least this many bytes
+            are memory-mapped read-only instead of read (None: every array is read).
+    """
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: not found ({missing})")
     try:
+        if mmap_min_bytes is not None:
+            return _mapped_npz(path, mmap_min_bytes)
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, struct.error) as err:
         raise error(f"{path}: not a readable .npz file, truncated or corrupt ({err}); "
                     f"rebuild it with `stdloc map`") from err
+
+
+def _mapped_npz(path: Path, min_bytes: int) -> dict[str, np.ndarray]:
+    """:func:`read_npz` with the large uncompressed members memory-mapped: a member of an
+    uncompressed zip is a plain ``.npy`` at a fixed offset (its local header's end)."""
+    out: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        for info in zf.infolist():
+            key = info.filename.removesuffix(".npy")
+            if info.compress_type != zipfile.ZIP_STORED or info.file_size < min_bytes:
+                with zf.open(info) as member:
+                    out[key] = np.lib.format.read_array(member, allow_pickle=False)
+                continue
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if local[:4] != b"PK\x03\x04":
+                raise zipfile.BadZipFile(f"member {info.filename!r}: bad local header")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(fh)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(fh)
+            if dtype.hasobject:
+                raise ValueError(f"member {info.filename!r} holds Python objects")
+            out[key] = np.memmap(path, dtype=dtype, mode="r", offset=fh.tell(), shape=shape,
+                                 order="F" if fortran else "C")
+    return out

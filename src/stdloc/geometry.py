@@ -230,7 +230,7 @@ def triangulate_observations(projections: np.ndarray, xy: np.ndarray, valid: np.
                           axis=1)  # [M, 2V, 4]
     rows = rows / np.linalg.norm(rows, axis=2, keepdims=True).clip(1e-12)
     rows = rows * np.concatenate([valid, valid], axis=1)[..., None]
-    homogeneous = np.linalg.svd(rows)[2][:, -1]  # [M, 4]
+    homogeneous = np.linalg.svd(rows, full_matrices=False)[2][:, -1]  # [M, 4] (thin SVD)
     w = homogeneous[:, 3]
     ok = np.abs(w) > 1e-12
     points = homogeneous[:, :3] / np.where(ok, w, 1.0)[:, None]

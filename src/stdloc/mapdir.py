@@ -8,8 +8,8 @@ Layout::
       landmarks.npz   sampled landmarks (stdloc.landmarks), stage "landmarks"
       detector.pt     scene-specific detector, config + state dict (stdloc.detector),
                       stage "detector"
-      photos.npz      the mapping photos' keypoints, descriptors and tracks
-                      (stdloc.photodb), stage "photos" (optional)
+      photos.npz      the mapping photos' keypoints, descriptors, tracks and retrieval
+                      index (stdloc.photodb, read memory-mapped), stage "photos" (optional)
       checkpoints/    resumable training state (removed when a stage completes)
       cache/          resized training images and their features (while mapping; kept on request)
 

@@ -20,33 +20,57 @@ Keys of the ``.npz`` (``F`` photos, ``N`` keypoints in all, ``D`` descriptor cha
     points        each keypoint's 3D point triangulated across the photos (NaN: none)
                   # [N, 3] float32
     config        the stage's config (JSON)
+    vocabulary    (version 2) the retrieval index's visual words # [C, D] float32
+    retrieval_index  (version 2) the photos' VLAD vectors, a serialised faiss index
+                  (:mod:`stdloc.retrieval`) # [B] uint8
+
+The file is written streamed (``np.savez`` into an atomic temp file: the arrays may be
+memory-mapped themselves) and read memory-mapped (:func:`stdloc.atomic.read_npz`): the
+keypoints, descriptors and points stay on disk and each query reads only the photos it
+matches. A version-1 file (no index) is read and its index built in memory.
 """
 
 from __future__ import annotations
 
-import io
+import dataclasses
 import json
+import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import faiss
 import numpy as np
 import torch
 
-from stdloc.atomic import atomic_write_bytes, npz_json_object, read_npz
+from stdloc.atomic import atomic_write, npz_json_object, read_npz
 from stdloc.cameras import Camera
+from stdloc.retrieval import (
+    VOCABULARY_SAMPLE_MAX,
+    VOCABULARY_SAMPLE_PER_PHOTO,
+    GlobalIndex,
+    build_global_index,
+    train_vocabulary,
+)
 
 __all__ = ["PHOTOS_NPZ", "PhotoDatabase", "PhotoFormatError", "load_photos", "save_photos"]
 
 PHOTOS_NPZ = "photos.npz"
 PHOTOS_FORMAT = "stdloc-photos"
-PHOTOS_VERSION = 1
+PHOTOS_VERSION = 2
 #: Keypoints per photo (the strongest) that retrieval by descriptors compares.
 RETRIEVAL_KEYPOINTS = 512
+#: Visual words of the retrieval index (:mod:`stdloc.retrieval`) of a version-1 file.
+DEFAULT_RETRIEVAL_WORDS = 32
 _KEYS = ("format", "version", "names", "sizes", "intrinsics", "w2c", "offsets", "keypoints",
          "descriptors", "points", "config")
+_INDEX_KEYS = ("vocabulary", "retrieval_index")
+#: Arrays of at least this many bytes are memory-mapped when a file is read.
+_MMAP_MIN_BYTES = 1 << 16
+
+logger = logging.getLogger(__name__)
 
 
 class PhotoFormatError(ValueError):
@@ -66,6 +90,7 @@ class PhotoDatabase:
     descriptors: np.ndarray
     points: np.ndarray
     config: dict[str, Any]
+    index: GlobalIndex | None = None
 
     def __len__(self) -> int:
         return len(self.names)
@@ -98,6 +123,9 @@ class PhotoDatabase:
         cos = np.clip(self.axes @ w2c[2, :3], -1.0, 1.0)
         cost = (np.linalg.norm(self.centers - center, axis=1) / max(extent, 1e-12)
                 + np.degrees(np.arccos(cos)) / 30.0)
+        if 0 < k < len(cost):  # the k smallest in O(F), ties broken by index as a stable sort
+            near = np.nonzero(cost <= np.partition(cost, k - 1)[k - 1])[0]
+            return near[np.argsort(cost[near], kind="stable")][:k]
         return np.argsort(cost, kind="stable")[:k]
 
     def camera(self, f: int) -> Camera:
@@ -112,16 +140,34 @@ class PhotoDatabase:
         return (self.keypoints[lo:hi].astype(np.float64),
                 torch.from_numpy(self.descriptors[lo:hi].astype(np.float32)))
 
-    @cached_property
-    def retrieval_descriptors(self) -> torch.Tensor:
-        """The first (strongest) :data:`RETRIEVAL_KEYPOINTS` descriptors of every photo,
-        zero-padded where a photo has fewer. # [F, R, D] float32"""
-        out = torch.zeros(len(self), RETRIEVAL_KEYPOINTS, self.descriptors.shape[1])
+    def retrieval_descriptors(self, f: int) -> torch.Tensor:
+        """Photo ``f``'s first (strongest) :data:`RETRIEVAL_KEYPOINTS` descriptors.
+        # [R', D] float32"""
+        lo = int(self.offsets[f])
+        hi = min(int(self.offsets[f + 1]), lo + RETRIEVAL_KEYPOINTS)
+        return torch.from_numpy(self.descriptors[lo:hi].astype(np.float32))
+
+    def photo_descriptors(self) -> Iterator[np.ndarray]:
+        """Every photo's descriptors in turn, read one photo at a time. # [K_f, D] float32"""
         for f in range(len(self)):
-            lo = int(self.offsets[f])
-            hi = min(int(self.offsets[f + 1]), lo + RETRIEVAL_KEYPOINTS)
-            out[f, :hi - lo] = torch.from_numpy(self.descriptors[lo:hi].astype(np.float32))
-        return out
+            yield np.asarray(self.descriptors[self.offsets[f]:self.offsets[f + 1]],
+                             dtype=np.float32)
+
+    def with_index(self, num_words: int, seed: int = 0) -> PhotoDatabase:
+        """This database with its retrieval index built (:mod:`stdloc.retrieval`): a
+        vocabulary of ``num_words`` words trained on up to
+        :data:`~stdloc.retrieval.VOCABULARY_SAMPLE_PER_PHOTO` strongest descriptors per
+        photo, one VLAD vector per photo."""
+        per_photo = max(1, min(VOCABULARY_SAMPLE_PER_PHOTO,
+                               VOCABULARY_SAMPLE_MAX // max(len(self), 1)))
+        sample = [np.asarray(self.descriptors[lo:min(hi, lo + per_photo)], dtype=np.float32)
+                  for lo, hi in zip(self.offsets[:-1], self.offsets[1:], strict=True)]
+        sample = np.concatenate(sample) if sample else np.zeros((0, 1), np.float32)
+        if len(sample) == 0:
+            return self
+        vocabulary = train_vocabulary(sample, num_words, seed)
+        index = build_global_index(self.photo_descriptors(), vocabulary)
+        return dataclasses.replace(self, index=index)
 
     @property
     def longest_edge(self) -> int:
@@ -130,18 +176,35 @@ class PhotoDatabase:
 
 
 def save_photos(db: PhotoDatabase, path: str | os.PathLike[str]) -> Path:
-    """Write ``photos.npz`` atomically."""
-    buf = io.BytesIO()
-    np.savez(buf, format=np.array(PHOTOS_FORMAT), version=np.array(PHOTOS_VERSION),
-             names=np.array(db.names, dtype=str), sizes=db.sizes.astype(np.int64),
-             intrinsics=db.intrinsics.astype(np.float64), w2c=db.w2c.astype(np.float64),
-             offsets=db.offsets.astype(np.int64), keypoints=db.keypoints.astype(np.float32),
-             descriptors=db.descriptors.astype(np.float16),
-             points=db.points.astype(np.float32),
-             config=np.array(json.dumps(db.config, sort_keys=True)))
-    path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    """Write ``photos.npz`` atomically and streamed (each array is copied in blocks, so
+    memory-mapped arrays are never read whole). A database without a retrieval index gets
+    one of :data:`DEFAULT_RETRIEVAL_WORDS` words."""
+    if db.index is None and len(db):
+        db = db.with_index(DEFAULT_RETRIEVAL_WORDS)
+    arrays: dict[str, Any] = {
+        "format": np.array(PHOTOS_FORMAT), "version": np.array(PHOTOS_VERSION),
+        "names": np.array(db.names, dtype=str), "sizes": db.sizes.astype(np.int64),
+        "intrinsics": db.intrinsics.astype(np.float64), "w2c": db.w2c.astype(np.float64),
+        "offsets": db.offsets.astype(np.int64),
+        "keypoints": _as_dtype(db.keypoints, np.float32),
+        "descriptors": _as_dtype(db.descriptors, np.float16),
+        "points": _as_dtype(db.points, np.float32),
+        "config": np.array(json.dumps(db.config, sort_keys=True))}
+    if db.index is not None:
+        arrays["vocabulary"] = db.index.vocabulary
+        arrays["retrieval_index"] = db.index.to_bytes()
+    else:  # no photos: an empty index
+        dim = db.descriptors.shape[1]
+        arrays["vocabulary"] = np.zeros((1, dim), np.float32)
+        arrays["retrieval_index"] = GlobalIndex(arrays["vocabulary"],
+                                                faiss.IndexFlatIP(dim)).to_bytes()
+    return atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def _as_dtype(array: np.ndarray, dtype: type) -> np.ndarray:
+    """``array`` itself when it has ``dtype`` (a memory map stays one), else a converted
+    copy."""
+    return array if array.dtype == dtype else array.astype(dtype)
 
 
 def _check_shape(path: Path, data: dict[str, np.ndarray], key: str,
@@ -166,16 +229,21 @@ def load_photos(path: str | os.PathLike[str], feature_dim: int | None = None) ->
             or an inconsistent shape (the message names the key and both shapes).
     """
     path = Path(path)
-    data = read_npz(path, PhotoFormatError, "run `stdloc map` to build the photos stage")
+    data = read_npz(path, PhotoFormatError, "run `stdloc map` to build the photos stage",
+                    mmap_min_bytes=_MMAP_MIN_BYTES)
     missing = [k for k in _KEYS if k not in data]
     if missing:
         raise PhotoFormatError(f"{path}: missing keys {missing}")
     if str(data["format"]) != PHOTOS_FORMAT:
         raise PhotoFormatError(f"{path}: key 'format': expected {PHOTOS_FORMAT!r}, got "
                                f"{str(data['format'])!r}")
-    if data["version"].shape != () or int(data["version"]) != PHOTOS_VERSION:
-        raise PhotoFormatError(f"{path}: key 'version': expected {PHOTOS_VERSION}, got "
+    if data["version"].shape != () or int(data["version"]) not in (1, PHOTOS_VERSION):
+        raise PhotoFormatError(f"{path}: key 'version': expected 1 or {PHOTOS_VERSION}, got "
                                f"{data['version'].tolist()!r}")
+    version = int(data["version"])
+    missing = [k for k in _INDEX_KEYS if k not in data] if version >= 2 else []
+    if missing:
+        raise PhotoFormatError(f"{path}: missing keys {missing}")
     n_photos = len(data["names"])
     n_points = len(data["keypoints"])
     for key, shape in (("sizes", (n_photos, 2)), ("intrinsics", (n_photos, 3, 3)),
@@ -188,6 +256,23 @@ def load_photos(path: str | os.PathLike[str], feature_dim: int | None = None) ->
         raise PhotoFormatError(f"{path}: key 'offsets': expected a non-decreasing sequence "
                                f"from 0 to {n_points} (the keypoints' count)")
     config = npz_json_object(data, path, "config", PhotoFormatError)
-    return PhotoDatabase([str(n) for n in data["names"]], data["sizes"], data["intrinsics"],
-                         data["w2c"], offsets, data["keypoints"], data["descriptors"],
-                         data["points"], config)
+    db = PhotoDatabase([str(n) for n in data["names"]], data["sizes"], data["intrinsics"],
+                       data["w2c"], offsets, data["keypoints"], data["descriptors"],
+                       data["points"], config)
+    if version == 1:
+        logger.info("%s: a version-1 photo file without a retrieval index; building it in "
+                    "memory (rebuild the photos stage to store it)", path)
+        return db.with_index(DEFAULT_RETRIEVAL_WORDS)
+    vocabulary = np.asarray(data["vocabulary"])
+    if vocabulary.ndim != 2 or vocabulary.shape[1] != data["descriptors"].shape[1]:
+        raise PhotoFormatError(f"{path}: key 'vocabulary': expected shape (*, "
+                               f"{data['descriptors'].shape[1]}), got {vocabulary.shape}")
+    try:
+        index = GlobalIndex.from_bytes(vocabulary, np.asarray(data["retrieval_index"]))
+    except (RuntimeError, ValueError) as err:
+        raise PhotoFormatError(f"{path}: key 'retrieval_index': not a readable index "
+                               f"({err})") from err
+    if len(index) != n_photos:
+        raise PhotoFormatError(f"{path}: key 'retrieval_index': expected {n_photos} photos, "
+                               f"got {len(index)}")
+    return dataclasses.replace(db, index=index)

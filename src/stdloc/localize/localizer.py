@@ -310,6 +310,19 @@ class Localizer:
         self.camera_extent = camera_extent
 
     @property
+    def sparse_config(self) -> SparseConfig:
+        """The sparse stage's settings: ``config.sparse``, with the photo refinement's RANSAC
+        budget (:attr:`PhotoConfig.sparse_max_iterations`) where that runs."""
+        pcfg = self.config.photos
+        budget = None if pcfg is None else pcfg.sparse_max_iterations
+        if budget is None or self.photos is None or len(self.photos) == 0:
+            return self.config.sparse
+        ransac = self.config.sparse.ransac
+        return dataclasses.replace(self.config.sparse, ransac=dataclasses.replace(
+            ransac, max_iterations=min(ransac.max_iterations, budget),
+            min_iterations=min(ransac.min_iterations, budget)))
+
+    @property
     def feature_dim(self) -> int:
         """The dimension of the map's rendered features (the extractor's): the decoder's
         output on a low-dimensional map rendered as such."""
@@ -353,8 +366,11 @@ class Localizer:
             logger.info("%s: the map's images were preprocessed with %s; queries will be too",
                         map_dir, ", ".join(preprocess))
         photos = None
-        if loaded.stage("photos") is not None:
+        if config.photos is not None and loaded.stage("photos") is not None:
             photos = load_photos(map_dir / loaded.stage("photos")["file"], loaded.feature_dim)
+        elif config.photos is not None:
+            logger.info("%s: the map has no photos stage, so queries run the paper's "
+                        "sparse-to-dense pipeline alone (`stdloc map` adds the stage)", map_dir)
         extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
         decoder = loaded.stage("gaussians").get("feature_decoder")
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
@@ -546,7 +562,7 @@ class Localizer:
             check_stop(should_stop, "the sparse stage")
             sparse = localize_sparse(desc, self.extractor.stride, cam_s,
                                      self._landmark_features, self.landmarks.positions,
-                                     self.config.sparse, detector=self.detector,
+                                     self.sparse_config, detector=self.detector,
                                      score_map=scores, keypoint_mask=textured)
             timing.update(sparse.timing_ms)
             if sparse.success:

@@ -9,9 +9,12 @@ as MeshLoc (Panek et al., ECCV 2022) does with a mesh's renders and real images:
    centre distance over the map's camera extent, plus the viewing directions' angle over
    30 deg). The pose comes from the sparse or dense stage, so no global descriptor is needed.
    When that fails (or there is no pose: the sparse stage failed), **retrieval by
-   descriptors** ranks every photo by its mutual nearest neighbours with the query among the
-   strongest :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of each (as the SIFT + PnP
-   baseline ranks its mapping images), and the refinement runs again from the best ones.
+   descriptors** takes the ``retrieval_shortlist`` photos nearest the query in the map's
+   retrieval index (one VLAD vector per photo, :mod:`stdloc.retrieval`), ranks them by their
+   mutual nearest neighbours with the query among the strongest
+   :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of each (as the SIFT + PnP baseline
+   ranks its mapping images), and the refinement runs again from the best ones. Its cost does
+   not grow with the number of photos.
 2. **Matching**: the query's keypoints (:func:`stdloc.features.keypoints.detect_and_describe`
    at the photos' resolution) with each photo's (cached at mapping time, :mod:`stdloc.photodb`),
    mutual nearest neighbours with cosine similarity above ``min_similarity``.
@@ -39,13 +42,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import triangulate_observations
-from stdloc.localize.matching import batched_mutual_nearest_neighbours, mutual_nearest_neighbours
+from stdloc.localize.matching import mutual_nearest_neighbours
 from stdloc.localize.pnp import (
     PoseEstimate,
     RansacConfig,
@@ -87,6 +89,14 @@ class PhotoConfig(ConfigDict):
         descriptor_retrieval: when retrieval by pose fails, retry from the photos that share
             the most matches with the query (on temple-ring this recovers a query whose
             sparse pose came from the far side of the near-symmetric temple).
+        retrieval_shortlist: photos the retrieval index proposes for retrieval by
+            descriptors; their matches with the query rank them.
+        sparse_max_iterations: with the photo refinement on, the sparse stage's RANSAC stops
+            after this many iterations (None: its own ``max_iterations``, the paper's
+            100,000). The paper's budget is for a sparse pose that stays; here the photos
+            refine it, and a sparse failure still gets the photos retrieved by descriptors.
+            A query that matches nothing (noise, another place) ran the full budget: 1.5 s
+            of the demo room's 2 s noise query.
     """
 
     num_photos: int = 5
@@ -99,6 +109,8 @@ class PhotoConfig(ConfigDict):
     min_inlier_ratio: float = 0.25
     use_tracks: bool = True
     descriptor_retrieval: bool = True
+    retrieval_shortlist: int = 20
+    sparse_max_iterations: int | None = 10_000
 
     def __post_init__(self) -> None:
         checks = {"num_photos": self.num_photos >= 1,
@@ -107,7 +119,10 @@ class PhotoConfig(ConfigDict):
                   "nms_radius": self.nms_radius >= 0,
                   "min_views": 2 <= self.min_views <= max(2, self.num_photos),
                   "max_triangulation_error_px": self.max_triangulation_error_px > 0,
-                  "min_inlier_ratio": 0.0 <= self.min_inlier_ratio <= 1.0}
+                  "min_inlier_ratio": 0.0 <= self.min_inlier_ratio <= 1.0,
+                  "retrieval_shortlist": self.retrieval_shortlist >= 1,
+                  "sparse_max_iterations": (self.sparse_max_iterations is None
+                                            or self.sparse_max_iterations >= 1)}
         bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(f"invalid PhotoConfig values: {', '.join(bad)}")
@@ -158,15 +173,23 @@ class PhotoResult:
 
 
 def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
-                    min_similarity: float) -> np.ndarray:
-    """Indices of the ``k`` photos with the most mutual nearest neighbours among the strongest
-    :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of the query and each photo, most
-    first. # [k']"""
+                    min_similarity: float, shortlist: int) -> np.ndarray:
+    """Indices of ``k`` photos that see the query, most likely first: the ``shortlist``
+    nearest in the retrieval index (:mod:`stdloc.retrieval`), ranked by their mutual nearest
+    neighbours with the query among the strongest :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS`
+    keypoints of each. Cost is flat in the number of photos (a database without an index,
+    built by hand, ranks every photo). # [k']"""
+    if db.index is None:
+        candidates = np.arange(len(db))
+    else:
+        candidates, _ = db.index.search(query.descriptors.numpy(), max(shortlist, k))
     q = query.descriptors[:RETRIEVAL_KEYPOINTS]  # [R, D]
-    scores = torch.einsum("rd,fsd->frs", q, db.retrieval_descriptors)  # [F, R, S]
-    batch, _, _ = batched_mutual_nearest_neighbours(scores, min_similarity)
-    counts = np.bincount(batch.numpy(), minlength=len(db))
-    return np.argsort(-counts, kind="stable")[:k]
+    counts = np.zeros(len(candidates), dtype=np.int64)
+    for i, f in enumerate(candidates):
+        desc = db.retrieval_descriptors(int(f))
+        if len(desc) and len(q):
+            counts[i] = len(mutual_nearest_neighbours(q @ desc.T, min_similarity)[0])
+    return candidates[np.argsort(-counts, kind="stable")[:k]]
 
 
 def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
@@ -245,7 +268,8 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
         photos = db.nearest(np.asarray(w2c, dtype=np.float64), config.num_photos, extent)
         result = _refine_from(db, query, camera, photos, config, "pose")
     if config.descriptor_retrieval and (result is None or not result.success):
-        photos = retrieve_photos(db, query, config.num_photos, config.min_similarity)
+        photos = retrieve_photos(db, query, config.num_photos, config.min_similarity,
+                                 config.retrieval_shortlist)
         retry = _refine_from(db, query, camera, photos, config, "descriptors")
         if result is None or retry.success:
             result = retry

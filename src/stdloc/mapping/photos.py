@@ -10,7 +10,9 @@ so it can be added to a finished map (``stdloc map`` resumes at the missing stag
 **Tracks**: each photo is matched with its ``track_photos`` nearest photos (mutual nearest
 neighbours above ``min_similarity``, within ``max_track_error_px`` of the epipolar lines the
 known poses predict); the matches are joined into tracks (connected
-components; a track holding two keypoints of one photo is dropped), and every track is
+components; a component holding two keypoints of one photo is dropped, or with
+``split_tracks`` split: its matches joined again strongest first, skipping any that would
+join two keypoints of one photo), and every track is
 triangulated from its photos' known poses (linear DLT) and kept when it reprojects within
 ``max_track_error_px`` in each photo and its rays span at least ``min_track_angle_deg``. A
 query keypoint matched with a tracked keypoint then has its 3D point without needing a second
@@ -21,9 +23,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,11 +45,11 @@ from stdloc.features.keypoints import detect_and_describe
 from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
 from stdloc.localize.matching import mutual_nearest_neighbours
-from stdloc.photodb import PhotoDatabase
+from stdloc.mapping.sift import epipolar_distances
+from stdloc.photodb import PhotoDatabase, load_photos, save_photos
 from stdloc.tensor_ops import resize_image
 
-__all__ = ["PhotoStageConfig", "build_photos", "epipolar_distance", "photo_side",
-           "triangulate_tracks"]
+__all__ = ["PhotoStageConfig", "build_photos", "photo_side", "triangulate_tracks"]
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +76,14 @@ class PhotoStageConfig(ConfigDict):
         min_similarity: cosine similarity of a track's matches.
         max_track_error_px: a track's largest reprojection error in any of its photos.
         min_track_angle_deg: the smallest largest angle between a track's rays.
+        retrieval_words: visual words of the photos' retrieval index (:mod:`stdloc.retrieval`;
+            its vectors have ``retrieval_words * D`` dimensions).
+        split_tracks: split a component that holds two keypoints of one photo (its matches
+            joined again strongest first, skipping those that would join two keypoints of
+            one photo) instead of dropping it. Off by default: the split tracks made the
+            final poses worse on 6 of temple-ring's 9 queries (median 0.333 against 0.279
+            mm) and 12 of the demo room's 20 (docs/tuning.md), although such components hold
+            8-20 % of the tracked keypoints.
     """
 
     enabled: bool = True
@@ -82,16 +95,19 @@ class PhotoStageConfig(ConfigDict):
     min_similarity: float = 0.75
     max_track_error_px: float = 1.0
     min_track_angle_deg: float = 1.5
+    retrieval_words: int = 32
+    split_tracks: bool = False
 
     def __post_init__(self) -> None:
         if (self.longest_edge < 16 or self.upsample_below < 0 or self.max_keypoints < 8
                 or self.nms_radius < 0 or self.track_photos < 0
-                or self.max_track_error_px <= 0):
+                or self.max_track_error_px <= 0 or self.retrieval_words < 1):
             raise ValueError(f"invalid PhotoStageConfig: longest_edge={self.longest_edge} "
                              f"(>= 16), upsample_below={self.upsample_below} (>= 0), "
                              f"max_keypoints={self.max_keypoints} (>= 8), nms_radius="
                              f"{self.nms_radius} (>= 0), track_photos={self.track_photos} "
-                             f"(>= 0), max_track_error_px={self.max_track_error_px} (> 0)")
+                             f"(>= 0), max_track_error_px={self.max_track_error_px} (> 0), "
+                             f"retrieval_words={self.retrieval_words} (>= 1)")
 
 
 def photo_side(native: int, config: PhotoStageConfig) -> int:
@@ -112,138 +128,264 @@ def _photo(frame: Frame, config: PhotoStageConfig) -> tuple[torch.Tensor, Any]:
     return resize_image(image, cam.width, cam.height), cam
 
 
-def epipolar_distance(db: PhotoDatabase, f: int, g: int, xf: np.ndarray,
-                      xg: np.ndarray) -> np.ndarray:
-    """Symmetric distance in pixels of matched points ``xf`` # [M, 2] (photo ``f``) and ``xg``
-    # [M, 2] (photo ``g``) from the epipolar lines the photos' known poses predict. # [M]"""
-    rel = db.w2c[g] @ np.linalg.inv(db.w2c[f])  # f's camera -> g's camera
-    t = rel[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    fundamental = np.linalg.inv(db.intrinsics[g]).T @ tx @ rel[:3, :3] @ np.linalg.inv(
-        db.intrinsics[f])
-    hf = np.concatenate([xf, np.ones((len(xf), 1))], axis=1)
-    hg = np.concatenate([xg, np.ones((len(xg), 1))], axis=1)
-    line_g = hf @ fundamental.T  # lines in g  [M, 3]
-    line_f = hg @ fundamental  # lines in f
-    residual = np.abs((hg * line_g).sum(1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.maximum(residual / np.linalg.norm(line_g[:, :2], axis=1).clip(1e-12),
-                          residual / np.linalg.norm(line_f[:, :2], axis=1).clip(1e-12))
-
-
 def _pair_matches(db: PhotoDatabase, config: PhotoStageConfig, extent: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Matches of every photo with its ``track_photos`` nearest, as global keypoint indices
-    ``(a # [E], b # [E])`` (each unordered pair of photos matched once)."""
+    ``(a # [E], b # [E])`` with their cosine similarities ``# [E] float32`` (each unordered
+    pair of photos matched once; the descriptors of two photos are read at a time)."""
     pairs = set()
     for f in range(len(db)):
         for g in db.nearest(db.w2c[f], config.track_photos + 1, extent):
             if int(g) != f:
                 pairs.add((min(f, int(g)), max(f, int(g))))
-    a, b = [], []
-    for f, g in sorted(pairs):
+    index = np.int32 if db.offsets[-1] < np.iinfo(np.int32).max else np.int64
+    # one score buffer for every pair: a fresh [K, K] block per pair let glibc's dynamic
+    # mmap threshold move the blocks into the heap, which then grew to 6-12 GB at 1,000
+    # photos (docs/tuning.md, "Thousands of photos on one machine")
+    most = int(np.diff(db.offsets).max()) if len(db) else 0
+    buffer = torch.empty(most * most)
+    a, b, sim = [], [], []
+    for f, g in tqdm(sorted(pairs), desc="photo pairs", unit="pair", disable=None,
+                     leave=False):
         (xa, da), (xg, dg) = db.photo(f), db.photo(g)
         if len(da) == 0 or len(dg) == 0:
             continue
-        ia, ib = mutual_nearest_neighbours(da @ dg.T, config.min_similarity)
+        scores = torch.mm(da, dg.T, out=buffer[:len(da) * len(dg)].view(len(da), len(dg)))
+        ia, ib = mutual_nearest_neighbours(scores, config.min_similarity)
         ia, ib = ia.numpy(), ib.numpy()
-        near = epipolar_distance(db, f, g, xa[ia], xg[ib]) < config.max_track_error_px
-        a.append(ia[near] + db.offsets[f])
-        b.append(ib[near] + db.offsets[g])
-    empty = np.zeros(0, dtype=np.int64)
-    return (np.concatenate(a) if a else empty), (np.concatenate(b) if b else empty)
+        near = epipolar_distances(db.camera(f), db.camera(g), xa[ia],
+                                  xg[ib]) < config.max_track_error_px
+        ia, ib = ia[near], ib[near]
+        a.append((ia + db.offsets[f]).astype(index))
+        b.append((ib + db.offsets[g]).astype(index))
+        sim.append((da[ia] * dg[ib]).sum(1).numpy())
+    if not a:
+        return np.zeros(0, index), np.zeros(0, index), np.zeros(0, np.float32)
+    return np.concatenate(a), np.concatenate(b), np.concatenate(sim)
 
 
-def triangulate_tracks(db: PhotoDatabase, config: PhotoStageConfig, extent: float
-                       ) -> tuple[np.ndarray, dict[str, Any]]:
+def _conflicted(labels: np.ndarray, photo: np.ndarray) -> np.ndarray:
+    """Which components of ``labels`` # [N] hold two keypoints of one photo (``photo``
+    # [N]). # [max(labels) + 1] bool"""
+    n_labels = int(labels.max()) + 1 if len(labels) else 0
+    span = int(photo.max()) + 1 if len(photo) else 1
+    per_label = np.bincount(np.unique(labels.astype(np.int64) * span + photo) // span,
+                            minlength=n_labels)
+    return np.bincount(labels, minlength=n_labels) > per_label
+
+
+def _drop_conflicts(labels: np.ndarray, photo: np.ndarray) -> np.ndarray:
+    """``labels`` # [N] with the keypoints of the components that hold two keypoints of one
+    photo made singletons (no track). # [N]"""
+    conflicted = _conflicted(labels, photo)
+    out = labels.astype(np.int64).copy()
+    bad = np.nonzero(conflicted[labels])[0]
+    out[bad] = len(conflicted) + np.arange(len(bad))
+    return out
+
+
+def _split_tracks(labels: np.ndarray, photo: np.ndarray, a: np.ndarray, b: np.ndarray,
+                  sim: np.ndarray) -> np.ndarray:
+    """Split the components that hold two keypoints of one photo (``labels`` # [N] from the
+    match graph ``a``-``b`` # [E]): their matches are joined again strongest first, and a
+    match that would put two keypoints of one photo into one track is skipped. Returns the
+    new labels. # [N]"""
+    conflicted = _conflicted(labels, photo)
+    n_labels = len(conflicted)
+    if not conflicted.any():
+        return labels
+    edges = np.nonzero(conflicted[labels[a]])[0]
+    edges = edges[np.argsort(-sim[edges], kind="stable")]
+    nodes, local = np.unique(np.concatenate([a[edges], b[edges]]), return_inverse=True)
+    ua, ub = local[:len(edges)].tolist(), local[len(edges):].tolist()
+    parent = list(range(len(nodes)))
+    members: list[set[int]] = [{int(p)} for p in photo[nodes]]
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for u, v in zip(ua, ub, strict=True):
+        ru, rv = find(u), find(v)
+        if ru == rv or not members[ru].isdisjoint(members[rv]):
+            continue
+        if len(members[ru]) < len(members[rv]):
+            ru, rv = rv, ru
+        parent[rv] = ru
+        members[ru] |= members[rv]
+        members[rv] = set()
+    roots = np.array([find(x) for x in range(len(nodes))], dtype=np.int64)
+    out = labels.astype(np.int64).copy()
+    out[nodes] = n_labels + roots
+    return out
+
+
+#: Observations per triangulation batch (bounds the batch's temporaries: about 1 KB each).
+_TRACK_BATCH = 1 << 16
+
+
+def _triangulate_group(db: PhotoDatabase, members: np.ndarray, config: PhotoStageConfig,
+                       points: np.ndarray) -> int:
+    """Triangulate tracks of one length ``L`` (``members`` # [M, L] global keypoint indices)
+    into ``points`` # [N, 3] in place, in batches; returns the tracks kept."""
+    photo = np.searchsorted(db.offsets, members, side="right") - 1  # [M, L]
+    length = members.shape[1]
+    batch = max(1, min(_TRACK_BATCH // length, (_TRACK_BATCH * 4) // (length * length)))
+    projections, centers = db.projections(), db.centers
+    kept = 0
+    for lo in range(0, len(members), batch):
+        m, p = members[lo:lo + batch], photo[lo:lo + batch]
+        X, ok = triangulate_observations(projections[p], db.keypoints[m].astype(np.float64),
+                                         np.ones(m.shape, dtype=bool),
+                                         config.max_track_error_px)
+        rays = X[:, None, :] - centers[p]  # [m, L, 3]
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True).clip(1e-12)
+        cos = np.einsum("mvi,mwi->mvw", rays, rays).clip(-1.0, 1.0).min((1, 2))
+        ok &= np.degrees(np.arccos(cos)) >= config.min_track_angle_deg
+        points[m[ok]] = X[ok, None, :].astype(np.float32)
+        kept += int(ok.sum())
+    return kept
+
+
+def triangulate_tracks(db: PhotoDatabase, config: PhotoStageConfig, extent: float,
+                       out: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Each keypoint's 3D point from the tracks (module docstring); NaN where none.
+
+    Tracks are grouped by their length, so none is padded to the longest, and triangulated
+    in batches: time and memory grow with the keypoints and matches, not with the longest
+    track.
+
+    Args:
+        out: where to write the points (e.g. a file-backed memory map) # [N, 3] float32;
+            None: a new array.
 
     Returns:
         ``(points # [N, 3] float32, metrics)``.
     """
-    n = len(db.keypoints)
-    points = np.full((n, 3), np.nan, dtype=np.float32)
+    n = int(db.offsets[-1])
+    points = np.empty((n, 3), dtype=np.float32) if out is None else out
+    points[:] = np.nan
     if config.track_photos == 0 or len(db) < 2:
         return points, {"num_tracks": 0, "num_tracked_keypoints": 0}
-    a, b = _pair_matches(db, config, extent)
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    a, b, sim = _pair_matches(db, config, extent)
+    graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
-    photo = db.photo_of_keypoint
+    del graph
+    photo = np.searchsorted(db.offsets, np.arange(n), side="right") - 1
+    if config.split_tracks:
+        labels = _split_tracks(labels, photo, a, b, sim)
+    else:
+        labels = _drop_conflicts(labels, photo)
+    num_matches = len(a)
+    del a, b, sim
+    _, labels = np.unique(labels, return_inverse=True)
     size = np.bincount(labels)
     nodes = np.nonzero(size[labels] >= 2)[0]
-    order = nodes[np.argsort(labels[nodes], kind="stable")]
-    track, start, length = np.unique(labels[order], return_index=True, return_counts=True)
-    # photos per track: a track with two keypoints of one photo is dropped
-    seen = np.unique(labels[order].astype(np.int64) * len(db) + photo[order]) // len(db)
-    keep = np.bincount(seen, minlength=size.size)[track] == length
-    track, start, length = track[keep], start[keep], length[keep]
-    if len(track) == 0:
-        return points, {"num_tracks": 0, "num_tracked_keypoints": 0}
-    views = int(length.max())
-    slot = np.arange(views)[None, :]
-    valid = slot < length[:, None]  # [M, V]
-    members = order[np.minimum(start[:, None] + slot, len(order) - 1)]  # [M, V]
-    proj = db.projections()[photo[members]]  # [M, V, 3, 4]
-    xy = db.keypoints[members].astype(np.float64)
-    X, ok = triangulate_observations(proj, xy, valid, config.max_track_error_px)
-    rays = X[:, None, :] - db.centers[photo[members]]  # [M, V, 3]
-    rays /= np.linalg.norm(rays, axis=2, keepdims=True).clip(1e-12)
-    cos = np.einsum("mvi,mwi->mvw", rays, rays)
-    pair_valid = valid[:, :, None] & valid[:, None, :]
-    widest = np.degrees(np.arccos(np.where(pair_valid, cos, 1.0).clip(-1.0, 1.0).min((1, 2))))
-    ok &= widest >= config.min_track_angle_deg
-    for v in range(views):
-        rows = ok & valid[:, v]
-        points[members[rows, v]] = X[rows].astype(np.float32)
-    return points, {"num_tracks": int(ok.sum()),
+    order = nodes[np.argsort(labels[nodes], kind="stable")]  # tracks' keypoints, by track
+    _, start, length = np.unique(labels[order], return_index=True, return_counts=True)
+    kept, longest = 0, int(length.max()) if len(length) else 0
+    for size_l in np.unique(length):
+        first = start[length == size_l]
+        kept += _triangulate_group(db, order[first[:, None] + np.arange(size_l)], config,
+                                   points)
+    return points, {"num_tracks": kept,
                     "num_tracked_keypoints": int(np.isfinite(points[:, 0]).sum()),
-                    "num_pair_matches": int(len(a))}
+                    "num_pair_matches": int(num_matches), "longest_track": longest}
 
 
 def build_photos(frames: Sequence[Frame], extractor: DenseExtractor, config: PhotoStageConfig,
-                 progress: bool = True, extent: float = 1.0
+                 path: str | os.PathLike[str], progress: bool = True, extent: float = 1.0
                  ) -> tuple[PhotoDatabase, dict[str, Any]]:
-    """Keypoints, descriptors and tracks of every mapping frame.
+    """Keypoints, descriptors, tracks and the retrieval index of every mapping frame, written
+    to ``path`` (``photos.npz``, atomically).
+
+    Memory stays flat in the number of photos: each photo's keypoints and descriptors are
+    appended to scratch files beside ``path`` as they are computed, the tracks read the
+    descriptors of two photos at a time from there, and the file is written from them
+    streamed.
 
     Args:
+        path: the file to write.
         extent: the mapping cameras' extent (the scale of the nearest-photo distances).
 
     Returns:
-        ``(database, metrics)``: metrics hold the keypoints per photo, the tracks and the
-        seconds.
+        ``(database, metrics)``: the written database (memory-mapped) and the keypoints per
+        photo, the tracks and the seconds.
     """
     if not frames:
         raise ValueError("photos stage: no mapping frames")
     t0 = time.perf_counter()
-    names, sizes, Ks, w2cs, offsets, points, descs = [], [], [], [], [0], [], []
-    for frame in tqdm(frames, desc="photos", disable=not progress, leave=False):
-        image, cam = _photo(frame, config)
-        mask = None
-        if frame.mask_path is not None:
-            mask = load_mask(frame, (cam.width, cam.height)).numpy()
-        feats = detect_and_describe(extractor, image, config.max_keypoints, config.nms_radius,
-                                    mask)
-        names.append(frame.name)
-        sizes.append((cam.width, cam.height))
-        Ks.append(cam.K)
-        w2cs.append(cam.w2c)
-        points.append(feats.xy.astype(np.float32))
-        descs.append(feats.descriptors.numpy().astype(np.float16))
-        offsets.append(offsets[-1] + len(feats))
-    db = PhotoDatabase(names, np.array(sizes, dtype=np.int64).reshape(-1, 2),
-                       np.array(Ks, dtype=np.float64).reshape(-1, 3, 3),
-                       np.array(w2cs, dtype=np.float64).reshape(-1, 4, 4),
-                       np.array(offsets, dtype=np.int64),
-                       np.concatenate(points), np.concatenate(descs),
-                       np.zeros((0, 3), np.float32), config.to_dict())
-    tracked, track_metrics = triangulate_tracks(db, config, extent)
-    db = dataclasses.replace(db, points=tracked)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".photos-", dir=path.parent) as scratch:
+        db = _extract_photos(frames, extractor, config, Path(scratch), progress)
+        t1 = time.perf_counter()
+        tracked, track_metrics = triangulate_tracks(
+            db, config, extent, out=_scratch_array(Path(scratch) / "points.f32", np.float32,
+                                                   (int(db.offsets[-1]), 3)))
+        t2 = time.perf_counter()
+        db = dataclasses.replace(db, points=tracked).with_index(config.retrieval_words)
+        save_photos(db, path)
+        del db, tracked
+    db = load_photos(path)
     counts = np.diff(db.offsets)
     seconds = time.perf_counter() - t0
-    logger.info("photos: %d photos at up to %d px, %.0f keypoints each (median), %d tracks, "
-                "%.1f s", len(db), db.longest_edge,
-                float(np.median(counts)) if len(counts) else 0.0, track_metrics["num_tracks"],
-                seconds)
+    logger.info("photos: %d photos at up to %d px, %.0f keypoints each (median), %d tracks "
+                "(longest %d photos), %.1f s (keypoints %.1f s, tracks %.1f s)", len(db),
+                db.longest_edge, float(np.median(counts)), track_metrics["num_tracks"],
+                track_metrics.get("longest_track", 0), seconds, t1 - t0, t2 - t1)
     return db, {**track_metrics, "num_photos": len(db), "num_keypoints": int(db.offsets[-1]),
-                "median_keypoints": float(np.median(counts)) if len(counts) else 0.0,
-                "longest_edge": db.longest_edge, "seconds": seconds}
+                "median_keypoints": float(np.median(counts)),
+                "longest_edge": db.longest_edge, "seconds": seconds,
+                "keypoint_seconds": t1 - t0, "track_seconds": t2 - t1}
+
+
+def _extract_photos(frames: Sequence[Frame], extractor: DenseExtractor,
+                    config: PhotoStageConfig, scratch: Path, progress: bool) -> PhotoDatabase:
+    """Every frame's keypoints and descriptors, appended to raw files in ``scratch`` and
+    returned memory-mapped from there (no points, no index)."""
+    names, sizes, Ks, w2cs, offsets = [], [], [], [], [0]
+    dim = 0
+    with open(scratch / "keypoints.f32", "wb") as kp_file, \
+            open(scratch / "descriptors.f16", "wb") as desc_file:
+        for frame in tqdm(frames, desc="photos", disable=not progress, leave=False):
+            image, cam = _photo(frame, config)
+            mask = None
+            if frame.mask_path is not None:
+                mask = load_mask(frame, (cam.width, cam.height)).numpy()
+            feats = detect_and_describe(extractor, image, config.max_keypoints,
+                                        config.nms_radius, mask)
+            names.append(frame.name)
+            sizes.append((cam.width, cam.height))
+            Ks.append(cam.K)
+            w2cs.append(cam.w2c)
+            kp_file.write(np.ascontiguousarray(feats.xy, dtype=np.float32).tobytes())
+            desc = feats.descriptors.numpy().astype(np.float16)
+            dim = desc.shape[1]
+            desc_file.write(np.ascontiguousarray(desc).tobytes())
+            offsets.append(offsets[-1] + len(feats))
+    n = offsets[-1]
+    return PhotoDatabase(names, np.array(sizes, dtype=np.int64).reshape(-1, 2),
+                         np.array(Ks, dtype=np.float64).reshape(-1, 3, 3),
+                         np.array(w2cs, dtype=np.float64).reshape(-1, 4, 4),
+                         np.array(offsets, dtype=np.int64),
+                         _raw_map(scratch / "keypoints.f32", np.float32, (n, 2)),
+                         _raw_map(scratch / "descriptors.f16", np.float16, (n, dim)),
+                         np.zeros((0, 3), np.float32), config.to_dict())
+
+
+def _scratch_array(path: Path, dtype: type, shape: tuple[int, int]) -> np.ndarray:
+    """A writable file-backed array (an in-memory one for no rows)."""
+    if shape[0] == 0:
+        return np.zeros(shape, dtype=dtype)
+    return np.memmap(path, dtype=dtype, mode="w+", shape=shape)
+
+
+def _raw_map(path: Path, dtype: type, shape: tuple[int, int]) -> np.ndarray:
+    """A raw file as a read-only array (an empty array for no rows: mmap cannot map 0
+    bytes)."""
+    if shape[0] == 0:
+        return np.zeros(shape, dtype=dtype)
+    return np.memmap(path, dtype=dtype, mode="r", shape=shape)

@@ -64,7 +64,7 @@ from stdloc.mapping.strategy import DensificationStrategy
 from stdloc.mapping.train import train_gaussians
 from stdloc.mapping.train_detector import DetectorTrainConfig, detector_targets, train_detector
 from stdloc.mapping.views import compute_feature_targets, load_views, target_sizes
-from stdloc.photodb import PHOTOS_NPZ, save_photos
+from stdloc.photodb import PHOTOS_NPZ
 
 __all__ = ["LANDMARKS_NPZ", "DETECTOR_PT", "MAP_PRESETS", "MAP_TABLE_KEYS", "MapConfig", "STAGES",
            "build_map", "map_config_from_table",
@@ -323,8 +323,8 @@ def _photos_stage(scene: Scene, map_dir: Path, config: PhotoStageConfig, progres
         return
     extractor = create_extractor(loaded.extractor_name, device=device)
     extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
-    db, metrics = build_photos(scene.split("train"), extractor, config, progress, extent)
-    path = save_photos(db, map_dir / PHOTOS_NPZ)
+    path = map_dir / PHOTOS_NPZ
+    _, metrics = build_photos(scene.split("train"), extractor, config, path, progress, extent)
     update_stage(map_dir, "photos", {"status": STAGE_COMPLETE, "file": PHOTOS_NPZ,
                                      "sha256": file_sha256(path), "config": cfg,
                                      "metrics": metrics, "finished_at": _now()})

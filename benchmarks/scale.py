@@ -1,0 +1,239 @@
+"""Mapping and localization cost as the number of mapping views grows (Linux: reads /proc).
+
+For each view count (default 200, 1,000 and 2,000) the synthetic room is generated at 320x240
+with 10 queries (under ``--work``, reused) and mapped in a fresh child process with
+``stdloc map DATA MAP --longest-edge 320 --set steps=100 --set coarse_until=0 --set
+densify_until=50`` (a short Gaussian training, so the run stays short while every view is
+loaded, extracted, scored and described). A thread in the child samples its resident memory
+every 20 ms and closes a stage's window when the stage's record appears in ``map.json``, so
+each stage gets its own wall time and peak RSS (the Gaussian stage's includes the feature
+targets it computes first). RSS counts the pages of memory-mapped files that were read (the
+photos stage's scratch files, ``photos.npz``), which the kernel drops under memory pressure;
+the anonymous part (``RssAnon``) is what the process itself holds.
+
+A second child loads the map (``Localizer.from_map``: its RSS after loading) and localizes
+three real queries and one uniform-noise image of the same size, each after a warm-up query,
+with the kernel's peak-RSS counter reset before each (``/proc/self/clear_refs``): per-query ms
+and the peak RSS above the RSS before the query.
+
+    python benchmarks/scale.py --work outputs/scale --json outputs/scale.json
+    python benchmarks/scale.py --views 200 --pythonpath OLD_CHECKOUT/src   # an older tree
+    python benchmarks/scale.py --views 1000 2000 --photos-only   # only the photos stage again
+
+Prints one table row per view count and writes the rows as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+MAP_CHILD = r"""
+import json, sys, threading, time
+from pathlib import Path
+
+def rss():
+    out = {}
+    for line in open("/proc/self/status"):
+        key = line.split(":")[0]
+        if key in ("VmRSS", "RssAnon"):
+            out[key] = int(line.split()[1]) * 1024
+    return out["VmRSS"], out["RssAnon"]
+
+data, out, *args = sys.argv[1:]
+windows, done = [], threading.Event()
+
+def sample():
+    def complete():
+        try:
+            stages = json.loads((Path(out) / "map.json").read_text()).get("stages", {})
+        except (OSError, ValueError):
+            return set()
+        return {k for k, v in stages.items() if v.get("status") == "complete"}
+
+    start, peak, anon, seen = time.perf_counter(), 0, 0, complete()
+    while not done.is_set():
+        now_rss, now_anon = rss()
+        peak, anon = max(peak, now_rss), max(anon, now_anon)
+        for name in sorted(complete() - seen):
+            seen.add(name)
+            now = time.perf_counter()
+            windows.append({"stage": name, "wall_s": now - start, "peak_rss": peak,
+                            "peak_anon": anon})
+            start, (peak, anon) = now, rss()
+        time.sleep(0.02)
+
+thread = threading.Thread(target=sample, daemon=True)
+thread.start()
+from stdloc.cli import main
+t0 = time.perf_counter()
+code = main(["map", data, out, *args])
+wall = time.perf_counter() - t0
+time.sleep(0.1)
+done.set()
+thread.join()
+import resource
+print(json.dumps({"code": code, "wall_s": wall, "windows": windows,
+                  "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+"""
+
+QUERY_CHILD = r"""
+import json, sys, time
+import numpy as np
+
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) * 1024
+
+def reset_peak():
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+map_dir, data = sys.argv[1:3]
+from stdloc.data import load_dataset
+from stdloc.localize import Localizer
+base = status("VmRSS")
+loc = Localizer.from_map(map_dir)
+loaded = status("VmRSS")
+queries = load_dataset(data).split("test")
+loc.localize(queries[0].image_path, queries[0].camera)  # warm-up
+rows = []
+noise = np.random.default_rng(0).integers(0, 256, (queries[0].camera.height,
+                                                   queries[0].camera.width, 3), dtype=np.uint8)
+for name, image, cam in [("real", q.image_path, q.camera) for q in queries[1:4]] + [
+        ("noise", noise, queries[0].camera)]:
+    before = status("VmRSS")
+    reset_peak()
+    t0 = time.perf_counter()
+    result = loc.localize(image, cam)
+    ms = 1e3 * (time.perf_counter() - t0)
+    rows.append({"kind": name, "ms": ms, "success": result.success,
+                 "extra_peak_rss": status("VmHWM") - before})
+print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": rows}))
+"""
+
+MAP_ARGS = ["--longest-edge", "320", "--set", "steps=100", "--set", "coarse_until=0",
+            "--set", "densify_until=50", "--no-progress"]
+
+
+def _dataset(work: Path, num_views: int, rooms: tuple[int, int] = (1, 1)) -> Path:
+    from stdloc.data.synthetic import SyntheticConfig, generate
+
+    if rooms == (1, 1):
+        return generate(work / f"room_{num_views}",
+                        SyntheticConfig(width=320, height=240, num_train=num_views,
+                                        num_test=10))
+    return generate(work / f"building_{rooms[0]}x{rooms[1]}_{num_views}",
+                    SyntheticConfig(width=320, height=240, num_train=num_views,
+                                    num_test=10 * rooms[0] * rooms[1], rooms=rooms))
+
+
+def _child(code: str, args: list[str], pythonpath: str | None) -> dict[str, Any]:
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = os.pathsep.join([pythonpath, env.get("PYTHONPATH", "")])
+    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          env=env, check=False)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else
+                f"exit {proc.returncode}", "returncode": proc.returncode}
+    return json.loads(lines[-1])
+
+
+def _files(map_dir: Path) -> dict[str, int]:
+    return {p.name: p.stat().st_size for p in sorted(map_dir.iterdir()) if p.is_file()}
+
+
+def _drop_photos(map_dir: Path) -> None:
+    """Remove the photos stage of a map (its record and file), so a build reruns it alone."""
+    meta = json.loads((map_dir / "map.json").read_text())
+    meta.get("stages", {}).pop("photos", None)
+    (map_dir / "map.json").write_text(json.dumps(meta, indent=2))
+    (map_dir / "photos.npz").unlink(missing_ok=True)
+
+
+def run_one(work: Path, num_views: int, pythonpath: str | None,
+            photos_only: bool = False, rooms: tuple[int, int] = (1, 1)) -> dict[str, Any]:
+    """Generate, map and query the room (or building) of ``num_views`` views; the
+    measurements (``photos_only``: rebuild only the photos stage of the map already there)."""
+    data = _dataset(work, num_views, rooms)
+    map_dir = work / f"map_{data.name}"
+    if photos_only:
+        _drop_photos(map_dir)
+    else:
+        shutil.rmtree(map_dir, ignore_errors=True)
+    mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS], pythonpath)
+    row: dict[str, Any] = {"views": num_views, "mapping": mapping}
+    if "error" in mapping or mapping.get("code"):
+        return row
+    row["files"] = _files(map_dir)
+    row["query"] = _child(QUERY_CHILD, [str(map_dir), str(data)], pythonpath)
+    return row
+
+
+def _mb(n: float | None) -> str:
+    return "-" if n is None else f"{n / 2**20:,.0f}"
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    head = ("views", "stage s (peak RSS MB, of it anonymous)", "map s", "files MB", "loaded RSS MB",
+            "real ms", "noise ms", "noise +peak MB")
+    print(" | ".join(head))
+    for r in rows:
+        m = r["mapping"]
+        if "error" in m or m.get("code"):
+            print(f"{r['views']} | failed: {m.get('error', m.get('code'))}")
+            continue
+        stages = ", ".join(f"{w['stage']} {w['wall_s']:.0f} ({_mb(w['peak_rss'])}, "
+                           f"{_mb(w.get('peak_anon'))})" for w in m["windows"])
+        files = ", ".join(f"{k} {_mb(v)}" for k, v in r["files"].items())
+        q = r["query"]
+        if "error" in q:
+            print(f"{r['views']} | {stages} | {m['wall_s']:.0f} | {files} | query failed: "
+                  f"{q['error']}")
+            continue
+        real = sorted(x["ms"] for x in q["queries"] if x["kind"] == "real")
+        noise = next(x for x in q["queries"] if x["kind"] == "noise")
+        print(f"{r['views']} | {stages} | {m['wall_s']:.0f} | {files} | "
+              f"{_mb(q['rss_after_load'])} | {real[len(real) // 2]:.0f} | {noise['ms']:.0f} | "
+              f"{_mb(noise['extra_peak_rss'])}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--views", type=int, nargs="+", default=[200, 1000, 2000])
+    p.add_argument("--work", type=Path, default=Path("outputs/scale"))
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--rooms", type=int, nargs=2, default=(1, 1), metavar=("ROWS", "COLS"),
+                   help="a synthetic building of ROWS x COLS rooms (10 queries per room) "
+                        "instead of the single room")
+    p.add_argument("--photos-only", action="store_true",
+                   help="rebuild only the photos stage of the maps already under --work")
+    p.add_argument("--pythonpath", default=None,
+                   help="prepended to the children's PYTHONPATH (measure another source tree)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
+                        datefmt="%H:%M:%S")
+    rows = []
+    for n in args.views:
+        logging.info("views %d", n)
+        rows.append(run_one(args.work, n, args.pythonpath, args.photos_only,
+                            tuple(args.rooms)))
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rows, indent=2))
+    print_table(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,123 @@
+"""Photo retrieval through an index: one aggregated descriptor per mapping photo, searched by faiss.
+
+A query whose pose is unknown (its sparse stage failed) or wrong must find the mapping photos
+that see it. Comparing its keypoints with every photo's costs memory and time in proportion to
+the number of photos; this index keeps that cost flat. Each photo's local descriptors
+(``[N, D]``, L2-normalised) are aggregated into one **VLAD** vector (Jégou et al., CVPR 2010)
+over a small visual vocabulary learned at mapping time with faiss' spherical k-means:
+
+    v_c = sum over the descriptors d assigned to word c of (d - word_c)    # [C, D]
+    v   = L2(signed_sqrt(L2_per_word(v)))                                  # [C * D]
+
+The vectors sit in a faiss ``IndexFlatIP`` (exact inner-product search: ``F * C * D`` flops
+a query, 2 ms at 10,000 photos), serialised into the map's ``photos.npz``
+(:mod:`stdloc.photodb`). The query's shortlist is then re-ranked by its keypoints' mutual
+nearest neighbours with each shortlisted photo (:func:`stdloc.localize.photos.retrieve_photos`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+
+__all__ = ["GlobalIndex", "build_global_index", "train_vocabulary", "vlad"]
+
+#: Descriptors per photo (its strongest) that the vocabulary is trained on.
+VOCABULARY_SAMPLE_PER_PHOTO = 64
+#: The most descriptors the vocabulary is trained on in all.
+VOCABULARY_SAMPLE_MAX = 100_000
+
+
+def train_vocabulary(sample: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
+    """A visual vocabulary: spherical k-means (faiss) of ``sample`` # [S, D].
+
+    Fewer descriptors than words (a tiny map) give as many words as descriptors.
+
+    Returns:
+        Unit-norm words. # [C, D] float32
+    """
+    sample = np.ascontiguousarray(sample, dtype=np.float32)
+    if sample.ndim != 2 or len(sample) == 0:
+        raise ValueError(f"train_vocabulary: expected a non-empty [S, D] sample, got shape "
+                         f"{sample.shape}")
+    words = max(1, min(num_words, len(sample)))
+    kmeans = faiss.Kmeans(sample.shape[1], words, niter=20, seed=seed, spherical=True,
+                          verbose=False, min_points_per_centroid=1,
+                          max_points_per_centroid=1 << 20)
+    kmeans.train(sample)
+    return np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
+
+
+def vlad(descriptors: np.ndarray, vocabulary: np.ndarray) -> np.ndarray:
+    """The VLAD vector of one image's descriptors # [N, D] over ``vocabulary`` # [C, D]
+    (module docstring; all zeros for no descriptors). # [C * D] float32"""
+    desc = np.asarray(descriptors, dtype=np.float32)
+    words, dim = vocabulary.shape
+    out = np.zeros((words, dim), dtype=np.float32)
+    if len(desc):
+        nearest = np.argmax(desc @ vocabulary.T, axis=1)  # [N]
+        np.add.at(out, nearest, desc - vocabulary[nearest])
+        out /= np.linalg.norm(out, axis=1, keepdims=True).clip(1e-12)
+        out = np.sign(out) * np.sqrt(np.abs(out))
+        out /= max(float(np.linalg.norm(out)), 1e-12)
+    return out.reshape(-1)
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalIndex:
+    """The mapping photos' VLAD vectors in a faiss index (module docstring).
+
+    Attributes:
+        vocabulary: the visual words. # [C, D] float32
+        index: inner-product index of the photos' vectors, row ``f`` is photo ``f``.
+    """
+
+    vocabulary: np.ndarray
+    index: faiss.Index
+
+    def __len__(self) -> int:
+        return int(self.index.ntotal)
+
+    def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` photos most similar to an image with ``descriptors`` # [N, D].
+
+        Returns:
+            ``(photos # [k'] int64, similarities # [k'] float32)``, most similar first.
+        """
+        k = min(k, len(self))
+        if k <= 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.float32)
+        sims, ids = self.index.search(vlad(descriptors, self.vocabulary)[None], k)
+        keep = ids[0] >= 0
+        return ids[0][keep].astype(np.int64), sims[0][keep]
+
+    def to_bytes(self) -> np.ndarray:
+        """The serialised index (``faiss.serialize_index``). # [B] uint8"""
+        return np.asarray(faiss.serialize_index(self.index), dtype=np.uint8)
+
+    @classmethod
+    def from_bytes(cls, vocabulary: np.ndarray, data: np.ndarray) -> GlobalIndex:
+        """Inverse of :meth:`to_bytes` (raises ``ValueError`` on a dimension mismatch)."""
+        index = faiss.deserialize_index(np.ascontiguousarray(data, dtype=np.uint8))
+        if index.d != vocabulary.size:
+            raise ValueError(f"retrieval index of dimension {index.d}, but the vocabulary "
+                             f"{vocabulary.shape} gives {vocabulary.size}")
+        return cls(np.ascontiguousarray(vocabulary, dtype=np.float32), index)
+
+
+def build_global_index(photos: Iterable[np.ndarray], vocabulary: np.ndarray) -> GlobalIndex:
+    """The index of every photo's descriptors (``photos`` yields one ``[N_f, D]`` array per
+    photo, read one at a time)."""
+    index = faiss.IndexFlatIP(vocabulary.size)
+    batch: list[np.ndarray] = []
+    for desc in photos:
+        batch.append(vlad(desc, vocabulary))
+        if len(batch) == 256:
+            index.add(np.stack(batch))
+            batch = []
+    if batch:
+        index.add(np.stack(batch))
+    return GlobalIndex(np.ascontiguousarray(vocabulary, dtype=np.float32), index)
