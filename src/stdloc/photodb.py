@@ -41,7 +41,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import faiss
 import numpy as np
 import torch
 
@@ -62,7 +61,8 @@ PHOTOS_FORMAT = "stdloc-photos"
 PHOTOS_VERSION = 2
 #: Keypoints per photo (the strongest) that retrieval by descriptors compares.
 RETRIEVAL_KEYPOINTS = 512
-#: Visual words of the retrieval index (:mod:`stdloc.retrieval`) of a version-1 file.
+#: Visual words of the retrieval index (:mod:`stdloc.retrieval`): the photos stage's default
+#: and what a version-1 file's index is built with.
 DEFAULT_RETRIEVAL_WORDS = 32
 _KEYS = ("format", "version", "names", "sizes", "intrinsics", "w2c", "offsets", "keypoints",
          "descriptors", "points", "config")
@@ -194,10 +194,9 @@ def save_photos(db: PhotoDatabase, path: str | os.PathLike[str]) -> Path:
         arrays["vocabulary"] = db.index.vocabulary
         arrays["retrieval_index"] = db.index.to_bytes()
     else:  # no photos: an empty index
-        dim = db.descriptors.shape[1]
-        arrays["vocabulary"] = np.zeros((1, dim), np.float32)
-        arrays["retrieval_index"] = GlobalIndex(arrays["vocabulary"],
-                                                faiss.IndexFlatIP(dim)).to_bytes()
+        empty = build_global_index([], np.zeros((1, db.descriptors.shape[1]), np.float32))
+        arrays["vocabulary"] = empty.vocabulary
+        arrays["retrieval_index"] = empty.to_bytes()
     return atomic_write(path, lambda f: np.savez(f, **arrays))
 
 

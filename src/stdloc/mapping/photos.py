@@ -46,7 +46,7 @@ from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
 from stdloc.localize.matching import mutual_nearest_neighbours
 from stdloc.mapping.sift import epipolar_distances
-from stdloc.photodb import PhotoDatabase, load_photos, save_photos
+from stdloc.photodb import DEFAULT_RETRIEVAL_WORDS, PhotoDatabase, load_photos, save_photos
 from stdloc.tensor_ops import resize_image
 
 __all__ = ["PhotoStageConfig", "build_photos", "photo_side", "triangulate_tracks"]
@@ -95,7 +95,7 @@ class PhotoStageConfig(ConfigDict):
     min_similarity: float = 0.75
     max_track_error_px: float = 1.0
     min_track_angle_deg: float = 1.5
-    retrieval_words: int = 32
+    retrieval_words: int = DEFAULT_RETRIEVAL_WORDS
     split_tracks: bool = False
 
     def __post_init__(self) -> None:
@@ -144,6 +144,7 @@ def _pair_matches(db: PhotoDatabase, config: PhotoStageConfig, extent: float
     # photos (docs/tuning.md, "Thousands of photos on one machine")
     most = int(np.diff(db.offsets).max()) if len(db) else 0
     buffer = torch.empty(most * most)
+    cameras = [db.camera(f) for f in range(len(db))]
     a, b, sim = [], [], []
     for f, g in tqdm(sorted(pairs), desc="photo pairs", unit="pair", disable=None,
                      leave=False):
@@ -153,7 +154,7 @@ def _pair_matches(db: PhotoDatabase, config: PhotoStageConfig, extent: float
         scores = torch.mm(da, dg.T, out=buffer[:len(da) * len(dg)].view(len(da), len(dg)))
         ia, ib = mutual_nearest_neighbours(scores, config.min_similarity)
         ia, ib = ia.numpy(), ib.numpy()
-        near = epipolar_distances(db.camera(f), db.camera(g), xa[ia],
+        near = epipolar_distances(cameras[f], cameras[g], xa[ia],
                                   xg[ib]) < config.max_track_error_px
         ia, ib = ia[near], ib[near]
         a.append((ia + db.offsets[f]).astype(index))
@@ -226,11 +227,11 @@ def _split_tracks(labels: np.ndarray, photo: np.ndarray, a: np.ndarray, b: np.nd
 _TRACK_BATCH = 1 << 16
 
 
-def _triangulate_group(db: PhotoDatabase, members: np.ndarray, config: PhotoStageConfig,
-                       points: np.ndarray) -> int:
-    """Triangulate tracks of one length ``L`` (``members`` # [M, L] global keypoint indices)
-    into ``points`` # [N, 3] in place, in batches; returns the tracks kept."""
-    photo = np.searchsorted(db.offsets, members, side="right") - 1  # [M, L]
+def _triangulate_group(db: PhotoDatabase, members: np.ndarray, photo: np.ndarray,
+                       config: PhotoStageConfig, points: np.ndarray) -> int:
+    """Triangulate tracks of one length ``L`` (``members`` # [M, L] global keypoint indices,
+    ``photo`` # [M, L] their photos) into ``points`` # [N, 3] in place, in batches; returns
+    the tracks kept."""
     length = members.shape[1]
     batch = max(1, min(_TRACK_BATCH // length, (_TRACK_BATCH * 4) // (length * length)))
     projections, centers = db.projections(), db.centers
@@ -273,7 +274,7 @@ def triangulate_tracks(db: PhotoDatabase, config: PhotoStageConfig, extent: floa
     graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     del graph
-    photo = np.searchsorted(db.offsets, np.arange(n), side="right") - 1
+    photo = db.photo_of_keypoint
     if config.split_tracks:
         labels = _split_tracks(labels, photo, a, b, sim)
     else:
@@ -288,8 +289,8 @@ def triangulate_tracks(db: PhotoDatabase, config: PhotoStageConfig, extent: floa
     kept, longest = 0, int(length.max()) if len(length) else 0
     for size_l in np.unique(length):
         first = start[length == size_l]
-        kept += _triangulate_group(db, order[first[:, None] + np.arange(size_l)], config,
-                                   points)
+        members = order[first[:, None] + np.arange(size_l)]
+        kept += _triangulate_group(db, members, photo[members], config, points)
     return points, {"num_tracks": kept,
                     "num_tracked_keypoints": int(np.isfinite(points[:, 0]).sum()),
                     "num_pair_matches": int(num_matches), "longest_track": longest}
@@ -323,8 +324,8 @@ def build_photos(frames: Sequence[Frame], extractor: DenseExtractor, config: Pho
         db = _extract_photos(frames, extractor, config, Path(scratch), progress)
         t1 = time.perf_counter()
         tracked, track_metrics = triangulate_tracks(
-            db, config, extent, out=_scratch_array(Path(scratch) / "points.f32", np.float32,
-                                                   (int(db.offsets[-1]), 3)))
+            db, config, extent, out=_file_array(Path(scratch) / "points.f32", np.float32,
+                                                (int(db.offsets[-1]), 3), "w+"))
         t2 = time.perf_counter()
         db = dataclasses.replace(db, points=tracked).with_index(config.retrieval_words)
         save_photos(db, path)
@@ -371,21 +372,14 @@ def _extract_photos(frames: Sequence[Frame], extractor: DenseExtractor,
                          np.array(Ks, dtype=np.float64).reshape(-1, 3, 3),
                          np.array(w2cs, dtype=np.float64).reshape(-1, 4, 4),
                          np.array(offsets, dtype=np.int64),
-                         _raw_map(scratch / "keypoints.f32", np.float32, (n, 2)),
-                         _raw_map(scratch / "descriptors.f16", np.float16, (n, dim)),
+                         _file_array(scratch / "keypoints.f32", np.float32, (n, 2), "r"),
+                         _file_array(scratch / "descriptors.f16", np.float16, (n, dim), "r"),
                          np.zeros((0, 3), np.float32), config.to_dict())
 
 
-def _scratch_array(path: Path, dtype: type, shape: tuple[int, int]) -> np.ndarray:
-    """A writable file-backed array (an in-memory one for no rows)."""
+def _file_array(path: Path, dtype: type, shape: tuple[int, int], mode: str) -> np.ndarray:
+    """A raw file as an array (``mode`` ``"r"``: read-only, ``"w+"``: created writable); an
+    in-memory array for no rows (mmap cannot map 0 bytes)."""
     if shape[0] == 0:
         return np.zeros(shape, dtype=dtype)
-    return np.memmap(path, dtype=dtype, mode="w+", shape=shape)
-
-
-def _raw_map(path: Path, dtype: type, shape: tuple[int, int]) -> np.ndarray:
-    """A raw file as a read-only array (an empty array for no rows: mmap cannot map 0
-    bytes)."""
-    if shape[0] == 0:
-        return np.zeros(shape, dtype=dtype)
-    return np.memmap(path, dtype=dtype, mode="r", shape=shape)
+    return np.memmap(path, dtype=dtype, mode=mode, shape=shape)
