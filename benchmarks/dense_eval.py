@@ -45,8 +45,9 @@ from stdloc.data import load_dataset
 from stdloc.features import create_extractor
 from stdloc.geometry import perturb_pose, pose_errors
 from stdloc.localize.dense import DENSE_PRESETS, DenseConfig, DenseResult, refine_dense
-from stdloc.localize.localizer import _resize, load_image
+from stdloc.localize.query import load_image
 from stdloc.mapdir import load_map
+from stdloc.tensor_ops import resize_image
 
 STAGES = ("extract", "raster", "match", "pnp", "dense", "total", "total_cpu")
 THRESHOLDS = ((0.02, 2.0), (0.05, 5.0))  # (metres, degrees)
@@ -66,7 +67,7 @@ class Query:
 
 def resize(image: torch.Tensor, width: int, height: int) -> torch.Tensor:
     """The localizer's antialiased bicubic resize, for [3, H, W] images."""
-    return _resize(image.permute(1, 2, 0), width, height).permute(2, 0, 1)
+    return resize_image(image.permute(1, 2, 0), width, height).permute(2, 0, 1)
 
 
 def _range(values: list[float]) -> tuple[float, float]:

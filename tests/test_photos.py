@@ -46,12 +46,27 @@ def _observe(points: np.ndarray, camera: Camera) -> np.ndarray:
     return np.nonzero(inside)[0], uv.T[inside]
 
 
-def _database(points: np.ndarray, desc: np.ndarray, cameras: list[Camera]) -> PhotoDatabase:
+def _noisy(desc: np.ndarray, rng: np.random.Generator | None, sigma: float) -> np.ndarray:
+    """Unit descriptors with Gaussian noise of ``sigma`` per dimension (another view's
+    descriptor of the same point: cosine about 0.98 at 0.05 in 16-D)."""
+    if rng is None or sigma == 0:
+        return desc
+    out = desc + rng.normal(scale=sigma, size=desc.shape).astype(np.float32)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _database(points: np.ndarray, desc: np.ndarray, cameras: list[Camera], *,
+              rng: np.random.Generator | None = None, pixel_sigma: float = 0.0,
+              desc_sigma: float = 0.0) -> PhotoDatabase:
+    """The photos of ``cameras``: every visible point a keypoint, optionally with pixel noise
+    and a per-photo descriptor noise (``rng`` needed for either)."""
     offsets, kps, descs = [0], [], []
     for cam in cameras:
         rows, uv = _observe(points, cam)
+        if rng is not None and pixel_sigma > 0:
+            uv = uv + rng.normal(scale=pixel_sigma, size=uv.shape)
         kps.append(uv.astype(np.float32))
-        descs.append(desc[rows].astype(np.float16))
+        descs.append(_noisy(desc[rows], rng, desc_sigma).astype(np.float16))
         offsets.append(offsets[-1] + len(rows))
     n = offsets[-1]
     return PhotoDatabase([f"p{i}.png" for i in range(len(cameras))],
@@ -61,9 +76,21 @@ def _database(points: np.ndarray, desc: np.ndarray, cameras: list[Camera]) -> Ph
                          np.full((n, 3), np.nan, np.float32), {"test": True})
 
 
-def _query(points: np.ndarray, desc: np.ndarray, camera: Camera) -> SparseFeatures:
+def _query(points: np.ndarray, desc: np.ndarray, camera: Camera, *,
+           rng: np.random.Generator | None = None, pixel_sigma: float = 0.0,
+           desc_sigma: float = 0.0, outliers: float = 0.0) -> SparseFeatures:
+    """The query's keypoints at ``camera``; ``outliers``: that share of them carries the
+    descriptor of another point (a confident wrong match)."""
     rows, uv = _observe(points, camera)
-    return SparseFeatures(uv.astype(np.float64), torch.from_numpy(desc[rows]),
+    d = _noisy(desc[rows], rng, desc_sigma)
+    if rng is not None and pixel_sigma > 0:
+        uv = uv + rng.normal(scale=pixel_sigma, size=uv.shape)
+    if outliers > 0:
+        assert rng is not None
+        wrong = rng.choice(len(rows), int(outliers * len(rows)), replace=False)
+        d = d.copy()
+        d[wrong] = d[rng.permutation(wrong)]
+    return SparseFeatures(uv.astype(np.float64), torch.from_numpy(d),
                           np.ones(len(rows), np.float32))
 
 
@@ -124,12 +151,18 @@ def test_tracks_give_every_shared_keypoint_its_point() -> None:
 
 @pytest.mark.parametrize("use_tracks", [True, False])
 def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: bool) -> None:
+    """Noisy keypoints (0.5 px), descriptors that differ between views, 20 % of the query's
+    matches wrong, and a query farther from the scene than every photo: from a rough pose
+    and from none (retrieval by descriptors), the pose is found and the wrong matches are
+    outliers."""
+    rng = np.random.default_rng(7)
     points, desc, cameras = _scene()
-    db = _database(points, desc, cameras)
+    db = _database(points, desc, cameras, rng=rng, pixel_sigma=0.5, desc_sigma=0.05)
     if use_tracks:
         db = dataclasses.replace(db, points=triangulate_tracks(db, PhotoStageConfig(), 4.0)[0])
-    truth = _camera(np.array([0.3, -3.8, 1.2]))
-    query = _query(points, desc, truth)
+    truth = _camera(np.array([0.4, -6.0, 1.6]))  # the photos are 4 from the centre, this 6
+    query = _query(points, desc, truth, rng=rng, pixel_sigma=0.5, desc_sigma=0.05,
+                   outliers=0.2)
     config = PhotoConfig(num_photos=4, use_tracks=use_tracks)
     rough = perturb_pose(truth.w2c, 0.2, 5.0, np.random.default_rng(1))
     for start in (rough, None):
@@ -137,8 +170,11 @@ def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: 
         assert result.success, result.reason
         assert result.retrieval == ("pose" if start is not None else "descriptors")
         rot, trans = pose_errors(result.w2c, truth.w2c)
-        assert rot < 1e-3 and trans < 1e-4, (rot, trans)
-        assert result.num_inliers >= 0.9 * result.num_points > 100
+        # measured 0.05-0.10 deg / 10.5-16.4 mm (0.3 % of the 6-unit distance)
+        assert rot < 0.2 and trans < 0.03, (rot, trans)
+        # the wrong fifth is out, the rest in: measured 0.80-0.81 of the points
+        assert 0.7 * result.num_points < result.num_inliers < 0.85 * result.num_points
+        assert result.num_points > 200
 
 
 def test_refinement_of_an_unrelated_query_fails_with_a_reason() -> None:
@@ -150,6 +186,61 @@ def test_refinement_of_an_unrelated_query_fails_with_a_reason() -> None:
                                 PhotoConfig(), extent=4.0)
     assert not result.success and result.w2c is None
     assert "photos" in result.reason or "PnP" in result.reason, result.reason
+
+
+def test_matches_that_disagree_fail_the_inlier_ratio_gate() -> None:
+    """Every descriptor passes the similarity gate, but only 15 % of the query's keypoints
+    sit where their point projects (the rest are shuffled): the PnP finds those 15 % as
+    inliers, more than RANSAC's minimum, and the inlier-ratio gate fails the stage."""
+    rng = np.random.default_rng(3)
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras)
+    truth = _camera(np.array([0.3, -3.8, 1.2]))
+    query = _query(points, desc, truth)
+    moved = rng.choice(len(query), int(0.85 * len(query)), replace=False)
+    xy = query.xy.copy()
+    xy[moved] = xy[rng.permutation(moved)]
+    query = SparseFeatures(xy, query.descriptors, query.scores)
+    config = PhotoConfig(num_photos=4)
+    result = refine_with_photos(db, query, truth, truth.w2c, config, extent=4.0)
+    assert not result.success and result.w2c is None
+    assert result.reason.startswith("inlier ratio 0.1"), result.reason
+    assert result.pose is not None and result.pose.num_inliers >= config.ransac.min_inliers
+    loose = dataclasses.replace(config, min_inlier_ratio=0.1)
+    assert refine_with_photos(db, query, truth, truth.w2c, loose, extent=4.0).success
+
+
+def test_a_wrong_start_is_recovered_by_retrieval_by_descriptors() -> None:
+    """Two places 20 units apart, each with its own photos and points. From a start pose at
+    the other place, the photos retrieved by pose share no descriptor with the query and
+    the stage fails there; the retry from the photos retrieved by descriptors finds the
+    pose (off: it fails)."""
+    points, desc, cameras = _scene()
+    far_points, far_desc, _ = _scene(seed=11)
+    offset = np.array([20.0, 0.0, 0.0])
+    far_cameras = [_camera_at(c, offset) for c in cameras]
+    db = _database(np.concatenate([points, far_points + offset]),
+                   np.concatenate([desc, far_desc]), cameras + far_cameras)
+    assert db.index is None  # built by hand: every photo is ranked
+    truth = _camera(np.array([0.3, -3.8, 1.2]))
+    query = _query(points, desc, truth)
+    wrong = _camera_at(truth, offset).w2c
+    config = PhotoConfig(num_photos=4)
+    result = refine_with_photos(db, query, truth, wrong, config, extent=4.0)
+    assert result.success and result.retrieval == "descriptors", result.reason
+    assert all(int(name[1:-4]) < len(cameras) for name in result.photos), result.photos
+    rot, trans = pose_errors(result.w2c, truth.w2c)
+    assert rot < 1e-3 and trans < 1e-4, (rot, trans)
+    off = dataclasses.replace(config, descriptor_retrieval=False)
+    failed = refine_with_photos(db, query, truth, wrong, off, extent=4.0)
+    assert not failed.success and failed.retrieval == "pose"
+
+
+def _camera_at(camera: Camera, offset: np.ndarray) -> Camera:
+    """``camera`` moved by ``offset`` in the world."""
+    move = np.eye(4)
+    move[:3, 3] = -offset
+    return camera.with_pose(camera.w2c @ move)
 
 
 def test_photo_refinement_is_more_accurate_than_the_paper_pipeline(localizer, queries) -> None:

@@ -308,7 +308,9 @@ def test_bad_input_table(server: str, query, localizer) -> None:
     check_bad_input_table(server, query, localizer)
 
 
-def test_tracking_mode_through_the_service(server: str, queries) -> None:
+def test_tracking_mode_through_the_service(server: str, localizer, queries) -> None:
+    """The server's tracking answer is the in-process localizer's, refined by the photos
+    (the dense stage is not needed when they succeed)."""
     from stdloc.geometry import perturb_pose, pose_errors
 
     frame = queries[1]
@@ -317,26 +319,26 @@ def test_tracking_mode_through_the_service(server: str, queries) -> None:
         res = client.localize(frame.image_path, frame.camera, prior_w2c=prior)
     assert res.raw["mode"] == "tracking" and res.raw["sparse"] is None
     assert res.success, res.reason
+    assert res.raw["photo"]["success"] and "dense" not in res.raw, res.raw
+    local = localizer.localize(frame.image_path, frame.camera, prior_w2c=prior)
+    np.testing.assert_allclose(res.w2c, local.w2c, atol=1e-6)
     rot, trans = pose_errors(res.w2c, frame.camera.w2c)
-    assert trans < 0.03 and rot < 1.5
-    assert res.timing_ms["sparse_pnp"] == 0.0
+    # measured 2.0 mm / 0.08 deg from the 5 cm / 3 deg prior
+    assert trans < 0.01 and rot < 0.5, (trans, rot)
+    assert res.timing_ms["sparse_pnp"] == 0.0 and res.timing_ms["photo_refinement"] > 0
 
 
 def test_metrics_are_labelled_by_route_and_localizer_input_errors_are_4xx(
         small_map: Path, queries) -> None:
-    """1,000 random paths create no new metric series (labels are route templates), and an
-    input the localizer refuses (a tracking prior on a map served with zero dense
-    iterations) is a 422, not a 500."""
-    import dataclasses
-
+    """1,000 random paths create no new metric series (labels are route templates), and a
+    tracking prior for a map served with neither a dense stage nor photos is a 422, not a
+    500."""
     from fastapi.testclient import TestClient
 
     from stdloc.localize import Localizer, LocalizerConfig
     from stdloc.service.app import ServiceConfig, create_app
 
-    config = LocalizerConfig()
-    loc = Localizer.from_map(small_map, dataclasses.replace(
-        config, dense=dataclasses.replace(config.dense, iterations=0)))
+    loc = Localizer.from_map(small_map, LocalizerConfig(dense=None, photos=None))
     app = create_app({"room": loc}, ServiceConfig(api_key=API_KEY))
     rng = np.random.default_rng(0)
     auth = {"X-API-Key": API_KEY}
@@ -349,9 +351,84 @@ def test_metrics_are_labelled_by_route_and_localizer_input_errors_are_4xx(
                   "prior_w2c": json.dumps(frame.camera.w2c.tolist())}
         r = http.post("/v1/maps/room/localize", headers=auth, data=fields,
                       files={"image": ("q.png", Path(frame.image_path).read_bytes())})
-        assert r.status_code == 422 and "dense stage" in r.json()["error"]["message"], r.text
+        assert r.status_code == 422 and r.json()["error"]["code"] == "tracking_unavailable"
+        assert "dense stage and without photos" in r.json()["error"]["message"], r.text
         metrics = http.get("/metrics", headers=auth).text
     endpoints = {line.split('endpoint="')[1].split('"')[0] for line in metrics.splitlines()
                  if line.startswith("stdloc_requests_total{")}
     assert endpoints == {"<unmatched>", "/v1/maps/{name}/localize"}, endpoints
     assert 'stdloc_requests_total{endpoint="<unmatched>",status="404"} 500.0' in metrics
+
+
+class _FailingEngine:
+    """A served map whose localizer raises ``error`` (a bug, or an input error it found)."""
+
+    def __init__(self, engine, error: Exception) -> None:
+        self._engine, self._error = engine, error
+
+    def info(self):
+        return self._engine.info()
+
+    def localize(self, image, camera, prior_w2c, should_stop):
+        raise self._error
+
+    def warm_up(self) -> float:
+        return 0.0
+
+
+def test_internal_errors_are_500_and_input_errors_422(localizer, queries,
+                                                      caplog: pytest.LogCaptureFixture) -> None:
+    """Only the localizer's input errors are the client's; any other exception, a
+    ``ValueError`` too, is a logged 500 (before, every ``ValueError`` was a 422)."""
+    import logging
+
+    from fastapi.testclient import TestClient
+
+    from stdloc.localize import LocalizationInputError
+    from stdloc.service.app import create_app
+    from stdloc.service.engines import LocalEngine
+
+    engine = LocalEngine(localizer)
+    app = create_app({"bug": _FailingEngine(engine, ValueError("operands could not be "
+                                                                "broadcast together")),
+                      "input": _FailingEngine(engine, LocalizationInputError("bad query")),
+                      "room": engine})
+    frame = queries[0]
+    form = {"data": {"intrinsics": _intr(frame.camera)},
+            "files": {"image": ("q.png", Path(frame.image_path).read_bytes())}}
+    with TestClient(app, raise_server_exceptions=False) as http, \
+            caplog.at_level(logging.ERROR, logger="stdloc.service.app"):
+        r = http.post("/v1/maps/bug/localize", **form)
+        assert r.status_code == 500 and r.json()["error"]["code"] == "internal", r.text
+        assert "ValueError" in r.json()["error"]["message"]
+        assert "operands could not be broadcast" in caplog.text  # logged with its traceback
+        r = http.post("/v1/maps/input/localize", **form)
+        assert r.status_code == 422 and r.json()["error"] == {"code": "invalid_request",
+                                                              "message": "bad query"}
+        r = http.post("/v1/maps/room/localize", **form)
+        assert r.status_code == 200 and r.json()["success"], r.text
+
+
+def test_tracking_on_a_map_served_without_the_dense_stage(small_map: Path, queries) -> None:
+    """``stdloc serve --no-dense``: the photos refine a prior, so tracking is offered and
+    works (before: 422 ``tracking_unavailable``)."""
+    from fastapi.testclient import TestClient
+
+    from stdloc.geometry import perturb_pose, pose_errors
+    from stdloc.localize import Localizer, LocalizerConfig
+    from stdloc.service.app import create_app
+
+    app = create_app({"room": Localizer.from_map(small_map, LocalizerConfig(dense=None))})
+    frame = queries[2]
+    prior = perturb_pose(frame.camera.w2c, 0.05, 3.0, np.random.default_rng(4))
+    with TestClient(app) as http:
+        assert http.get("/v1/maps").json()["maps"][0]["tracking"]
+        r = http.post("/v1/maps/room/localize",
+                      data={"intrinsics": _intr(frame.camera),
+                            "prior_w2c": json.dumps(prior.tolist())},
+                      files={"image": ("q.png", Path(frame.image_path).read_bytes())})
+    out = r.json()
+    assert r.status_code == 200 and out["success"] and out["mode"] == "tracking", r.text
+    assert out["photo"]["success"] and "dense" not in out
+    trans = pose_errors(np.asarray(out["w2c"]), frame.camera.w2c)[1]
+    assert trans < 0.01, trans

@@ -29,14 +29,28 @@ def test_ray_serve_answers_the_same_bad_input_table(ray_server: str, query, loca
     check_bad_input_table(ray_server, query, localizer)
 
 
-def test_ray_serve_lists_its_map_and_is_ready(ray_server: str, queries) -> None:
+def test_ray_serve_lists_its_map_and_is_ready(ray_server: str, localizer, queries) -> None:
+    """Ready means a replica reported its warm-up (its seconds are in the metrics), and the
+    replica's pose is the in-process localizer's (the replica runs one torch thread, so the
+    bound allows the rounding of another thread count)."""
+    import httpx
+
+    from stdloc.geometry import pose_errors
+
     with Client(ray_server, api_key=API_KEY) as client:
         assert client.ready()
         (info,) = client.maps()
         assert info["name"] == "room" and info["tracking"] and info["num_gaussians"] > 1000
         frame = queries[1]
         result = client.localize(frame.image_path, frame.camera)
-        assert result.success, result.reason
+    assert result.success, result.reason
+    local = localizer.localize(frame.image_path, frame.camera)
+    rot, trans = pose_errors(result.w2c, local.w2c)
+    assert trans < 1e-4 and rot < 0.01, (trans, rot)
+    metrics = httpx.get(f"{ray_server}/metrics", headers={"X-API-Key": API_KEY}).text
+    warm = [line for line in metrics.splitlines()
+            if line.startswith('stdloc_warm_up_seconds{map="room"}')]
+    assert warm and float(warm[0].split()[-1]) > 0.0, warm
 
 
 def test_ray_serve_timeout_cancels_the_replica_call(ray_server: str, queries) -> None:

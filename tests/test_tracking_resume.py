@@ -21,7 +21,7 @@ from stdloc.cameras import Camera
 from stdloc.cli import main
 from stdloc.evaluate import Journal, evaluate_queries, write_evaluation
 from stdloc.geometry import perturb_pose, pose_errors, quat_to_rotmat
-from stdloc.localize import Localizer, LocalizerConfig
+from stdloc.localize import LocalizationInputError, Localizer, LocalizerConfig
 
 
 def test_tracking_refines_a_perturbed_prior(localizer: Localizer, queries) -> None:
@@ -75,9 +75,15 @@ def test_tracking_input_errors(small_map: Path, localizer: Localizer, queries) -
         localizer.localize(frame.image_path, frame.camera, prior_w2c=np.eye(3))
     with pytest.raises(ValueError, match="rotation"):
         localizer.localize(frame.image_path, frame.camera, prior_w2c=2 * np.eye(4))
-    sparse_only = Localizer.from_map(small_map, LocalizerConfig(dense=None))
-    with pytest.raises(ValueError, match="needs the dense stage"):
+    # without a dense stage the photo refinement tracks (tests/test_fallbacks.py); without
+    # both, nothing can refine a prior
+    sparse_only = Localizer.from_map(small_map, LocalizerConfig(dense=None, photos=None))
+    assert not sparse_only.can_track
+    with pytest.raises(LocalizationInputError,
+                       match="needs the dense stage or the photo refinement"):
         sparse_only.localize(frame.image_path, frame.camera, prior_w2c=frame.camera.w2c)
+    with pytest.raises(LocalizationInputError, match="query image is 80x60 pixels"):
+        localizer.localize(np.zeros((60, 80, 3), np.uint8), frame.camera)
 
 
 def _walk(camera: Camera, steps: int, step_m: float, step_deg: float) -> list[Camera]:

@@ -12,7 +12,8 @@ if TYPE_CHECKING:
     from typing_extensions import Self
 
 __all__ = ["MAP_STAGE_TABLES", "MAP_TABLE_KEYS", "ConfigDict", "check_choice", "check_keys",
-           "check_override_types", "env_switch", "record_with_defaults", "toml_tuples"]
+           "check_override_types", "check_values", "env_switch", "record_with_defaults",
+           "toml_tuples"]
 
 #: The mapping stages whose config fields a mapping-settings table holds as sub-tables.
 MAP_STAGE_TABLES = ("gaussians", "landmarks", "detector", "photos")
@@ -58,6 +59,16 @@ def check_keys(cls: type, data: Mapping[str, Any], what: str | None = None) -> N
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"unknown {what or cls.__name__} keys {unknown}; valid keys: {known}")
+
+
+def check_values(config: Any, rules: Mapping[str, tuple[bool, str]]) -> None:
+    """Raise one ``ValueError`` naming every field of the dataclass instance ``config`` whose
+    rule fails, with its value and what was expected: ``rules`` maps a field to ``(ok,
+    expected)``, e.g. ``{"num_photos": (self.num_photos >= 1, ">= 1")}``."""
+    bad = [f"{name}={getattr(config, name)!r} (expected {expected})"
+           for name, (ok, expected) in rules.items() if not ok]
+    if bad:
+        raise ValueError(f"invalid {type(config).__name__} values: {', '.join(bad)}")
 
 
 def check_choice(what: str, value: Any, choices: tuple[str, ...]) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from stdloc.localize.cancel import LocalizationCancelledError
+from stdloc.localize.config import LocalizerConfig
 from stdloc.localize.dense import (
     DENSE_INDOOR,
     DENSE_OUTDOOR,
@@ -13,13 +14,7 @@ from stdloc.localize.dense import (
     DenseResult,
     refine_dense,
 )
-from stdloc.localize.localizer import (
-    TIMING_KEYS,
-    LocalizationResult,
-    Localizer,
-    LocalizerConfig,
-    load_image,
-)
+from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 from stdloc.localize.matching import (
     batched_mutual_nearest_neighbours,
     cosine_similarity,
@@ -34,6 +29,7 @@ from stdloc.localize.pnp import (
     RansacConfig,
     estimate_absolute_pose,
 )
+from stdloc.localize.query import LocalizationInputError, load_image
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse, match_landmarks
 
 __all__ = [
@@ -48,6 +44,7 @@ __all__ = [
     "DenseMatches",
     "DenseResult",
     "LocalizationCancelledError",
+    "LocalizationInputError",
     "LocalizationResult",
     "Localizer",
     "LocalizerConfig",

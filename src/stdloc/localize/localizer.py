@@ -1,37 +1,41 @@
 """The sparse-to-dense localizer: ``Localizer.from_map(MAP_DIR).localize(image, camera)``.
 
-Pipeline for one query (paper Sec. 3.4):
+Pipeline for one query (paper Sec. 3.4, and the photo refinement):
 
-1. The image is resized to the sparse working resolution (default: the map's training
-   resolution) with its intrinsics rescaled in the same call; the dense extractor's feature
-   map is computed there.
-2. Sparse stage (:mod:`stdloc.localize.sparse`): scene-specific detector, landmark matching,
-   PnP-RANSAC -> the initial pose.
-3. Dense stage (:mod:`stdloc.localize.dense`, optional): the query features at the fine
-   resolution (longest side 640 by default, never above the image's own size) are aligned
-   with the feature field rendered at the current pose, ``iterations`` times.
-4. Photo refinement (:mod:`stdloc.localize.photos`, when the map has its ``photos`` stage and
-   ``LocalizerConfig.photos`` is set, the default): the query's keypoints are matched with
-   the mapping photos nearest the sparse pose, lifted to 3D by the photos' tracks or
-   triangulated from their known poses, and one PnP gives the final pose. It runs right after
-   the sparse stage; the dense stage (3.) then runs only when it fails
-   (``dense_always=True``: always). When the sparse stage fails, the photos retrieved by
-   descriptors may still give the pose. ``photos=None`` is the paper's sparse-to-dense
-   pipeline.
+1. **Features.** The image is resized to the sparse working resolution (default: the map's
+   training resolution) with its intrinsics rescaled in the same call; the dense extractor's
+   feature map is computed there.
+2. **Initial pose.** The sparse stage (:mod:`stdloc.localize.sparse`): scene-specific
+   detector (or the extractor's keypoints), landmark matching, PnP-RANSAC. When it fails, the
+   photo refinement may still find the pose from the photos retrieved by descriptors. In
+   tracking mode the caller's prior is the initial pose.
+3. **Refinement.** The photo refinement (:mod:`stdloc.localize.photos`; when the map has its
+   ``photos`` stage and ``LocalizerConfig.photos`` is set, the default): the query's keypoints
+   matched with the mapping photos nearest the initial pose, lifted to 3D by the photos'
+   tracks or triangulated from their known poses, and one PnP. The dense stage
+   (:mod:`stdloc.localize.dense`): the query features at the fine resolution aligned with the
+   feature field rendered at the initial pose, ``iterations`` times. The dense stage runs when
+   the photo refinement fails, when verification rejects the photo pose, or always with
+   ``dense_always=True``. ``photos=None`` is the paper's sparse-to-dense pipeline.
+4. **Verification of the candidates** (:mod:`stdloc.localize.verify`), best first: the photo
+   pose, the dense pose, the sparse pose (a later stage may walk away from a good earlier
+   pose). The first accepted one is the answer.
 
 The camera given with an image must describe that image: its width and height must equal the
 image's (a mismatch is an error, not a silent rescale; the official code's silent failure
-when they differed gave kilometre errors).
+when they differed gave kilometre errors). Input mistakes raise
+:class:`~stdloc.localize.query.LocalizationInputError`.
 
 A failure is a result with ``success=False`` and a ``reason``; ``w2c`` is then None, never an
-identity or a stale pose. If the sparse stage succeeds and a dense iteration fails, the result
-keeps the last good pose and says so in ``dense_reason``.
+identity or a stale pose. If a dense iteration fails, the dense stage keeps its last good pose
+and says so in ``dense_reason``.
 
 **Tracking mode** (``localize(..., prior_w2c=...)``): a pose prior (the previous frame's pose,
 an odometry prediction) replaces the sparse stage; the photo refinement (from the photos
-near the prior, else those retrieved by descriptors) or the dense stage refines it and the
-result is verified as usual. The prior itself is never returned: if neither refines it the
-result is a failure (``mode == "tracking"``, ``sparse`` is None).
+near the prior, else those retrieved by descriptors) or the dense stage refines it, and the
+result is verified as usual. It needs one of the two (:attr:`Localizer.can_track`). The prior
+itself is never returned: if neither refines it the result is a failure (``mode ==
+"tracking"``, ``sparse`` is None).
 """
 
 from __future__ import annotations
@@ -40,9 +44,7 @@ import dataclasses
 import logging
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -53,222 +55,41 @@ from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.features.keypoints import detect_and_describe
 from stdloc.gaussians import FeatureGaussians, encode_features
-from stdloc.geometry import look_at, rotmat_to_quat
-from stdloc.imageio import read_rgb
+from stdloc.geometry import look_at
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.cancel import LocalizationCancelledError, StopCheck, check_stop
-from stdloc.localize.dense import DenseConfig, DenseResult, refine_dense
-from stdloc.localize.photos import PhotoConfig, PhotoResult, photo_camera, refine_with_photos
-from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse
+from stdloc.localize.config import LocalizerConfig
+from stdloc.localize.dense import DenseResult, refine_dense
+from stdloc.localize.photos import PhotoResult, photo_camera, refine_with_photos
+from stdloc.localize.query import (
+    QUERY_PREPROCESSING,
+    LocalizationInputError,
+    as_image,
+    check_camera,
+    checked_prior,
+    load_image,
+)
+from stdloc.localize.result import (
+    LocalizationResult,
+    QueryState,
+    photo_succeeded,
+    untracked_reason,
+)
+from stdloc.localize.sparse import SparseConfig, localize_sparse
 from stdloc.localize.timing import TIMING_KEYS
-from stdloc.localize.verify import Verification, VerifyConfig, texture_mask, verify_pose
+from stdloc.localize.verify import Verification, texture_mask, verify_pose
 from stdloc.mapdir import MapFormatError, load_map
 from stdloc.photodb import PhotoDatabase, load_photos
 from stdloc.render import render
 from stdloc.tensor_ops import resize_image
 
-__all__ = ["LocalizationCancelledError", "LocalizationResult", "Localizer", "LocalizerConfig",
-           "TIMING_KEYS", "load_image"]
+__all__ = ["LocalizationCancelledError", "LocalizationInputError", "LocalizationResult",
+           "Localizer", "LocalizerConfig", "TIMING_KEYS", "load_image"]
 
 logger = logging.getLogger(__name__)
 
-
-
-@dataclass(frozen=True)
-class LocalizerConfig:
-    """Settings of :class:`Localizer`.
-
-    Attributes:
-        sparse_longest_edge: query resolution of the sparse stage (None: the map's training
-            resolution; the query's own size if the map was trained at native resolution).
-        sparse: sparse-stage settings.
-        dense: dense-stage settings, or None for sparse only.
-        upsample_fine: let the dense stage's fine resolution exceed the query image's own
-            size (the image is upsampled). Off by default: the fine side is then
-            ``min(dense.fine_longest_edge, image longest side)``.
-        max_fine_factor: the dense stage's fine side is at most this many times the map's
-            working resolution (a map trained at 320 px holds no detail a 1,600 px render
-            could match; an 800 px query against a 200 px map is matched at 200 px, not 800).
-            None: no bound. Default 1: matching at the map's own resolution was both more
-            accurate and 2-4x faster than at twice it on the object scene (0.56 vs 1.23 cm)
-            and temple-ring (0.37 vs 0.91 cm); see docs/tuning.md. The rule is
-            ``fine = min(dense.fine_longest_edge, image side (unless upsample_fine),
-            max_fine_factor x map side)``.
-        verify: acceptance of the final pose (:mod:`stdloc.localize.verify`): the map
-            rendered there must agree with the query's features beyond chance.
-        tracking_iterations: dense iterations in tracking mode (a pose prior given; None:
-            ``dense.iterations``). Default 1: on the demo room from priors 5 cm / 3 deg off,
-            one iteration reached the full pipeline's accuracy (median 1.16 vs 1.11 cm,
-            0.320 vs 0.328 deg; 2 iterations 1.13 cm / 0.333 deg) at 430 instead of 1,559 ms
-            (``benchmarks/tracking.py``).
-        photos: the photo refinement's settings (:mod:`stdloc.localize.photos`), used when
-            the map has photos; None: the paper's sparse-to-dense pipeline alone.
-        dense_always: run the dense stage even when the photo refinement succeeded (off by
-            default: the dense stage then runs only when it fails; the refinement starts
-            from the sparse pose either way). Its pose is what verification falls back to.
-        low_dim_features: on a map trained with low-dimensional features
-            (``GaussianTrainConfig.feature_dim``, :mod:`stdloc.mapping.decoder`), the dense
-            stage and verification render its ``d`` channels and decode them, as training
-            rendered them (default). False: they render the ``D``-dim decoded features the
-            map stores. No effect on other maps.
-    """
-
-    sparse_longest_edge: int | None = None
-    sparse: SparseConfig = field(default_factory=SparseConfig)
-    dense: DenseConfig | None = field(default_factory=DenseConfig)
-    upsample_fine: bool = False
-    max_fine_factor: float | None = 1.0
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
-    tracking_iterations: int | None = 1
-    photos: PhotoConfig | None = field(default_factory=PhotoConfig)
-    dense_always: bool = False
-    low_dim_features: bool = True
-
-    #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
-    OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
-               "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
-               "dense_always", "keypoints", "low_dim_features")
-
-    @classmethod
-    def from_options(cls, options: dict[str, Any] | None = None) -> LocalizerConfig:
-        """The default config with the flat overrides of :attr:`OPTIONS`: ``dense`` (False:
-        no dense stage), ``photos`` (False: no photo refinement, the paper's pipeline),
-        ``iterations`` and ``fine_longest_edge`` of the dense stage, and the fields of the same
-        names, and ``keypoints``, the sparse stage's (:attr:`SparseConfig.keypoints`).
-        Unknown keys are a ``ValueError`` naming the valid ones."""
-        opts = dict(options or {})
-        unknown = sorted(set(opts) - set(cls.OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown localizer options {unknown}; valid: {list(cls.OPTIONS)}")
-        dense: DenseConfig | None = None
-        if opts.pop("dense", True):
-            dense = DenseConfig()
-            for key in ("iterations", "fine_longest_edge"):
-                if opts.get(key) is not None:
-                    dense = dataclasses.replace(dense, **{key: opts[key]})
-        opts.pop("iterations", None)
-        opts.pop("fine_longest_edge", None)
-        photos = PhotoConfig() if opts.pop("photos", True) else None
-        sparse = SparseConfig()
-        if opts.get("keypoints") is not None:
-            sparse = dataclasses.replace(sparse, keypoints=opts["keypoints"])
-        opts.pop("keypoints", None)
-        return cls(dense=dense, photos=photos, sparse=sparse,
-                   **{k: v for k, v in opts.items() if v is not None})
-
-    def __post_init__(self) -> None:
-        if self.tracking_iterations is not None and self.tracking_iterations < 1:
-            raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "
-                             f"{self.tracking_iterations}")
-
-
-@dataclass(frozen=True, eq=False)
-class LocalizationResult:
-    """The pose of one query and how it was found.
-
-    Attributes:
-        success: a pose was found (sparse stage succeeded and the pose was verified).
-        reason: why not ("" on success).
-        w2c: final world-to-camera pose, None on failure. # [4, 4]
-        sparse: the sparse stage.
-        dense: the dense stage (None if disabled or not run).
-        timing_ms: :data:`TIMING_KEYS` -> milliseconds.
-        verification: the check of the final pose (None if the sparse stage failed or
-            verification is disabled).
-        mode: ``"full"`` (sparse then dense) or ``"tracking"`` (dense from a prior;
-            ``sparse`` is None).
-        photo: the photo refinement (None if the map has no photos or it is disabled).
-    """
-
-    success: bool
-    reason: str
-    w2c: np.ndarray | None
-    sparse: SparseResult | None
-    dense: DenseResult | None
-    timing_ms: dict[str, float]
-    verification: Verification | None = None
-    mode: str = "full"
-    photo: PhotoResult | None = None
-
-    @property
-    def confidence(self) -> float:
-        """In [0, 1]: the verification's confidence (0 on failure, 1 if not verified)."""
-        if not self.success:
-            return 0.0
-        return 1.0 if self.verification is None else self.verification.confidence
-
-    @property
-    def sparse_w2c(self) -> np.ndarray | None:
-        """The sparse stage's pose (None in tracking mode or if it failed)."""
-        return None if self.sparse is None else self.sparse.pose.w2c
-
-    @property
-    def num_inliers(self) -> int:
-        """PnP inliers of the stage that gave the pose (photo refinement, dense, sparse)."""
-        if self.photo is not None and self.photo.success:
-            return self.photo.num_inliers
-        if self.dense is not None and self.dense.refined:
-            return self.dense.num_inliers
-        return 0 if self.sparse is None else self.sparse.pose.num_inliers
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary: pose (4x4, wxyz quaternion + translation), inliers, timings."""
-        out: dict[str, Any] = {"success": self.success, "reason": self.reason,
-                               "mode": self.mode, "confidence": self.confidence,
-                               **_pose_dict(self.w2c), "sparse": None,
-                               "timing_ms": dict(self.timing_ms)}
-        if self.sparse is not None:
-            out["sparse"] = {"success": self.sparse.pose.success,
-                             "reason": self.sparse.pose.reason,
-                             "num_keypoints": len(self.sparse.keypoints),
-                             "num_matches": int(len(self.sparse.match_landmarks)),
-                             "num_inliers": self.sparse.pose.num_inliers,
-                             **_pose_dict(self.sparse.pose.w2c)}
-        if self.dense is not None:
-            out["dense"] = self.dense.to_dict()
-        if self.photo is not None:
-            out["photo"] = self.photo.to_dict()
-        if self.verification is not None:
-            out["verification"] = self.verification.to_dict()
-        out["num_inliers"] = self.num_inliers
-        return out
-
-
-def _pose_dict(w2c: np.ndarray | None) -> dict[str, Any]:
-    if w2c is None:
-        return {"w2c": None, "quaternion_wxyz": None, "translation": None}
-    return {"w2c": np.asarray(w2c).tolist(),
-            "quaternion_wxyz": rotmat_to_quat(np.asarray(w2c)[:3, :3]).tolist(),
-            "translation": np.asarray(w2c)[:3, 3].tolist()}
-
-
-def load_image(path: str | os.PathLike[str]) -> torch.Tensor:
-    """An image file as displayed (EXIF orientation applied), float32 RGB in [0, 1].
-    -> # [H, W, 3]"""
-    return torch.from_numpy(read_rgb(path).astype(np.float32) / 255.0)
-
-
-def _as_image(image: torch.Tensor | np.ndarray | str | os.PathLike[str]) -> torch.Tensor:
-    """Path, uint8 or float array -> float32 RGB in [0, 1]. # [H, W, 3]"""
-    if isinstance(image, (str, os.PathLike)):
-        return load_image(image)
-    t = image if isinstance(image, torch.Tensor) else torch.from_numpy(np.array(image))
-    if t.dim() != 3 or t.shape[2] != 3:
-        raise ValueError(f"query image must be [H, W, 3] RGB, got shape {tuple(t.shape)}")
-    return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
-
-
-def _clahe(image: torch.Tensor) -> torch.Tensor:
-    """CLAHE as :func:`stdloc.data.preprocess.apply_clahe` applies it to mapping images."""
-    from stdloc.data.preprocess import clahe_rgb
-
-    out = clahe_rgb(image.detach().cpu().numpy())  # uint8
-    return torch.from_numpy(out.astype(np.float32) / 255.0)
-
-
-#: Preprocessing a map records (``map.json`` ``scene.preprocess``) that queries get too
-#: (masks are a mapping-only input).
-QUERY_PREPROCESSING = {"clahe": _clahe}
+#: The candidate poses verification tries, best first (module docstring, step 4).
+CANDIDATES = ("photo", "dense", "sparse")
 
 
 class Localizer:
@@ -315,7 +136,7 @@ class Localizer:
         budget (:attr:`PhotoConfig.sparse_max_iterations`) where that runs."""
         pcfg = self.config.photos
         budget = None if pcfg is None else pcfg.sparse_max_iterations
-        if budget is None or self.photos is None or len(self.photos) == 0:
+        if budget is None or not self.photos_enabled:
             return self.config.sparse
         ransac = self.config.sparse.ransac
         return dataclasses.replace(self.config.sparse, ransac=dataclasses.replace(
@@ -329,6 +150,22 @@ class Localizer:
         if self.feature_decoder is not None:
             return int(self.feature_decoder.shape[0])
         return int(self.gaussians.feature_dim)
+
+    @property
+    def photos_enabled(self) -> bool:
+        """The photo refinement runs: the config enables it and the map has photos."""
+        return self.config.photos is not None and self.photos is not None and len(self.photos) > 0
+
+    @property
+    def dense_enabled(self) -> bool:
+        """The dense stage runs (at least one iteration configured)."""
+        return self.config.dense is not None and self.config.dense.iterations > 0
+
+    @property
+    def can_track(self) -> bool:
+        """Tracking mode (a pose prior) is available: the photo refinement or the dense
+        stage can refine a prior."""
+        return self.photos_enabled or self.dense_enabled
 
     @classmethod
     def from_map(cls, map_dir: str | os.PathLike[str],
@@ -393,7 +230,7 @@ class Localizer:
             rgb = render(self.gaussians, camera, render_features=False).rgb
         image = rgb.detach().clamp(0.0, 1.0).cpu()  # [H, W, 3]
         self.localize(image, camera)
-        if self.config.dense is not None and self.config.dense.iterations > 0:
+        if self.can_track:
             self.localize(image, camera, prior_w2c=camera.w2c)
         seconds = time.perf_counter() - t0
         logger.info("warm-up localization done in %.1f s", seconds)
@@ -443,8 +280,8 @@ class Localizer:
         Returns:
             ``(descriptors # [D, h, w], scores # [hs, ws] or None, camera at that size)``.
         """
-        img = self._preprocess(_as_image(image))
-        camera.check_image_size(img.shape[1], img.shape[0], what="query image")
+        img = self._preprocess(as_image(image))
+        check_camera(camera, img)
         cam = camera.with_longest_edge(longest_edge) if longest_edge else camera
         desc, scores = self._extract(resize_image(img, cam.width, cam.height))
         return desc, scores, cam
@@ -489,7 +326,7 @@ class Localizer:
         None when the map has no photos or the config disables it. Adds its time to
         ``timing``."""
         pcfg = self.config.photos
-        if pcfg is None or self.photos is None or len(self.photos) == 0:
+        if pcfg is None or self.photos is None or not self.photos_enabled:
             return None
         if w2c is None and not pcfg.descriptor_retrieval:
             return None
@@ -506,33 +343,49 @@ class Localizer:
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
                  should_stop: StopCheck | None = None) -> LocalizationResult:
-        """Estimate the pose of one query image.
+        """Estimate the pose of one query image (module docstring).
 
         Args:
             image: RGB image (path, uint8 or float in [0, 1]). # [H, W, 3]
             camera: its intrinsics at the image's resolution (its pose is ignored).
-            prior_w2c: a pose prior for tracking mode: the dense stage starts there and the
-                sparse stage is skipped (module docstring). # [4, 4]
+            prior_w2c: a pose prior for tracking mode: the sparse stage is skipped and the
+                photo refinement or the dense stage starts there. # [4, 4]
             should_stop: asked between stages whether to give up (a service's timeout,
                 :mod:`stdloc.localize.cancel`).
 
         Raises:
-            ValueError: the image size differs from the camera's, or ``prior_w2c`` is given
-                without a dense stage or is not a finite rigid 4x4 pose.
+            LocalizationInputError: the image is not RGB or its size differs from the
+                camera's, or ``prior_w2c`` is not a finite rigid 4x4 pose or is given to a
+                localizer that cannot track (:attr:`can_track`).
             LocalizationCancelledError: ``should_stop`` answered True at a stage boundary.
         """
         t_start = time.perf_counter()
-        img = self._preprocess(_as_image(image))
-        camera.check_image_size(img.shape[1], img.shape[0], what="query image")
-        tracking = prior_w2c is not None
-        if tracking:
-            if self.config.dense is None or self.config.dense.iterations == 0:
-                raise ValueError("tracking mode (prior_w2c) needs the dense stage; "
-                                 "LocalizerConfig.dense is disabled")
-            prior_w2c = np.asarray(prior_w2c, dtype=np.float64)
-            if prior_w2c.shape != (4, 4):
-                raise ValueError(f"prior_w2c must have shape (4, 4), got {prior_w2c.shape}")
-            camera.with_pose(prior_w2c)  # raises on a non-finite or non-rigid pose
+        img = self._preprocess(as_image(image))
+        check_camera(camera, img)
+        if prior_w2c is not None:
+            if not self.can_track:
+                raise LocalizationInputError(
+                    "tracking mode (prior_w2c) needs the dense stage or the photo refinement; "
+                    "LocalizerConfig.dense is disabled and "
+                    + ("LocalizerConfig.photos is None" if self.config.photos is None
+                       else "the map has no photos"))
+            prior_w2c = checked_prior(prior_w2c, camera)
+        q = self._features(img, camera, prior_w2c, should_stop, t_start)
+        start = q.prior if q.tracking else self._initial_pose(q)
+        if start is None and (q.photo is None or not q.photo.success):
+            assert q.sparse is not None
+            why = "" if q.photo is None else f"; photo refinement: {q.photo.reason}"
+            return q.result(False, f"sparse stage: {q.sparse.pose.reason}{why}", None)
+        if start is not None:
+            check_stop(should_stop, "the photo refinement")
+            q.photo = self._refine_with_photos(img, camera, start, q.timing)
+            if self.dense_enabled and (not photo_succeeded(q.photo) or self.config.dense_always):
+                self._run_dense(q, start)
+        return self._verified(q, start)
+
+    def _features(self, img: torch.Tensor, camera: Camera, prior: np.ndarray | None,
+                  should_stop: StopCheck | None, t_start: float) -> QueryState:
+        """Step 1: the query's features at the sparse working resolution, timed."""
         timing = dict.fromkeys(TIMING_KEYS, 0.0)
         longest = self.config.sparse_longest_edge or self.map_longest_edge
         cam_s = camera.with_longest_edge(longest) if longest else camera
@@ -544,81 +397,74 @@ class Localizer:
         vcfg = self.config.verify
         textured = (texture_mask(img_s, tuple(desc.shape[1:]), vcfg.min_texture)
                     if vcfg.min_texture > 0 else None)
-        mode = "tracking" if tracking else "full"
+        return QueryState(img, camera, cam_s, img_s, desc, scores, textured, prior, should_stop,
+                      timing, t_start)
 
-        def result(success: bool, reason: str, w2c: np.ndarray | None,
-                   verification: Verification | None = None) -> LocalizationResult:
-            timing["total"] = 1e3 * (time.perf_counter() - t_start)
-            return LocalizationResult(success, reason, w2c, sparse, dense, timing,
-                                      verification, mode, photo)
+    def _initial_pose(self, q: QueryState) -> np.ndarray | None:
+        """Step 2: the sparse stage's pose, or None when it fails (the photos retrieved by
+        descriptors have then been tried, in ``q.photo``)."""
+        check_stop(q.should_stop, "the sparse stage")
+        q.sparse = localize_sparse(q.desc, self.extractor.stride, q.cam_s,
+                                   self._landmark_features, self.landmarks.positions,
+                                   self.sparse_config, detector=self.detector,
+                                   score_map=q.scores, keypoint_mask=q.textured)
+        q.timing.update(q.sparse.timing_ms)
+        if q.sparse.success:
+            return q.sparse.pose.w2c
+        check_stop(q.should_stop, "the photo refinement")
+        q.photo = self._refine_with_photos(q.img, q.camera, None, q.timing)
+        return None
 
-        sparse: SparseResult | None = None
-        dense: DenseResult | None = None
-        photo: PhotoResult | None = None
-        start: np.ndarray | None = None
-        if tracking:
-            start = prior_w2c
-        else:
-            check_stop(should_stop, "the sparse stage")
-            sparse = localize_sparse(desc, self.extractor.stride, cam_s,
-                                     self._landmark_features, self.landmarks.positions,
-                                     self.sparse_config, detector=self.detector,
-                                     score_map=scores, keypoint_mask=textured)
-            timing.update(sparse.timing_ms)
-            if sparse.success:
-                start = sparse.pose.w2c
-            else:  # the photos retrieved by descriptors may still find the pose
-                check_stop(should_stop, "the photo refinement")
-                photo = self._refine_with_photos(img, camera, None, timing)
-                if photo is None or not photo.success:
-                    why = "" if photo is None else f"; photo refinement: {photo.reason}"
-                    return result(False, f"sparse stage: {sparse.pose.reason}{why}", None)
-        # the poses to verify, best first: the photo refinement's, the dense stage's, the
-        # sparse stage's (a later stage may walk away from a good earlier pose)
-        candidates: list[tuple[str, np.ndarray]] = []
-        refined = False
-        if start is not None:
-            check_stop(should_stop, "the photo refinement")
-            photo = self._refine_with_photos(img, camera, start, timing)
-            w2c = start
-            run_dense = self.config.dense is not None and self.config.dense.iterations > 0
-            if run_dense and (photo is None or not photo.success or self.config.dense_always):
-                dense = self._refine(img, camera, cam_s, desc, start, timing, tracking,
-                                     should_stop)
-                w2c = dense.w2c
-                if tracking and not dense.refined and not (photo and photo.success):
-                    return result(False, f"tracking: the dense stage did not refine the "
-                                         f"prior ({dense.reason})", None)
-            refined = dense is not None and dense.refined
-            if refined:
-                candidates.append(("dense", w2c))
-            if not tracking:  # the prior itself is never an answer
-                candidates.append(("sparse", start))
-        if photo is not None and photo.success:
-            candidates.insert(0, ("photo", photo.w2c))
-        w2c = candidates[0][1]
+    def _run_dense(self, q: QueryState, start: np.ndarray) -> None:
+        """The dense stage from ``start`` into ``q.dense``."""
+        check_stop(q.should_stop, "the dense stage")
+        q.dense = self._refine(q.img, q.camera, q.cam_s, q.desc, start, q.timing, q.tracking,
+                               q.should_stop)
+
+    def _candidate(self, q: QueryState, name: str, start: np.ndarray | None) -> np.ndarray | None:
+        """The pose of candidate ``name`` (:data:`CANDIDATES`), None where that stage has
+        none. The dense stage runs here if it has not yet (the photo pose was rejected)."""
+        if name == "photo":
+            return q.photo.w2c if photo_succeeded(q.photo) else None
+        if start is None:
+            return None
+        if name == "dense":
+            if q.dense is None and self.dense_enabled:
+                self._run_dense(q, start)
+            return q.dense.w2c if q.dense is not None and q.dense.refined else None
+        return None if q.tracking else start  # the prior itself is never an answer
+
+    def _verified(self, q: QueryState, start: np.ndarray | None) -> LocalizationResult:
+        """Step 4: the first candidate that verification accepts (without verification: the
+        first candidate there is)."""
+        check_stop(q.should_stop, "verification")
+        tried: list[tuple[str, Verification]] = []
+        chosen: tuple[str, np.ndarray] | None = None
+        for name in CANDIDATES:
+            pose = self._candidate(q, name, start)
+            if pose is None:
+                continue
+            if not self.config.verify.enabled:
+                chosen = (name, pose)
+                break
+            tried.append((name, self._verify(q.desc, q.img_s, q.cam_s, pose, q.textured)))
+            if tried[-1][1].accepted:
+                chosen = (name, pose)
+                break
+            logger.debug("%s pose rejected: %s", name, tried[-1][1].reason)
         verification = None
-        if self.config.verify.enabled:
-            check_stop(should_stop, "verification")
-            ms = 0.0
-            for name, pose in candidates:
-                verification = self._verify(desc, img_s, cam_s, pose, textured)
-                ms += verification.ms
-                if verification.accepted:
-                    if name != candidates[0][0]:
-                        logger.debug("%s pose rejected; keeping the %s pose",
-                                     candidates[0][0], name)
-                    w2c = pose
-                    break
-            assert verification is not None
-            verification = dataclasses.replace(verification, ms=ms)
-            if name == "sparse" and refined and verification.accepted:
-                dense = dataclasses.replace(dense, w2c=w2c.copy(), refined=False)
-            if name != "photo" and photo is not None and photo.success:
-                photo = dataclasses.replace(photo, success=False, w2c=None,
-                                            reason=f"verification: {candidates[0][0]} pose "
-                                                   f"rejected")
-            timing["verification"] = verification.ms
-        if verification is not None and not verification.accepted:
-            return result(False, f"verification: {verification.reason}", None, verification)
-        return result(True, "", w2c, verification)
+        if tried:
+            verification = dataclasses.replace(tried[-1][1], ms=sum(v.ms for _, v in tried))
+            q.timing["verification"] = verification.ms
+        if photo_succeeded(q.photo) and (chosen is None or chosen[0] != "photo"):
+            q.photo = dataclasses.replace(q.photo, success=False, w2c=None,
+                                          reason="verification: photo pose rejected")
+        if chosen is None:
+            if verification is not None:
+                return q.result(False, f"verification: {verification.reason}", None,
+                                verification)
+            return q.result(False, untracked_reason(q), None)
+        name, w2c = chosen
+        if name == "sparse" and q.dense is not None and q.dense.refined:
+            q.dense = dataclasses.replace(q.dense, w2c=w2c.copy(), refined=False)
+        return q.result(True, "", w2c, verification)

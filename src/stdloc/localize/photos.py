@@ -18,14 +18,15 @@ as MeshLoc (Panek et al., ECCV 2022) does with a mesh's renders and real images:
 2. **Matching**: the query's keypoints (:func:`stdloc.features.keypoints.detect_and_describe`
    at the photos' resolution) with each photo's (cached at mapping time, :mod:`stdloc.photodb`),
    mutual nearest neighbours with cosine similarity above ``min_similarity``.
-3. **Lifting**: a query keypoint matched with a photo keypoint that belongs to a track
-   (triangulated across the photos at mapping time, :mod:`stdloc.mapping.photos`) takes that
-   track's 3D point; one matched in at least ``min_views`` photos without a track is
-   triangulated from those photos' keypoints with their known poses (linear DLT), and kept
-   when it reprojects within ``max_triangulation_error_px`` in every one of them. The 3D
-   points come from the photos' geometry, not from the map's rendered depth: on temple-ring
-   (160-px map) the map's depth gave 1.08 mm where points triangulated through the query's
-   matches gave 0.24 mm; on the demo room the tracks took 3.4 mm to 2.3-2.7 mm.
+3. **Lifting**: a query keypoint matched in at least ``min_views`` photos is triangulated
+   from those photos' keypoints with their known poses (linear DLT), and kept when it
+   reprojects within ``max_triangulation_error_px`` in every one of them. One that is not (or
+   whose triangulation fails that check) but is matched with a photo keypoint that belongs to
+   a track (triangulated across the photos at mapping time, :mod:`stdloc.mapping.photos`)
+   takes that track's 3D point (``use_tracks``). The 3D points come from the photos'
+   geometry, not from the map's rendered depth: on temple-ring (160-px map) the map's depth
+   gave 1.08 mm where points triangulated through the query's matches gave 0.24 mm; on the
+   demo room the tracks took 3.4 mm to 2.3-2.7 mm.
 4. **PnP**: PoseLib LO-RANSAC and refinement on those 2D-3D correspondences at the query's
    photo resolution.
 
@@ -44,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from stdloc.cameras import Camera
-from stdloc.configs import ConfigDict
+from stdloc.configs import ConfigDict, check_values
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import triangulate_observations
 from stdloc.localize.matching import mutual_nearest_neighbours
@@ -56,14 +57,25 @@ from stdloc.localize.pnp import (
 )
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
-__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "photo_camera",
-           "refine_with_photos", "retrieve_photos"]
+__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "keypoints_rule", "photo_camera",
+           "refine_with_photos", "retrieve_photos", "similarity_rule"]
 
 #: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
 #: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
 #: temple-ring at 640 px, 2 / 4 / 6 px gave 0.20 / 0.16 / 0.38 mm).
 PHOTO_RANSAC = RansacConfig(max_reproj_error=3.0, min_iterations=100, max_iterations=10000,
                             min_inliers=20)
+
+
+def similarity_rule(value: float) -> tuple[bool, str]:
+    """The rule of a mutual nearest neighbour's cosine similarity (the photo refinement's and
+    the photos stage's ``min_similarity``), for :func:`~stdloc.configs.check_values`."""
+    return -1.0 <= value < 1.0, "in [-1, 1)"
+
+
+def keypoints_rule(value: int) -> tuple[bool, str]:
+    """The rule of a keypoint budget (``max_keypoints`` of both photo configs)."""
+    return value >= 8, ">= 8"
 
 
 @dataclass(frozen=True)
@@ -113,19 +125,18 @@ class PhotoConfig(ConfigDict):
     sparse_max_iterations: int | None = 10_000
 
     def __post_init__(self) -> None:
-        checks = {"num_photos": self.num_photos >= 1,
-                  "min_similarity": -1.0 <= self.min_similarity < 1.0,
-                  "max_keypoints": self.max_keypoints >= 8,
-                  "nms_radius": self.nms_radius >= 0,
-                  "min_views": 2 <= self.min_views <= max(2, self.num_photos),
-                  "max_triangulation_error_px": self.max_triangulation_error_px > 0,
-                  "min_inlier_ratio": 0.0 <= self.min_inlier_ratio <= 1.0,
-                  "retrieval_shortlist": self.retrieval_shortlist >= 1,
-                  "sparse_max_iterations": (self.sparse_max_iterations is None
-                                            or self.sparse_max_iterations >= 1)}
-        bad = [f"{k}={getattr(self, k)!r}" for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"invalid PhotoConfig values: {', '.join(bad)}")
+        budget = self.sparse_max_iterations
+        check_values(self, {
+            "num_photos": (self.num_photos >= 1, ">= 1"),
+            "min_similarity": similarity_rule(self.min_similarity),
+            "max_keypoints": keypoints_rule(self.max_keypoints),
+            "nms_radius": (self.nms_radius >= 0, ">= 0"),
+            "min_views": (2 <= self.min_views <= max(2, self.num_photos),
+                          "between 2 and num_photos"),
+            "max_triangulation_error_px": (self.max_triangulation_error_px > 0, "> 0"),
+            "min_inlier_ratio": (0.0 <= self.min_inlier_ratio <= 1.0, "in [0, 1]"),
+            "retrieval_shortlist": (self.retrieval_shortlist >= 1, ">= 1"),
+            "sparse_max_iterations": (budget is None or budget >= 1, ">= 1 or None")})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PhotoConfig:

@@ -39,46 +39,34 @@ started never starts, a running one stops at its next stage boundary
 from __future__ import annotations
 
 import asyncio
-import collections
-import concurrent.futures
-import contextlib
 import hmac
 import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from prometheus_client import (
-    CONTENT_TYPE_LATEST,
-    CollectorRegistry,
-    Counter,
-    Gauge,
-    Histogram,
-    generate_latest,
-)
-from starlette.datastructures import UploadFile
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
 from stdloc.jsonio import jsonable
-from stdloc.localize import Localizer
+from stdloc.localize import LocalizationInputError, Localizer
 from stdloc.localize.localizer import TIMING_KEYS
+from stdloc.service.admission import Admission, OverloadedError, Workers, discard_outcome
 from stdloc.service.engines import LocalEngine, MapEngine
+from stdloc.service.forms import check_headers, parse_form, request_timeout
 from stdloc.service.inputs import InputError, decode_image, parse_camera, parse_prior
+from stdloc.service.metrics import ServiceMetrics
 
 __all__ = ["ServiceConfig", "create_app"]
 
 logger = logging.getLogger(__name__)
-
-_FORM_FIELDS = ("image", "intrinsics", "camera", "prior_w2c")
-_STAGE_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
 
 @dataclass(frozen=True)
@@ -146,305 +134,143 @@ def _error(status: int, code: str, message: str,
                         headers=dict(headers or {}))
 
 
-class _Metrics:
-    """The app's Prometheus metrics, in a registry of its own."""
-
-    def __init__(self) -> None:
-        self.registry = CollectorRegistry()
-        self.requests = Counter("stdloc_requests", "HTTP requests by endpoint and status",
-                                ["endpoint", "status"], registry=self.registry)
-        self.latency = Histogram("stdloc_request_seconds", "request latency by endpoint",
-                                 ["endpoint"], buckets=_STAGE_BUCKETS, registry=self.registry)
-        self.stages = Histogram("stdloc_stage_seconds", "localization time per pipeline stage",
-                                ["stage"], buckets=_STAGE_BUCKETS, registry=self.registry)
-        self.localizations = Counter("stdloc_localizations", "localizations by map and outcome",
-                                     ["map", "success"], registry=self.registry)
-        self.queue = Gauge("stdloc_queue_depth", "localizations admitted (running or waiting "
-                           "for a worker)", registry=self.registry)
-        self.waiting = Gauge("stdloc_admission_waiting", "requests waiting for admission "
-                             "(bodies not read)", registry=self.registry)
-        self.refused = Counter("stdloc_refused", "requests refused with 503 (overloaded)",
-                               registry=self.registry)
-        self.timeouts = Counter("stdloc_timeouts", "requests answered 504; their "
-                                "localizations were cancelled", registry=self.registry)
-        self.warm_up = Gauge("stdloc_warm_up_seconds", "seconds of each map's warm-up",
-                             ["map"], registry=self.registry)
-
-
-class _OverloadedError(Exception):
-    """No admission slot and no room to wait for one."""
-
-
-class _Admission:
-    """First-come, first-served admission of localizations.
-
-    At most ``slots`` requests are admitted at once (their bodies read, their localization
-    running or waiting for a worker); at most ``max_waiting`` more wait for a slot in arrival
-    order, their bodies not yet read (a waiting request costs a connection, not its upload).
-    A freed slot goes to the oldest waiter, so a client that was just served cannot overtake
-    one that has been waiting. Runs on the event loop; :meth:`release_threadsafe` is for
-    worker threads.
-    """
-
-    def __init__(self, slots: int, max_waiting: int, metrics: _Metrics) -> None:
-        self._free = slots
-        self._max_waiting = max_waiting
-        self._waiters: collections.deque[asyncio.Future[bool]] = collections.deque()
-        self._metrics = metrics
-        self.slots = slots
-        self.loop: asyncio.AbstractEventLoop | None = None
-
-    @property
-    def admitted(self) -> int:
-        return self.slots - self._free
-
-    @property
-    def waiting(self) -> int:
-        return len(self._waiters)
-
-    def _update(self) -> None:
-        self._metrics.queue.set(self.admitted)
-        self._metrics.waiting.set(self.waiting)
-
-    async def acquire(self, timeout: float) -> bool:
-        """Take a slot, waiting at most ``timeout`` seconds for one (False: timed out).
-
-        Raises:
-            _OverloadedError: no slot free and ``max_waiting`` requests already wait.
-        """
-        self.loop = asyncio.get_running_loop()
-        if self._free > 0 and not self._waiters:
-            self._free -= 1
-            self._update()
-            return True
-        if self.waiting >= self._max_waiting or timeout <= 0:
-            raise _OverloadedError
-        waiter: asyncio.Future[bool] = self.loop.create_future()
-        self._waiters.append(waiter)
-        self._update()
-        try:
-            await asyncio.wait_for(asyncio.shield(waiter), timeout)
-        except asyncio.TimeoutError:
-            pass
-        except BaseException:  # the request was cancelled while it waited
-            if waiter.done() and not waiter.cancelled():
-                self.release()  # it had just been handed a slot: pass it on
-            raise
-        finally:
-            self._leave(waiter)
-        return waiter.done() and not waiter.cancelled()  # handed a slot, maybe as time ran out
-
-    def _leave(self, waiter: asyncio.Future[bool]) -> None:
-        """Take ``waiter`` out of the line (release() already did if it handed it a slot)."""
-        if not waiter.done():
-            waiter.cancel()
-        with contextlib.suppress(ValueError):
-            self._waiters.remove(waiter)
-        self._update()
-
-    def release(self) -> None:
-        """Free a slot: hand it to the oldest waiter, else keep it."""
-        if self._waiters:  # every waiter in the line is pending (they leave on exit)
-            self._waiters.popleft().set_result(True)
-            self._update()
-            return
-        self._free += 1
-        self._update()
-
-    def release_threadsafe(self) -> None:
-        """:meth:`release` from any thread (a finished job's callback)."""
-        if self.loop is not None and not self.loop.is_closed():
-            self.loop.call_soon_threadsafe(self.release)
-
-
-class _Workers:
-    """The localization threads, and the running mean of a job's seconds (Retry-After)."""
-
-    def __init__(self, workers: int) -> None:
-        self._pool = concurrent.futures.ThreadPoolExecutor(workers, "stdloc-localize")
-        self.workers = workers
-        self.mean_s = 1.0
-
-    def submit(self, fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
-        def run() -> Any:
-            t0 = time.perf_counter()
-            try:
-                return fn(*args)
-            finally:
-                self.mean_s = 0.8 * self.mean_s + 0.2 * (time.perf_counter() - t0)
-
-        return self._pool.submit(run)
-
-    def shutdown(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _discard_outcome(future: asyncio.Future) -> None:
-    """Retrieve a given-up job's outcome (its cancellation), so nothing logs it as lost."""
-    if not future.cancelled():
-        future.exception()
-
-
-#: Header a client sets to ask for a shorter deadline than the server's (seconds).
-TIMEOUT_HEADER = "x-request-timeout"
-
-
-def _request_timeout(request: Request, limit: float) -> float:
-    """The request's deadline in seconds: ``X-Request-Timeout`` capped at ``limit``."""
-    text = request.headers.get(TIMEOUT_HEADER)
-    if text is None:
-        return limit
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
-        raise InputError(422, "invalid_header", f"header 'X-Request-Timeout' must be a "
-                         f"positive number of seconds, got {text!r}")
-    return min(value, limit)
-
-
-def _check_headers(request: Request, limit: int) -> None:
-    """What the headers alone refuse, before any admission: the content type and a declared
-    length above ``limit``."""
-    ctype = request.headers.get("content-type", "")
-    if not ctype.startswith(("multipart/form-data", "application/x-www-form-urlencoded")):
-        raise InputError(415, "unsupported_media_type",
-                         f"expected a multipart/form-data body, got content type {ctype!r}")
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise InputError(413, "payload_too_large",
-                         f"request body of {declared} bytes exceeds the limit of {limit}")
-
-
-async def _read_body(request: Request, limit: int) -> bytes:
-    """The request body, refused (413) as soon as it exceeds ``limit`` bytes (a declared
-    length was checked by :func:`_check_headers`)."""
-    body = bytearray()
-    try:
-        async for chunk in request.stream():
-            body += chunk
-            if len(body) > limit:
-                raise InputError(413, "payload_too_large",
-                                 f"request body exceeds the limit of {limit} bytes")
-    except ClientDisconnect as err:  # nobody to answer; not a server error
-        raise InputError(400, "client_disconnected", "the client closed the connection "
-                         "before its body was complete") from err
-    return bytes(body)
-
-
-async def _parse_form(request: Request, limit: int) -> dict[str, Any]:
-    """The multipart form's fields (``image`` as bytes, the others as text; the content type
-    was checked by :func:`_check_headers`)."""
-    body = await _read_body(request, limit)
-
-    async def replay() -> dict[str, Any]:
-        return {"type": "http.request", "body": body, "more_body": False}
-
-    try:
-        form = await Request(request.scope, replay).form(max_files=1, max_fields=8)
-    except Exception as err:  # starlette raises its own parser errors
-        raise InputError(400, "invalid_form", f"the multipart body cannot be parsed ({err})"
-                         ) from err
-    fields: dict[str, Any] = {}
-    for key, value in form.multi_items():
-        if key not in _FORM_FIELDS:
-            raise InputError(422, "unknown_field", f"unknown form field {key!r}; accepted: "
-                             f"{', '.join(_FORM_FIELDS)}")
-        if key == "image":
-            if not isinstance(value, UploadFile):
-                raise InputError(422, "invalid_field", "field 'image' must be a file upload, "
-                                 "not a text value")
-            fields[key] = await value.read()
-        elif isinstance(value, UploadFile):
-            raise InputError(422, "invalid_field", f"field {key!r} must be a text value, not "
-                             "a file")
-        else:
-            fields[key] = value
-    await form.close()
-    if "image" not in fields:
-        raise InputError(422, "missing_field", "missing the form field 'image' (a JPEG or "
-                         "PNG file)")
-    return fields
-
-
 def _engines(localizers: Mapping[str, Localizer | MapEngine]) -> dict[str, MapEngine]:
     return {name: LocalEngine(m) if isinstance(m, Localizer) else m
             for name, m in localizers.items()}
 
 
-def create_app(localizers: Mapping[str, Localizer | MapEngine],
-               config: ServiceConfig | None = None, *, warm_up: bool = False) -> FastAPI:
-    """The service over ``localizers`` (map name -> a loaded :class:`Localizer`, or any
-    :class:`~stdloc.service.engines.MapEngine`).
+class _Service:
+    """The state behind one app: its maps, limits, metrics, admission and workers."""
 
-    Args:
-        warm_up: at startup, run one localization per map on the worker threads (kernels
-            built, caches filled) before ``/readyz`` answers 200; without it the app is
-            ready at once.
-    """
-    config = ServiceConfig() if config is None else config
-    if not localizers:
-        raise ValueError("create_app needs at least one map")
-    engines = _engines(localizers)
-    infos = {name: engine.info() for name, engine in engines.items()}
-    metrics = _Metrics()
-    admission = _Admission(config.max_queue, config.max_waiting, metrics)
-    workers = _Workers(config.workers)
-    readiness: dict[str, str] = {name: "warming" if warm_up else "ready" for name in engines}
-    key = None if config.api_key is None else config.api_key.strip().encode()
+    def __init__(self, localizers: Mapping[str, Localizer | MapEngine], config: ServiceConfig,
+                 warm_up: bool) -> None:
+        self.config = config
+        self.engines = _engines(localizers)
+        self.infos = {name: engine.info() for name, engine in self.engines.items()}
+        self.metrics = ServiceMetrics()
+        self.admission = Admission(config.max_queue, config.max_waiting, self.metrics)
+        self.workers = Workers(config.workers)
+        self.readiness = {name: "warming" if warm_up else "ready" for name in self.engines}
+        self._key = None if config.api_key is None else config.api_key.strip().encode()
 
-    def start_warm_up() -> None:
-        for name, engine in engines.items():
-            def job(name: str = name, engine: MapEngine = engine) -> None:
-                try:
-                    seconds = engine.warm_up()
-                except Exception:
-                    logger.exception("warm-up of map %r failed", name)
-                    readiness[name] = "failed"
-                    return
-                readiness[name] = "ready"
-                metrics.warm_up.labels(name).set(seconds)
-                logger.info("map %r warmed up in %.1f s", name, seconds)
-            workers.submit(job)
-
-    app = FastAPI(title="stdloc", description="visual relocalization service",
-                  docs_url=None, redoc_url=None)
-    if warm_up:
-        app.router.add_event_handler("startup", start_warm_up)
-    app.router.add_event_handler("shutdown", workers.shutdown)
-    app.state.maps = engines
-    app.state.metrics = metrics
-    app.state.readiness = readiness
-
-    def authorized(request: Request) -> bool:
-        if key is None:
+    def authorized(self, request: Request) -> bool:
+        if self._key is None:
             return True
         given = request.headers.get("x-api-key")
         auth = request.headers.get("authorization", "")
         if given is None and auth[:7].lower() == "bearer ":
             given = auth[7:]
-        return given is not None and hmac.compare_digest(given.strip().encode(), key)
+        return given is not None and hmac.compare_digest(given.strip().encode(), self._key)
 
-    @app.middleware("http")
-    async def count_and_authorize(request: Request, call_next: Any) -> Response:
-        t0 = time.perf_counter()
-        # labelled by route template, never by the raw path: a caller cannot create series
-        endpoint = _route_template(app, request.scope)
-        if request.url.path not in _OPEN_ROUTES and not authorized(request):
-            response: Response = _error(401, "unauthorized",
-                                        "missing or wrong API key (send 'Authorization: Bearer "
-                                        "KEY' or 'X-API-Key: KEY')",
-                                        {"WWW-Authenticate": "Bearer"})
-        else:
+    def retry_after(self) -> str:
+        """Seconds until the admitted and waiting jobs should have drained."""
+        queued = self.admission.admitted + self.admission.waiting + 1
+        return str(max(1, math.ceil(self.workers.mean_s * queued / self.workers.workers)))
+
+    def start_warm_up(self) -> None:
+        """One warm-up job per map on the worker threads; each marks its map ready."""
+        for name, engine in self.engines.items():
+            def job(name: str = name, engine: MapEngine = engine) -> None:
+                try:
+                    seconds = engine.warm_up()
+                except Exception:
+                    logger.exception("warm-up of map %r failed", name)
+                    self.readiness[name] = "failed"
+                    return
+                self.readiness[name] = "ready"
+                self.metrics.warm_up.labels(name).set(seconds)
+                logger.info("map %r warmed up in %.1f s", name, seconds)
+            self.workers.submit(job)
+
+    def run_localize(self, name: str, image: Any, camera: Any, prior: Any,
+                     cancel: threading.Event) -> dict[str, Any]:
+        """One localization on a worker thread, its stages timed into the metrics. The
+        localizer's input errors are the client's (422); anything else is a bug (500)."""
+        try:
+            out = self.engines[name].localize(image, camera, prior, cancel.is_set)
+        except LocalizationInputError as err:
+            raise InputError(422, "invalid_request", str(err)) from err
+        timing = out["timing_ms"]
+        for stage in TIMING_KEYS:
+            if stage != "total" and timing.get(stage, 0.0) > 0:
+                self.metrics.stages.labels(stage).observe(timing[stage] / 1e3)
+        self.metrics.stages.labels("total").observe(timing["total"] / 1e3)
+        self.metrics.localizations.labels(name, str(out["success"]).lower()).inc()
+        return out
+
+    def overloaded(self, message: str) -> JSONResponse:
+        self.metrics.refused.inc()
+        return _error(503, "overloaded", message, {"Retry-After": self.retry_after()})
+
+    async def admitted_localize(self, name: str, request: Request, timeout: float,
+                                deadline: float) -> tuple[dict[str, Any], int, int] | Response:
+        """Read, decode and localize a request that holds an admission slot; the slot is
+        released when its job ends (a timed-out job at its next stage boundary)."""
+        config = self.config
+        submitted = False
+        try:
+            fields = await parse_form(request, config.max_body_bytes)
+            image = await asyncio.to_thread(decode_image, fields["image"],
+                                            max_pixels=config.max_pixels,
+                                            min_side=config.min_image_side)
+            height, width = image.shape[:2]
+            camera = parse_camera(width, height, fields.get("intrinsics"), fields.get("camera"))
+            prior = parse_prior(fields["prior_w2c"]) if "prior_w2c" in fields else None
+            if prior is not None and not self.infos[name]["tracking"]:
+                raise InputError(422, "tracking_unavailable", f"map {name!r} is served "
+                                 "without the dense stage and without photos; tracking mode "
+                                 "(prior_w2c) needs one of them")
+            cancel = threading.Event()
+            job = self.workers.submit(self.run_localize, name, image, camera, prior, cancel)
+            job.add_done_callback(lambda _: self.admission.release_threadsafe())
+            submitted = True
+            pending = asyncio.wrap_future(job)
             try:
-                response = await call_next(request)
-            except Exception:
-                metrics.requests.labels(endpoint, "500").inc()
+                done, _ = await asyncio.wait({pending},
+                                             timeout=max(0.0, deadline - time.monotonic()))
+            except asyncio.CancelledError:  # the client went away
+                cancel.set()
+                job.cancel()
                 raise
-        metrics.requests.labels(endpoint, str(response.status_code)).inc()
-        metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
-        return response
+            if not done:
+                cancel.set()  # a running job stops at its next stage boundary
+                job.cancel()  # a waiting one never starts
+                pending.add_done_callback(discard_outcome)
+                self.metrics.timeouts.inc()
+                return _error(504, "timeout", f"the request did not finish within {timeout:g} "
+                              "s; its localization was cancelled")
+            out = pending.result()
+        finally:
+            if not submitted:
+                self.admission.release()
+        return out, width, height
+
+    async def localize(self, name: str, request: Request) -> Response:
+        """``POST /v1/maps/{name}/localize``: headers checked, admission, then the job."""
+        config = self.config
+        timeout = request_timeout(request, config.request_timeout_s)
+        deadline = time.monotonic() + timeout
+        if name not in self.engines:
+            raise InputError(404, "unknown_map", f"no map named {name!r}; loaded: "
+                             f"{', '.join(self.engines)}")
+        check_headers(request, config.max_body_bytes)
+        try:  # admission before any byte of the body is read
+            if not await self.admission.acquire(deadline - time.monotonic()):
+                return self.overloaded(f"no localization slot became free within {timeout:g} "
+                                       "s; retry later")
+        except OverloadedError:
+            return self.overloaded(f"{config.max_queue} localizations are admitted and "
+                                   f"{config.max_waiting} wait; retry later")
+        answer = await self.admitted_localize(name, request, timeout, deadline)
+        if isinstance(answer, Response):
+            return answer
+        out, width, height = answer
+        out.update({"map": name, "image_size": [width, height]})
+        return JSONResponse(jsonable(out))
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """The error table: every error as ``{"error": {"code", "message"}}``."""
 
     @app.exception_handler(InputError)
     async def input_error(_: Request, err: InputError) -> JSONResponse:
@@ -464,111 +290,82 @@ def create_app(localizers: Mapping[str, Localizer | MapEngine],
         logger.exception("internal error")
         return _error(500, "internal", f"internal error ({type(err).__name__}); this is a bug")
 
-    def retry_after() -> str:
-        """Seconds until the admitted and waiting jobs should have drained."""
-        queued = admission.admitted + admission.waiting + 1
-        return str(max(1, math.ceil(workers.mean_s * queued / workers.workers)))
+
+def _add_middleware(app: FastAPI, svc: _Service) -> None:
+    """Authentication (all but the probes) and the request metrics."""
+
+    @app.middleware("http")
+    async def count_and_authorize(request: Request, call_next: Any) -> Response:
+        t0 = time.perf_counter()
+        # labelled by route template, never by the raw path: a caller cannot create series
+        endpoint = _route_template(app, request.scope)
+        if request.url.path not in _OPEN_ROUTES and not svc.authorized(request):
+            response: Response = _error(401, "unauthorized",
+                                        "missing or wrong API key (send 'Authorization: Bearer "
+                                        "KEY' or 'X-API-Key: KEY')",
+                                        {"WWW-Authenticate": "Bearer"})
+        else:
+            try:
+                response = await call_next(request)
+            except Exception:
+                svc.metrics.requests.labels(endpoint, "500").inc()
+                raise
+        svc.metrics.requests.labels(endpoint, str(response.status_code)).inc()
+        svc.metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
+        return response
+
+
+def _add_routes(app: FastAPI, svc: _Service) -> None:
+    """The probes, the map list, the metrics and the localize route."""
 
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
-        return {"status": "ok", "maps": len(engines)}
+        return {"status": "ok", "maps": len(svc.engines)}
 
     @app.get("/readyz")
     async def readyz() -> Response:
-        ready = all(state == "ready" for state in readiness.values())
-        status = "ready" if ready else ("failed" if "failed" in readiness.values()
-                                        else "warming")
-        return JSONResponse({"status": status, "maps": dict(readiness)},
+        states = svc.readiness.values()
+        ready = all(state == "ready" for state in states)
+        status = "ready" if ready else ("failed" if "failed" in states else "warming")
+        return JSONResponse({"status": status, "maps": dict(svc.readiness)},
                             status_code=200 if ready else 503,
-                            headers=None if ready else {"Retry-After": retry_after()})
+                            headers=None if ready else {"Retry-After": svc.retry_after()})
 
     @app.get("/v1/maps")
     async def list_maps() -> dict[str, Any]:
-        return {"maps": [{"name": name, **info} for name, info in infos.items()]}
+        return {"maps": [{"name": name, **info} for name, info in svc.infos.items()]}
 
     @app.get("/metrics")
     async def prometheus() -> Response:
-        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
-
-    def run_localize(name: str, image: Any, camera: Any, prior: Any,
-                     cancel: threading.Event) -> dict[str, Any]:
-        try:
-            out = engines[name].localize(image, camera, prior, cancel.is_set)
-        except ValueError as err:  # Localizer.localize's documented input errors
-            raise InputError(422, "invalid_request", str(err)) from err
-        timing = out["timing_ms"]
-        for stage in TIMING_KEYS:
-            if stage != "total" and timing.get(stage, 0.0) > 0:
-                metrics.stages.labels(stage).observe(timing[stage] / 1e3)
-        metrics.stages.labels("total").observe(timing["total"] / 1e3)
-        metrics.localizations.labels(name, str(out["success"]).lower()).inc()
-        return out
-
-    def overloaded(message: str) -> JSONResponse:
-        metrics.refused.inc()
-        return _error(503, "overloaded", message, {"Retry-After": retry_after()})
-
-    async def admitted_localize(name: str, request: Request, timeout: float, deadline: float
-                                ) -> tuple[dict[str, Any], int, int] | JSONResponse:
-        """Read, decode and localize a request that holds an admission slot; the slot is
-        released when its job ends (a timed-out job at its next stage boundary)."""
-        submitted = False
-        try:
-            fields = await _parse_form(request, config.max_body_bytes)
-            image = await asyncio.to_thread(decode_image, fields["image"],
-                                            max_pixels=config.max_pixels,
-                                            min_side=config.min_image_side)
-            height, width = image.shape[:2]
-            camera = parse_camera(width, height, fields.get("intrinsics"), fields.get("camera"))
-            prior = parse_prior(fields["prior_w2c"]) if "prior_w2c" in fields else None
-            if prior is not None and not infos[name]["tracking"]:
-                raise InputError(422, "tracking_unavailable", f"map {name!r} is served "
-                                 "without the dense stage; tracking mode (prior_w2c) needs it")
-            cancel = threading.Event()
-            job = workers.submit(run_localize, name, image, camera, prior, cancel)
-            job.add_done_callback(lambda _: admission.release_threadsafe())
-            submitted = True
-            pending = asyncio.wrap_future(job)
-            try:
-                done, _ = await asyncio.wait({pending},
-                                             timeout=max(0.0, deadline - time.monotonic()))
-            except asyncio.CancelledError:  # the client went away
-                cancel.set()
-                job.cancel()
-                raise
-            if not done:
-                cancel.set()  # a running job stops at its next stage boundary
-                job.cancel()  # a waiting one never starts
-                pending.add_done_callback(_discard_outcome)
-                metrics.timeouts.inc()
-                return _error(504, "timeout", f"the request did not finish within {timeout:g} "
-                              "s; its localization was cancelled")
-            out = pending.result()
-        finally:
-            if not submitted:
-                admission.release()
-        return out, width, height
+        return Response(generate_latest(svc.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
     @app.post("/v1/maps/{name}/localize")
     async def localize(name: str, request: Request) -> Response:
-        timeout = _request_timeout(request, config.request_timeout_s)
-        deadline = time.monotonic() + timeout
-        if name not in engines:
-            raise InputError(404, "unknown_map", f"no map named {name!r}; loaded: "
-                             f"{', '.join(engines)}")
-        _check_headers(request, config.max_body_bytes)
-        try:  # admission before any byte of the body is read
-            if not await admission.acquire(deadline - time.monotonic()):
-                return overloaded(f"no localization slot became free within {timeout:g} s; "
-                                  "retry later")
-        except _OverloadedError:
-            return overloaded(f"{config.max_queue} localizations are admitted and "
-                              f"{config.max_waiting} wait; retry later")
-        answer = await admitted_localize(name, request, timeout, deadline)
-        if isinstance(answer, Response):
-            return answer
-        out, width, height = answer
-        out.update({"map": name, "image_size": [width, height]})
-        return JSONResponse(jsonable(out))
+        return await svc.localize(name, request)
 
+
+def create_app(localizers: Mapping[str, Localizer | MapEngine],
+               config: ServiceConfig | None = None, *, warm_up: bool = False) -> FastAPI:
+    """The service over ``localizers`` (map name -> a loaded :class:`Localizer`, or any
+    :class:`~stdloc.service.engines.MapEngine`).
+
+    Args:
+        warm_up: at startup, run one localization per map on the worker threads (kernels
+            built, caches filled) before ``/readyz`` answers 200; without it the app is
+            ready at once.
+    """
+    if not localizers:
+        raise ValueError("create_app needs at least one map")
+    svc = _Service(localizers, ServiceConfig() if config is None else config, warm_up)
+    app = FastAPI(title="stdloc", description="visual relocalization service",
+                  docs_url=None, redoc_url=None)
+    if warm_up:
+        app.router.add_event_handler("startup", svc.start_warm_up)
+    app.router.add_event_handler("shutdown", svc.workers.shutdown)
+    app.state.maps = svc.engines
+    app.state.metrics = svc.metrics
+    app.state.readiness = svc.readiness
+    _add_middleware(app, svc)
+    _add_error_handlers(app)
+    _add_routes(app, svc)
     return app

@@ -27,7 +27,8 @@ class MapEngine(Protocol):
 
     def info(self) -> dict[str, Any]:
         """``{"num_gaussians", "num_landmarks", "feature_dim", "extractor", "longest_edge",
-        "tracking"}`` (``tracking``: whether the map is served with a dense stage)."""
+        "tracking"}`` (``tracking``: whether the map is served with a dense stage or the
+        photo refinement, either of which can refine a prior)."""
         ...
 
     def localize(self, image: np.ndarray, camera: Camera, prior_w2c: np.ndarray | None,
@@ -35,7 +36,8 @@ class MapEngine(Protocol):
         """:meth:`Localizer.localize` as :meth:`LocalizationResult.to_dict`.
 
         Raises:
-            ValueError: the localizer's documented input errors (the app answers 422).
+            LocalizationInputError: the localizer's input errors (the app answers 422;
+                any other exception is a 500).
             LocalizationCancelledError: ``should_stop`` answered True at a stage boundary.
         """
         ...
@@ -47,13 +49,12 @@ class MapEngine(Protocol):
 
 def localizer_info(localizer: Localizer) -> dict[str, Any]:
     """The map summary ``GET /v1/maps`` lists for a loaded :class:`Localizer`."""
-    dense = localizer.config.dense
     return {"num_gaussians": len(localizer.gaussians),
             "num_landmarks": int(len(localizer.landmarks.positions)),
             "feature_dim": localizer.feature_dim,
             "extractor": localizer.extractor.name,
             "longest_edge": localizer.map_longest_edge,
-            "tracking": dense is not None and dense.iterations > 0}
+            "tracking": localizer.can_track}
 
 
 class LocalEngine:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from stdloc.cameras import Camera
-from stdloc.localize import LocalizerConfig
+from stdloc.localize import LocalizationInputError, LocalizerConfig
 from stdloc.localize.cancel import LocalizationCancelledError, StopCheck
 from stdloc.service.app import ServiceConfig, create_app
 
@@ -104,8 +104,13 @@ class MapReplica:
         device = "cuda" if torch.cuda.is_available() else "cpu"
         self._localizer = Localizer.from_map(Path(map_dir), config, device=device)
         self._pool = concurrent.futures.ThreadPoolExecutor(1, "stdloc-replica")
-        if warm_up:
-            self._localizer.warm_up()
+        #: the seconds the replica's warm-up took (0: not warmed up)
+        self.warm_up_s = self._localizer.warm_up() if warm_up else 0.0
+
+    def warm_up_seconds(self) -> float:
+        """How long this replica's warm-up took (it ran in the constructor, before Serve
+        routes a request to the replica)."""
+        return self.warm_up_s
 
     def info(self) -> dict[str, Any]:
         from stdloc.service.engines import localizer_info
@@ -152,12 +157,14 @@ class RayEngine:
                     raise LocalizationCancelledError("the replica's next stage") from None
             except RayTaskError as err:  # the replica's input errors keep their type
                 cause = getattr(err, "cause", None)
-                if isinstance(cause, ValueError):
-                    raise ValueError(str(cause)) from None
+                if isinstance(cause, LocalizationInputError):
+                    raise LocalizationInputError(str(cause)) from None
                 raise
 
     def warm_up(self) -> float:
-        return 0.0  # each replica warms up in its constructor, before Serve routes to it
+        """The seconds a replica's warm-up took: each replica warms up in its constructor,
+        so this waits until one is up and asks it."""
+        return float(self._handle.warm_up_seconds.remote().result())
 
 
 def _ingress_class() -> type:
@@ -173,7 +180,8 @@ def _ingress_class() -> type:
             self._config = config
 
         def __serve_build_asgi_app__(self) -> Any:
-            return create_app(self._engines, self._config)
+            # /readyz answers 200 once a replica of every map reports its warm-up
+            return create_app(self._engines, self._config, warm_up=True)
 
     return Ingress
 

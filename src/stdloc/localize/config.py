@@ -1,0 +1,139 @@
+"""The localizer's settings (:class:`LocalizerConfig`) and their flat form for the command
+line and recipes (:meth:`LocalizerConfig.from_options`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from stdloc.configs import check_override_types
+from stdloc.localize.dense import DenseConfig
+from stdloc.localize.photos import PhotoConfig
+from stdloc.localize.sparse import SparseConfig
+from stdloc.localize.verify import VerifyConfig
+
+__all__ = ["LocalizerConfig", "photo_config_from_option"]
+
+
+def photo_config_from_option(value: bool | Mapping[str, Any] | None) -> PhotoConfig | None:
+    """The photo refinement's settings of a ``photos`` option: False (None) or True (the
+    defaults), or a table of :class:`PhotoConfig` fields over the defaults.
+
+    Raises:
+        ValueError: a table key that is no field, or a value of another type than the
+            field's (naming both).
+    """
+    if value is None or isinstance(value, bool):
+        return PhotoConfig() if value in (None, True) else None
+    if not isinstance(value, Mapping):
+        raise ValueError(f"localizer option 'photos': expected true, false or a table of "
+                         f"PhotoConfig fields, got {value!r}")
+    defaults = PhotoConfig()
+    flat = {k: v for k, v in value.items() if k != "ransac"}
+    check_override_types(defaults, {k: v for k, v in flat.items()
+                                    if k in PhotoConfig.__dataclass_fields__}, "photos")
+    data = defaults.to_dict()
+    data.update(flat)
+    if "ransac" in value:
+        data["ransac"] = {**data["ransac"], **dict(value["ransac"])}
+    return PhotoConfig.from_dict(data)
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Settings of :class:`Localizer`.
+
+    Attributes:
+        sparse_longest_edge: query resolution of the sparse stage (None: the map's training
+            resolution; the query's own size if the map was trained at native resolution).
+        sparse: sparse-stage settings.
+        dense: dense-stage settings, or None for sparse only.
+        upsample_fine: let the dense stage's fine resolution exceed the query image's own
+            size (the image is upsampled). Off by default: the fine side is then
+            ``min(dense.fine_longest_edge, image longest side)``.
+        max_fine_factor: the dense stage's fine side is at most this many times the map's
+            working resolution (a map trained at 320 px holds no detail a 1,600 px render
+            could match; an 800 px query against a 200 px map is matched at 200 px, not 800).
+            None: no bound. Default 1: matching at the map's own resolution was both more
+            accurate and 2-4x faster than at twice it on the object scene (0.56 vs 1.23 cm)
+            and temple-ring (0.37 vs 0.91 cm); see docs/tuning.md. The rule is
+            ``fine = min(dense.fine_longest_edge, image side (unless upsample_fine),
+            max_fine_factor x map side)``.
+        verify: acceptance of the final pose (:mod:`stdloc.localize.verify`): the map
+            rendered there must agree with the query's features beyond chance.
+        tracking_iterations: dense iterations in tracking mode (a pose prior given; None:
+            ``dense.iterations``). Default 1: on the demo room from priors 5 cm / 3 deg off,
+            one iteration reached the full pipeline's accuracy (median 1.16 vs 1.11 cm,
+            0.320 vs 0.328 deg; 2 iterations 1.13 cm / 0.333 deg) at 430 instead of 1,559 ms
+            (``benchmarks/tracking.py``).
+        photos: the photo refinement's settings (:mod:`stdloc.localize.photos`), used when
+            the map has photos; None: the paper's sparse-to-dense pipeline alone.
+        dense_always: run the dense stage even when the photo refinement succeeded (off by
+            default: the dense stage then runs only when it fails; the refinement starts
+            from the sparse pose either way). Its pose is what verification falls back to.
+        low_dim_features: on a map trained with low-dimensional features
+            (``GaussianTrainConfig.feature_dim``, :mod:`stdloc.mapping.decoder`), the dense
+            stage and verification render its ``d`` channels and decode them, as training
+            rendered them (default). False: they render the ``D``-dim decoded features the
+            map stores. No effect on other maps.
+    """
+
+    sparse_longest_edge: int | None = None
+    sparse: SparseConfig = field(default_factory=SparseConfig)
+    dense: DenseConfig | None = field(default_factory=DenseConfig)
+    upsample_fine: bool = False
+    max_fine_factor: float | None = 1.0
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    tracking_iterations: int | None = 1
+    photos: PhotoConfig | None = field(default_factory=PhotoConfig)
+    dense_always: bool = False
+    low_dim_features: bool = True
+
+    #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
+    OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
+               "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
+               "dense_always", "keypoints", "low_dim_features")
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any] | None = None) -> LocalizerConfig:
+        """The default config with the flat overrides of :attr:`OPTIONS`:
+
+        * ``dense`` (False: no dense stage), ``iterations`` and ``fine_longest_edge`` of the
+          dense stage;
+        * ``photos``: False for no photo refinement (the paper's pipeline), True for the
+          default :class:`PhotoConfig`, or a table of :class:`PhotoConfig` fields over the
+          defaults (``{max_keypoints = 4096, ransac = {threshold = 2.0}}``);
+        * ``keypoints``, the sparse stage's (:attr:`SparseConfig.keypoints`);
+        * the fields of the same names.
+
+        Raises:
+            ValueError: an unknown key (naming the valid ones), or a photo field that
+                :class:`PhotoConfig` does not have or of the wrong type.
+        """
+        opts = dict(options or {})
+        unknown = sorted(set(opts) - set(cls.OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown localizer options {unknown}; valid: {list(cls.OPTIONS)}")
+        dense: DenseConfig | None = None
+        if opts.pop("dense", True):
+            dense = DenseConfig()
+            for key in ("iterations", "fine_longest_edge"):
+                if opts.get(key) is not None:
+                    dense = dataclasses.replace(dense, **{key: opts[key]})
+        opts.pop("iterations", None)
+        opts.pop("fine_longest_edge", None)
+        photos = photo_config_from_option(opts.pop("photos", True))
+        sparse = SparseConfig()
+        if opts.get("keypoints") is not None:
+            sparse = dataclasses.replace(sparse, keypoints=opts["keypoints"])
+        opts.pop("keypoints", None)
+        return cls(dense=dense, photos=photos, sparse=sparse,
+                   **{k: v for k, v in opts.items() if v is not None})
+
+    def __post_init__(self) -> None:
+        if self.tracking_iterations is not None and self.tracking_iterations < 1:
+            raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "
+                             f"{self.tracking_iterations}")
+
