@@ -10,6 +10,7 @@ cannot flip them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -240,6 +241,43 @@ def test_cli_localize_bad_intrinsics(small_map: Path, queries,
     assert rc == 2
     assert ("--intrinsics (fx,fy,cx,cy): expected 4 comma-separated numbers, got '1,2'"
             in caplog.text)
+
+
+def test_photo_settings_from_the_command_line_and_recipes(small_map: Path, queries,
+                                                         tmp_path: Path) -> None:
+    """``--photo-set KEY=VALUE`` and a recipe's ``photos`` table set any PhotoConfig field
+    (the nested ``ransac`` too); mistakes name what was wrong."""
+    from stdloc.cli import build_parser
+    from stdloc.cli.common import localizer_config
+    from stdloc.localize.photos import PHOTO_RANSAC
+
+    config = LocalizerConfig.from_options({"photos": {"num_photos": 3, "ransac": {
+        "max_reproj_error": 2.0}}})
+    assert config.photos is not None and config.photos.num_photos == 3
+    assert config.photos.ransac == dataclasses.replace(PHOTO_RANSAC, max_reproj_error=2.0)
+    assert LocalizerConfig.from_options({"photos": False}).photos is None
+    args = build_parser().parse_args(["localize", "MAP", "q.png", "--intrinsics", "1,1,1,1",
+                                      "--photo-set",
+                                      "num_photos=3", "--photo-set",
+                                      "ransac.max_reproj_error=2.0"])
+    assert localizer_config(args).photos == config.photos
+    with pytest.raises(ValueError, match=r"unknown PhotoConfig keys \['num_photo'\]"):
+        LocalizerConfig.from_options({"photos": {"num_photo": 3}})
+    with pytest.raises(ValueError, match="photos 'num_photos': expected a value like 5"):
+        LocalizerConfig.from_options({"photos": {"num_photos": "three"}})
+    with pytest.raises(ValueError, match="--no-photos turns off"):
+        localizer_config(build_parser().parse_args(["localize", "MAP", "q.png", "--no-photos",
+                                                    "--intrinsics", "1,1,1,1",
+                                                    "--photo-set", "num_photos=3"]))
+    frame = queries[1]
+    c: Camera = frame.camera
+    out = tmp_path / "poses.json"
+    rc = main(["localize", str(small_map), str(frame.image_path), "--intrinsics",
+               f"{c.fx},{c.fy},{c.cx},{c.cy}", "--output", str(out), "--photo-set",
+               "num_photos=3"])
+    assert rc == 0
+    result = json.loads(out.read_text())[str(frame.image_path)]
+    assert result["photo"]["success"] and len(result["photo"]["photos"]) == 3, result["photo"]
 
 
 def test_cli_evaluate_writes_summary(small_map: Path, small_room: Path, tmp_path: Path) -> None:

@@ -57,3 +57,49 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, caplog):
     rc = main(["synth", str(tmp_path)])  # a non-empty folder that is not a synthetic room
     assert rc == 2
     assert f"{tmp_path} exists and is not a stdloc synthetic dataset" in caplog.text
+
+
+def test_python_m_stdloc_is_the_stdloc_command():
+    res = subprocess.run([sys.executable, "-m", "stdloc", "--version"], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == f"stdloc {__import__('stdloc').__version__}"
+
+
+def test_every_command_help_opens_with_a_description():
+    from stdloc.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if a.dest == "command"]
+    for name, command in sub.choices.items():
+        assert command.description, name
+        assert command.description.split()[0] in command.format_help(), name
+    assert "synthetic room" in sub.choices["demo"].description
+    assert "--force rebuilds" in sub.choices["demo"].format_help().replace("\n", " ")
+
+
+def test_progress_off_a_terminal_is_logged_lines_not_redraws(tmp_path):
+    """A progress bar whose stream is not a terminal writes no carriage-return redraws; it
+    logs a line at most every few seconds and one at the end (``stdloc synth > log``)."""
+    code = textwrap.dedent("""
+        import logging, time
+        logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+        from stdloc.progress import progress_bar
+        for _ in progress_bar(range(40), desc="steps", mininterval=0.25):
+            time.sleep(0.025)
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "\r" not in res.stderr
+    lines = res.stderr.splitlines()
+    # 1 s of work: a line about every 0.25 s, then the final one
+    assert 2 <= len(lines) <= 6 and all(ln.startswith("stdloc.progress: steps:")
+                                        for ln in lines), lines
+    assert lines[-1].startswith("stdloc.progress: steps: 100% 40/40"), lines
+    rc = subprocess.run([sys.executable, "-m", "stdloc", "synth", str(tmp_path / "room"),
+                         "--width", "64", "--height", "48", "--num-train", "6", "--num-test",
+                         "2", "--num-points", "500"], capture_output=True, text=True,
+                        timeout=300)
+    assert rc.returncode == 0, rc.stderr
+    assert "\r" not in rc.stderr and "synthetic views: 100% 8/8" in rc.stderr, rc.stderr

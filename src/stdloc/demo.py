@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image
-from tqdm import tqdm
 
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Scene
@@ -45,6 +44,7 @@ from stdloc.localize.localizer import load_image
 from stdloc.mapdir import load_map
 from stdloc.mapping.losses import psnr
 from stdloc.mapping.pipeline import build_map
+from stdloc.progress import progress_bar
 from stdloc.render import render
 from stdloc.report.evaluation import write_evaluation_report
 
@@ -122,7 +122,7 @@ def _render_stage(scene: Scene, config: DemoConfig, out_dir: Path) -> dict:
                                                   ).to(device)
     queries = scene.split("test")
     times, psnrs, previews = [], [], []
-    for i, frame in enumerate(tqdm(queries, desc="render queries", unit="view")):
+    for i, frame in enumerate(progress_bar(queries, desc="render queries", unit="view")):
         t0 = time.perf_counter()
         with torch.no_grad():
             out = render(gaussians, frame.camera, backend=config.backend)

@@ -43,7 +43,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Frame
@@ -51,6 +50,7 @@ from stdloc.geometry import pose_errors, rotmat_to_quat
 from stdloc.jsonio import jsonable
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 from stdloc.localize.timing import DENSE_TIMING_KEYS
+from stdloc.progress import progress_bar
 
 __all__ = ["Journal", "RECALL_THRESHOLDS", "RELATIVE_THRESHOLDS", "evaluate_queries",
            "evaluate_rows", "localize_row", "pose_lines", "recall_curve",
@@ -301,8 +301,8 @@ def evaluate_rows(frames: Sequence[Frame],
                     journal.path)
     fresh: dict[str, dict[str, Any]] = {}
     rows_in = localize_rows(todo) if todo else ()
-    for row in tqdm(rows_in, total=len(todo), desc="localize", unit="query",
-                    disable=not progress):
+    for row in progress_bar(rows_in, total=len(todo), desc="localize", unit="query",
+                    enabled=progress):
         fresh[row["name"]] = row
         if journal is not None:
             journal.add(row)

@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 from PIL import Image, ImageFilter
-from tqdm import tqdm
 
 from stdloc.cameras import Camera
 from stdloc.imageio import opened
+from stdloc.progress import progress_bar
 
 __all__ = ["NEGATIVE_KINDS", "NegativeImage", "negative_images", "rejection_report"]
 
@@ -137,7 +137,7 @@ def rejection_report(localizer: Any, negatives: Sequence[NegativeImage], camera:
     rows = []
     items = [("negative", n.kind, n.label, n.image, camera) for n in negatives]
     items += [("positive", "query", f.name, f.image_path, f.camera) for f in positives]
-    for role, kind, label, image, cam in tqdm(items, desc="rejection", disable=not progress):
+    for role, kind, label, image, cam in progress_bar(items, desc="rejection", enabled=progress):
         r = localizer.localize(image, cam)
         v = r.verification
         rows.append({"role": role, "kind": kind, "label": label, "success": r.success,

@@ -30,6 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for module in (build, localize, evaluate, serve):
         module.register(sub)
+    for action in sub._choices_actions:  # each command's --help opens with its summary
+        command = sub.choices[action.dest]
+        if command.description is None:
+            command.description = action.help[:1].upper() + action.help[1:] + "."
     return parser
 
 

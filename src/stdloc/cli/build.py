@@ -19,6 +19,7 @@ from stdloc.cli.common import (
     add_device_arg,
     add_synthetic_args,
     device_from_args,
+    key_value,
     parse_floats,
     scene_from_args,
     synthetic_config,
@@ -90,7 +91,7 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="FILE.toml",
                    help="mapping settings from a TOML file with the keys of a bench recipe's "
                         "[scenes.map] (preset, longest_edge, init, background, [gaussians], "
-                        "[landmarks], [detector])")
+                        "[landmarks], [detector], [photos])")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="one mapping setting, repeatable, over --config: a Gaussian-stage "
                         "field (steps=3000, densify_until=2000), a stage's field "
@@ -104,15 +105,6 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     add_device_arg(p)
     add_dataset_args(p)
     p.set_defaults(func=_run_map)
-
-
-def _toml_value(text: str) -> Any:
-    """A ``--set`` value as TOML (numbers, booleans, strings, arrays); a bare word that is
-    no TOML value is the string itself."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
 
 
 def map_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -135,22 +127,18 @@ def map_settings(args: argparse.Namespace) -> dict[str, Any]:
         table.update({k: dict(v) if isinstance(v, dict) else v for k, v in loaded.items()})
     gaussian_fields = {f.name for f in dataclasses.fields(GaussianTrainConfig)}
     for item in args.set:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE (e.g. steps=3000)")
-        stage, dot, field = key.partition(".")
-        if dot:
-            table.setdefault(stage, {})[field] = _toml_value(text.strip())
+        key, field, value = key_value(item, "--set", "steps=3000")
+        if field is not None:
+            table.setdefault(key, {})[field] = value
         elif key in MAP_TABLE_KEYS:
-            table[key] = _toml_value(text.strip())
+            table[key] = value
         elif key not in gaussian_fields:
             raise ValueError(f"--set {key}: no such mapping setting; expected a Gaussian-stage "
                              f"field ({', '.join(sorted(gaussian_fields))}), one of "
                              f"{', '.join(MAP_TABLE_KEYS)}, or STAGE.FIELD (e.g. "
                              "detector.steps)")
         else:
-            table.setdefault("gaussians", {})[key] = _toml_value(text.strip())
+            table.setdefault("gaussians", {})[key] = value
     if args.longest_edge is not None:
         table["longest_edge"] = args.longest_edge
     if args.init is not None:
@@ -175,7 +163,15 @@ def _run_map(args: argparse.Namespace) -> int:
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="build the embedded synthetic scene and run the pipeline")
+    p = sub.add_parser(
+        "demo", help="build the embedded synthetic scene and run the pipeline",
+        description="Generate the embedded synthetic room (60 mapping views, 20 queries at "
+                    "160x120), check the renderer, build its map with the cpu-quick preset "
+                    "(Gaussians, landmarks, photos), localize every query (sparse stage, photo "
+                    "refinement, dense stage where the refinement fails) and write a table, "
+                    "summary.json and an HTML report with pictures under --output. Finished "
+                    "parts are reused on a rerun (--force rebuilds); about 2 minutes on two "
+                    "CPU cores from a fresh clone.")
     p.add_argument("--output", type=Path, default=Path("stdloc_demo"),
                    help="output folder (default: ./stdloc_demo)")
     p.add_argument("--force", action="store_true", help="rebuild everything")

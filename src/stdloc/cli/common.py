@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 __all__ = ["add_dataset_args", "add_device_arg", "add_localizer_args", "add_ray_args",
-           "add_synthetic_args", "device_from_args", "localizer_config", "parse_floats",
-           "ray_options", "scene_from_args", "synthetic_config"]
+           "add_synthetic_args", "device_from_args", "key_value", "localizer_config",
+           "parse_floats", "photo_options", "ray_options", "scene_from_args",
+           "synthetic_config", "toml_value"]
 
 #: The :class:`~stdloc.data.synthetic.SyntheticConfig` fields :func:`add_synthetic_args` sets.
 SYNTHETIC_FIELDS = ("width", "height", "num_train", "num_test", "num_points", "seed")
@@ -64,13 +72,46 @@ def parse_floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def toml_value(text: str) -> Any:
+    """A ``KEY=VALUE`` flag's value as TOML (numbers, booleans, strings, arrays, inline
+    tables); a bare word that is no TOML value is the string itself."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def key_value(item: str, flag: str, example: str) -> tuple[str, str | None, Any]:
+    """A ``KEY=VALUE`` or ``TABLE.KEY=VALUE`` flag as ``(KEY or TABLE, KEY or None, value)``,
+    the value read by :func:`toml_value`.
+
+    Raises:
+        ValueError: no ``=`` or no key, naming ``flag`` and an ``example``.
+    """
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"{flag} {item!r}: expected KEY=VALUE (e.g. {example})")
+    head, dot, field = key.partition(".")
+    return head, (field if dot else None), toml_value(text.strip())
+
+
 def add_localizer_args(p: argparse.ArgumentParser) -> None:
-    """The localizer settings a command line may change (dense stage, resolutions)."""
-    p.add_argument("--no-dense", action="store_true", help="no dense stage")
+    """The localizer settings a command line may change (dense stage, photo refinement,
+    resolutions)."""
+    p.add_argument("--no-dense", action="store_true",
+                   help="no dense stage (it runs where the photo refinement fails or its pose "
+                        "is rejected, and in the paper's pipeline)")
     p.add_argument("--no-photos", action="store_true",
                    help="no photo refinement: the paper's sparse-to-dense pipeline alone")
+    p.add_argument("--photo-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="one photo-refinement setting (a PhotoConfig field), repeatable: "
+                        "num_photos=8, max_keypoints=4096, ransac.max_reproj_error=2.0; "
+                        "values are TOML")
     p.add_argument("--iterations", type=int, default=None,
-                   help="dense iterations (default: 4, the indoor preset)")
+                   help="dense iterations, where the dense stage runs (default 4, the indoor "
+                        "preset; 1 in tracking mode). With the photo refinement on, the dense "
+                        "stage runs only for queries whose refinement fails or is rejected")
     p.add_argument("--fine-longest-edge", type=int, default=None,
                    help="dense fine resolution (default 640, capped at the image size)")
     p.add_argument("--sparse-longest-edge", type=int, default=None,
@@ -81,12 +122,35 @@ def add_localizer_args(p: argparse.ArgumentParser) -> None:
                         "the map has one)")
 
 
+def photo_options(items: list[str], enabled: bool = True) -> bool | dict[str, Any]:
+    """The ``photos`` localizer option of ``--photo-set`` flags: ``enabled`` without any, else
+    a table of :class:`~stdloc.localize.photos.PhotoConfig` fields (``ransac.X`` nested).
+
+    Raises:
+        ValueError: a flag without ``=``, or flags together with ``--no-photos``.
+    """
+    if not items:
+        return enabled
+    if not enabled:
+        raise ValueError("--photo-set configures the photo refinement, which --no-photos "
+                         "turns off; give one or the other")
+    table: dict[str, Any] = {}
+    for item in items:
+        key, field, value = key_value(item, "--photo-set", "num_photos=8")
+        if field is None:
+            table[key] = value
+        else:
+            table.setdefault(key, {})[field] = value
+    return table
+
+
 def localizer_config(args: argparse.Namespace):
     """The :class:`~stdloc.localize.LocalizerConfig` of the localizer arguments."""
     from stdloc.localize import LocalizerConfig
 
     return LocalizerConfig.from_options({
-        "dense": not args.no_dense, "photos": not args.no_photos,
+        "dense": not args.no_dense,
+        "photos": photo_options(args.photo_set, not args.no_photos),
         "iterations": args.iterations,
         "fine_longest_edge": args.fine_longest_edge,
         "sparse_longest_edge": args.sparse_longest_edge, "keypoints": args.keypoints})

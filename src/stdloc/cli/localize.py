@@ -37,8 +37,9 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
                         "visloc evaluation format) for the localized images")
     p.add_argument("--prior", default=None,
                    help="tracking mode: a world-to-camera pose prior 'qw,qx,qy,qz,tx,ty,tz' "
-                        "(COLMAP convention) for the first image; the dense stage refines it "
-                        "and the sparse stage is skipped")
+                        "(COLMAP convention) for the first image; the sparse stage is skipped "
+                        "and the photo refinement (photos near the prior, else retrieved by "
+                        "descriptors) or the dense stage refines it")
     p.add_argument("--track", action="store_true",
                    help="with --prior: use each image's result as the next image's prior "
                         "(a sequence); a failed frame falls back to the full pipeline")

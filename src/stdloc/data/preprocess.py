@@ -33,11 +33,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from stdloc.atomic import atomic_write, atomic_write_json
 from stdloc.data.frames import Frame
 from stdloc.imageio import opened, read_rgb
+from stdloc.progress import progress_bar
 
 if TYPE_CHECKING:
     import torch
@@ -150,7 +150,7 @@ def cached_image_transform(
         raise ValueError(f"frames map to the same output file in {out_dir} (names differing "
                          "only by extension)")
     done = 0
-    for frame in tqdm(todo, desc=desc, unit="image", disable=None):
+    for frame in progress_bar(todo, desc=desc, unit="image"):
         stamp = {**_source_stamp(frame.image_path), "key": key}
         out = outputs[frame.name]
         if entries.get(frame.name) == stamp and out.is_file():

@@ -27,13 +27,13 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from stdloc.atomic import atomic_write_text
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame, Scene
 from stdloc.data.synthetic import TEXTURE_IMAGES, SyntheticConfig, SyntheticRoom
 from stdloc.geometry import look_at
+from stdloc.progress import progress_bar
 
 __all__ = ["ObjectSceneConfig", "generate_object_scene", "object_boxes", "object_radius"]
 
@@ -156,7 +156,7 @@ def generate_object_scene(out_dir: str | os.PathLike[str],
     with tempfile.TemporaryDirectory(prefix="object-scene-") as tmp:
         frames, alphas = [], {}
         for split, cs in cams.items():
-            for i, cam in enumerate(tqdm(cs, desc=f"render {split}", disable=not progress)):
+            for i, cam in enumerate(progress_bar(cs, desc=f"render {split}", enabled=progress)):
                 rgb, depth = room.render(cam)
                 name = f"{split}_{i:03d}.png"
                 path = Path(tmp) / name

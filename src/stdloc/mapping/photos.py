@@ -35,9 +35,8 @@ import numpy as np
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from tqdm import tqdm
 
-from stdloc.configs import ConfigDict
+from stdloc.configs import ConfigDict, check_values
 from stdloc.data.frames import Frame
 from stdloc.data.preprocess import load_mask
 from stdloc.features.base import DenseExtractor
@@ -45,8 +44,10 @@ from stdloc.features.keypoints import detect_and_describe
 from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
 from stdloc.localize.matching import mutual_nearest_neighbours
+from stdloc.localize.photos import keypoints_rule, similarity_rule
 from stdloc.mapping.sift import epipolar_distances
 from stdloc.photodb import DEFAULT_RETRIEVAL_WORDS, PhotoDatabase, load_photos, save_photos
+from stdloc.progress import progress_bar
 from stdloc.tensor_ops import resize_image
 
 __all__ = ["PhotoStageConfig", "build_photos", "photo_side", "triangulate_tracks"]
@@ -99,15 +100,16 @@ class PhotoStageConfig(ConfigDict):
     split_tracks: bool = False
 
     def __post_init__(self) -> None:
-        if (self.longest_edge < 16 or self.upsample_below < 0 or self.max_keypoints < 8
-                or self.nms_radius < 0 or self.track_photos < 0
-                or self.max_track_error_px <= 0 or self.retrieval_words < 1):
-            raise ValueError(f"invalid PhotoStageConfig: longest_edge={self.longest_edge} "
-                             f"(>= 16), upsample_below={self.upsample_below} (>= 0), "
-                             f"max_keypoints={self.max_keypoints} (>= 8), nms_radius="
-                             f"{self.nms_radius} (>= 0), track_photos={self.track_photos} "
-                             f"(>= 0), max_track_error_px={self.max_track_error_px} (> 0), "
-                             f"retrieval_words={self.retrieval_words} (>= 1)")
+        check_values(self, {
+            "longest_edge": (self.longest_edge >= 16, ">= 16"),
+            "upsample_below": (self.upsample_below >= 0, ">= 0"),
+            "max_keypoints": keypoints_rule(self.max_keypoints),
+            "nms_radius": (self.nms_radius >= 0, ">= 0"),
+            "track_photos": (self.track_photos >= 0, ">= 0"),
+            "min_similarity": similarity_rule(self.min_similarity),
+            "max_track_error_px": (self.max_track_error_px > 0, "> 0"),
+            "min_track_angle_deg": (0.0 <= self.min_track_angle_deg < 90.0, "in [0, 90)"),
+            "retrieval_words": (self.retrieval_words >= 1, ">= 1")})
 
 
 def photo_side(native: int, config: PhotoStageConfig) -> int:
@@ -146,7 +148,7 @@ def _pair_matches(db: PhotoDatabase, config: PhotoStageConfig, extent: float
     buffer = torch.empty(most * most)
     cameras = [db.camera(f) for f in range(len(db))]
     a, b, sim = [], [], []
-    for f, g in tqdm(sorted(pairs), desc="photo pairs", unit="pair", disable=None,
+    for f, g in progress_bar(sorted(pairs), desc="photo pairs", unit="pair",
                      leave=False):
         (xa, da), (xg, dg) = db.photo(f), db.photo(g)
         if len(da) == 0 or len(dg) == 0:
@@ -351,7 +353,7 @@ def _extract_photos(frames: Sequence[Frame], extractor: DenseExtractor,
     dim = 0
     with open(scratch / "keypoints.f32", "wb") as kp_file, \
             open(scratch / "descriptors.f16", "wb") as desc_file:
-        for frame in tqdm(frames, desc="photos", disable=not progress, leave=False):
+        for frame in progress_bar(frames, desc="photos", enabled=progress, leave=False):
             image, cam = _photo(frame, config)
             mask = None
             if frame.mask_path is not None:

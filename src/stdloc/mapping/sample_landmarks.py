@@ -34,7 +34,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict, check_choice
@@ -42,6 +41,7 @@ from stdloc.device import to_numpy
 from stdloc.gaussians import FeatureGaussians
 from stdloc.geometry import project_points
 from stdloc.landmarks import Landmarks
+from stdloc.progress import progress_bar
 from stdloc.render import render
 
 __all__ = [
@@ -177,8 +177,8 @@ def matching_scores(gaussians: FeatureGaussians, cameras: Sequence[Camera],
     if len(cameras) != len(targets):
         raise ValueError(f"matching_scores: {len(cameras)} cameras but {len(targets)} targets")
     # one target at a time: a FeatureTargets reads each map from disk when indexed
-    for cam, target in tqdm(zip(cameras, targets, strict=True), total=len(cameras),
-                            desc="landmark scores", disable=not progress, leave=False):
+    for cam, target in progress_bar(zip(cameras, targets, strict=True), total=len(cameras),
+                            desc="landmark scores", enabled=progress, leave=False):
         out = render(gaussians, cam, backend=config.backend, render_features=False)
         visible, uv = visible_points(means, cam, out.depth, out.alpha,
                                      alpha_threshold=config.alpha_threshold,

@@ -68,7 +68,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from stdloc.cameras import Camera
 from stdloc.data.frames import Scene
@@ -102,6 +101,7 @@ from stdloc.mapping.views import (
     mapping_memory,
     masked_prediction,
 )
+from stdloc.progress import progress_bar
 from stdloc.render import render
 from stdloc.tensor_ops import area_resize
 
@@ -260,8 +260,8 @@ def _run_loop(state: TrainState, views: Sequence[TrainView], targets: Sequence[t
     """Train from ``state.step`` to ``config.steps``; returns the total loop seconds."""
     t0 = time.perf_counter()
     state.strategy.check_sanity(state.model)
-    bar = tqdm(total=config.steps, initial=state.step, desc="gaussians", disable=not progress,
-               dynamic_ncols=True)
+    bar = progress_bar(total=config.steps, initial=state.step, desc="gaussians",
+                       enabled=progress, dynamic_ncols=True)
     try:
         while state.step < config.steps:
             idx = _next_view(state, len(views))

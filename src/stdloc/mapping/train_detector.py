@@ -28,7 +28,6 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict
@@ -37,6 +36,7 @@ from stdloc.gaussians import FeatureGaussians
 from stdloc.landmarks import Landmarks
 from stdloc.mapping.sample_landmarks import visible_points
 from stdloc.mapping.views import PerViewMaps, target_sizes
+from stdloc.progress import progress_bar
 from stdloc.render import render
 
 __all__ = ["DetectorTargets", "DetectorTrainConfig", "balanced_bce", "detector_targets",
@@ -224,7 +224,7 @@ def train_detector(features: Sequence[torch.Tensor], targets: Sequence[torch.Ten
     t0 = time.perf_counter()
     model.train()
     loss_value = float("nan")
-    bar = tqdm(range(config.steps), desc="detector", disable=not progress, leave=False)
+    bar = progress_bar(range(config.steps), desc="detector", enabled=progress, leave=False)
     for step in bar:
         batch = torch.randint(len(targets), (config.batch_size,), generator=gen).tolist()
         loss = torch.zeros((), device=device)

@@ -60,7 +60,6 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from stdloc.configs import ConfigDict
 from stdloc.data.frames import Frame, PointCloud
@@ -82,6 +81,7 @@ from stdloc.mapping.sift import (
     select_pairs,
     sift_extractor,
 )
+from stdloc.progress import progress_bar
 
 __all__ = [
     "SiftFeatures",
@@ -243,7 +243,7 @@ def _match_pairs(db_path: Path, frames: Sequence[Frame], features: Sequence[Sift
     counts: list[int] = []
     checks: list[PairCheck] = []
     with pycolmap.Database.open(db_path) as db:
-        for i, j in tqdm(pairs, desc="match pairs", unit="pair", disable=not progress):
+        for i, j in progress_bar(pairs, desc="match pairs", unit="pair", enabled=progress):
             matches = match_descriptors(desc[i], desc[j], config.max_ratio, config.max_distance,
                                         threads=config.num_threads)
             db.write_matches(i + 1, j + 1, matches.astype(np.uint32))
@@ -447,7 +447,7 @@ def triangulate_frames(frames: Sequence[Frame], work_dir: str | Path,
     extractor = sift_extractor(config.max_num_features, config.num_threads)
     features = [extract_sift(f.image_path, config.max_image_size, config.max_num_features,
                              extractor=extractor)
-                for f in tqdm(frames, desc="SIFT", unit="image", disable=not progress)]
+                for f in progress_bar(frames, desc="SIFT", unit="image", enabled=progress)]
     logger.info("SIFT: median %d features per image (max side %d)",
                 int(np.median([len(f) for f in features])), config.max_image_size)
     rec = _build_reconstruction(frames)

@@ -29,13 +29,13 @@ from typing import Any, overload
 import numpy as np
 import torch
 from PIL import Image
-from tqdm import tqdm
 
 from stdloc.atomic import atomic_write
 from stdloc.cameras import Camera
 from stdloc.data.frames import Frame
 from stdloc.features import DenseExtractor
 from stdloc.imageio import read_rgb
+from stdloc.progress import progress_bar
 
 __all__ = ["FeatureTargets", "PerViewMaps", "TrainView", "check_memory",
            "compute_feature_targets", "evenly_spaced", "load_views", "mapping_memory",
@@ -319,7 +319,7 @@ def compute_feature_targets(
     in_memory: list[torch.Tensor] = []
     paths, shapes = [], []
     hits = 0
-    for view in tqdm(views, desc="features", disable=not progress, leave=False):
+    for view in progress_bar(views, desc="features", enabled=progress, leave=False):
         shape = (math.ceil(view.camera.height / stride), math.ceil(view.camera.width / stride),
                  dim)
         path = (_feature_cache_path(cache_dir, view, extractor.name)

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from stdloc.data.colmap import read_colmap, write_colmap
 from stdloc.data.frames import Frame, Scene
@@ -20,6 +19,7 @@ from stdloc.data.synthetic.config import SyntheticConfig
 from stdloc.data.synthetic.room import SyntheticRoom
 from stdloc.data.synthetic.textures import TEXTURE_IMAGES
 from stdloc.data.synthetic.trajectories import _trajectories
+from stdloc.progress import progress_bar
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "generate", "is_complete", "load_synthetic"]
 
@@ -70,7 +70,7 @@ def _write_dataset(tmp: Path, final: Path, config: SyntheticConfig) -> None:
     frames: list[Frame] = []
     views = [("train", i, c) for i, c in enumerate(train)] + [
         ("test", i, c) for i, c in enumerate(test)]
-    for split, i, cam in tqdm(views, desc="synthetic views", unit="view", disable=None):
+    for split, i, cam in progress_bar(views, desc="synthetic views", unit="view"):
         name = _frame_name(split, i)
         rgb, depth = room.render(cam, config.query_lighting_change if split == "test" else 0.0)
         img_path, depth_path = tmp / "images" / name, tmp / _depth_rel(name)
