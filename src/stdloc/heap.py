@@ -8,11 +8,19 @@ in again. On the 2-core machine this was measured at 17-49k page faults per step
 and up to a quarter of the step (``docs/tuning.md``, "A faster step").
 
 :func:`retained_heap` sets glibc's ``mallopt`` for the block so that the heap serves every
-size and keeps what is freed (no mmap, no trimming), then sets glibc's default values back
-and gives the free memory back (``malloc_trim``). (Once ``mallopt`` has set them, glibc no
-longer raises its mmap threshold dynamically; it stays at the default 128 kB.) It changes
-no result, only where memory comes from. Elsewhere than glibc (macOS, musl) it does nothing.
-``$STDLOC_RETAIN_HEAP=0`` turns it off.
+size and keeps what is freed (no mmap, no trimming), then sets the values below back and
+gives the free memory back (``malloc_trim``). It changes no result, only where memory
+comes from.
+
+Once ``mallopt`` has set any of these, glibc stops raising its mmap threshold dynamically
+for the rest of the process. Set back to the 128 kB default, every block above it was a
+fresh mmap again: queries localized after mapping in one process (``stdloc demo``, a bench
+that maps and evaluates, a session that maps with a localizer loaded) took 1.30-1.44x a
+fresh process's time, with 1.9-2.1 M page faults instead of 6 k for 40 demo-room queries
+(``benchmarks/heap_after_mapping.py``, docs/tuning.md). So the block ends with the state
+glibc's dynamic threshold reaches in a long-running process, :data:`_AFTER`: blocks up to
+32 MiB (its ceiling on 64-bit) from the heap, trimmed beyond twice that; measured 0.70-0.84x
+and 5-6 k faults. ``$STDLOC_RETAIN_HEAP=0`` turns it off.
 """
 
 from __future__ import annotations
@@ -39,6 +47,10 @@ RETAIN_HEAP_ENV = "STDLOC_RETAIN_HEAP"
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -2, -3, -4
 _DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_TOP_PAD: 0, _M_MMAP_THRESHOLD: 128 * 1024,
              _M_MMAP_MAX: 65536}
+#: After the block: what glibc's dynamic threshold reaches once large blocks have been freed
+#: (``DEFAULT_MMAP_THRESHOLD_MAX``, 32 MiB on 64-bit; the trim threshold twice it), since
+#: it no longer adjusts itself (module docstring).
+_AFTER = {**_DEFAULTS, _M_MMAP_THRESHOLD: 32 * 2**20, _M_TRIM_THRESHOLD: 64 * 2**20}
 #: While retained: no mmap for any block, no trimming below 2 GiB free (mallopt's largest
 #: value), and 64 MiB of slack whenever the heap grows.
 _RETAINED = {_M_MMAP_MAX: 0, _M_TRIM_THRESHOLD: 2**31 - 1, _M_TOP_PAD: 64 * 2**20}
@@ -88,7 +100,7 @@ def retained_heap() -> Iterator[bool]:
         if outer:
             _NESTING.active = _set(libc, _RETAINED)
             if not _NESTING.active:
-                _set(libc, _DEFAULTS)
+                _set(libc, _AFTER)
                 log.debug("mallopt refused the retained-heap settings; glibc's defaults stay")
         ok = _NESTING.active
         _NESTING.depth += 1
@@ -99,5 +111,5 @@ def retained_heap() -> Iterator[bool]:
             _NESTING.depth -= 1
             if outer and ok:
                 _NESTING.active = False
-                _set(libc, _DEFAULTS)
+                _set(libc, _AFTER)
                 libc.malloc_trim(ctypes.c_size_t(0))
