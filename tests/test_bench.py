@@ -96,6 +96,17 @@ def test_table_has_every_scene_and_method(serial: Path) -> None:
     assert 0.2 < ratio["median_translation_error"] < 6.0, ratio
     assert 0.2 < ratio["median_rotation_error_deg"] < 6.0, ratio
     assert f"{ratio['median_translation_error']:.2f}" in (serial / "summary.md").read_text()
+    # paired statistics on the same six queries, from the per-query errors
+    paired = ratio["paired"]
+    assert paired["num_queries"] == 6
+    mine = np.asarray(summary["errors"]["room/stdloc"]["translation"])
+    base = np.asarray(summary["errors"]["room/sift-pnp"]["translation"])
+    assert summary["errors"]["room/stdloc"]["names"] == summary["errors"]["room/sift-pnp"]["names"]
+    t = paired["translation"]
+    assert (t["wins"], t["losses"]) == (int(np.sum(mine < base)), int(np.sum(mine > base)))
+    lo, hi = t["ratio_ci95"]
+    assert lo <= ratio["median_translation_error"] <= hi, (lo, hi)
+    assert f"{t['wins']} / {t['losses']}" in (serial / "summary.md").read_text()
     # the cells' own evaluation files are those of `stdloc evaluate`
     cell = json.loads((serial / "cells/room/stdloc/summary.json").read_text())
     assert cell["dense"]["median_translation_error"] == room_stdloc["median_translation_error"]
@@ -252,3 +263,34 @@ def test_shipped_recipes_parse(name: str) -> None:
     kinds = {m.kind for m in recipe.methods}
     assert kinds == {"stdloc", "sift-pnp"} and recipe.baseline == "sift-pnp"
     assert all(math.isfinite(s.gpus) for s in recipe.scenes)
+
+
+def test_paired_comparison_counts_queries_and_bootstraps_the_ratio() -> None:
+    """Wins and losses per query, failures as infinitely wrong, and a seeded bootstrap
+    interval that holds the ratio of the medians and narrows with more queries."""
+    from stdloc.bench.stats import paired_comparison
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(1.0, 2.0, 60)
+    method = base * rng.uniform(0.4, 0.8, 60)  # better on every query, about 0.6x
+    method[:5] = math.inf  # five failures: five losses
+    errors = {"translation": method, "rotation_deg": method}
+    out = paired_comparison(errors, {"translation": base, "rotation_deg": base})
+    t = out["translation"]
+    assert out["num_queries"] == 60 and (t["wins"], t["losses"], t["ties"]) == (55, 5, 0)
+    lo, hi = t["ratio_ci95"]
+    point = np.median(method) / np.median(base)
+    assert lo < point < hi < 1.0 and lo > 0.4, (lo, point, hi)
+    again = paired_comparison(errors, {"translation": base, "rotation_deg": base})
+    assert again == out  # seeded: the same interval on a rerun
+    few = paired_comparison({k: v[5:11] for k, v in errors.items()},
+                            {"translation": base[5:11], "rotation_deg": base[5:11]})
+    assert few["translation"]["ratio_ci95"][1] - few["translation"]["ratio_ci95"][0] > hi - lo
+    both_fail = paired_comparison({"translation": [math.inf] * 3, "rotation_deg": [1.0] * 3},
+                                  {"translation": [math.inf] * 3, "rotation_deg": [1.0] * 3})
+    assert both_fail["translation"] == {"wins": 0, "losses": 0, "ties": 3,
+                                        "ratio_ci95": [None, None]}
+    assert both_fail["rotation_deg"]["ratio_ci95"] == [1.0, 1.0]
+    with pytest.raises(ValueError, match="same queries: 2 against 3"):
+        paired_comparison({"translation": [1, 2], "rotation_deg": [1, 2]},
+                          {"translation": [1, 2, 3], "rotation_deg": [1, 2, 3]})

@@ -3,6 +3,8 @@
 * :mod:`stdloc.bench.recipe`: the recipe format and its validation.
 * :mod:`stdloc.bench.run`: mapping each scene once, evaluating every method on the same
   queries, resumable, serially or on Ray (:mod:`stdloc.ray_engine`).
+* :mod:`stdloc.bench.rows`: a cell's row and the ratios against the baseline.
+* :mod:`stdloc.bench.stats`: per-query wins / losses and bootstrap intervals.
 * :mod:`stdloc.bench.table`: the Markdown table and the recall-curve plot.
 """
 

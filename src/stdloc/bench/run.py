@@ -28,7 +28,6 @@ import dataclasses
 import functools
 import json
 import logging
-import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -39,6 +38,7 @@ import numpy as np
 
 from stdloc.atomic import atomic_write_text
 from stdloc.bench.recipe import MethodSpec, Recipe, RecipeError, SceneSpec
+from stdloc.bench.rows import cell_row, ratios, stage_errors
 from stdloc.bench.table import summary_markdown, write_recall_plot
 from stdloc.configs import toml_tuples
 from stdloc.data.frames import Frame, Scene
@@ -312,36 +312,6 @@ def _scene_radii(cells: list[_Cell], scenes: dict[str, Scene]) -> dict[str, floa
     return radii
 
 
-def _row(cell: _Cell, summary: dict[str, Any], rows: list[dict[str, Any]],
-         mapping: dict[str, Any]) -> dict[str, Any]:
-    """The ``summary.json`` row of a cell."""
-    stage = "dense" if "dense" in summary else "sparse"
-    s = summary[stage]
-    inl_key = "dense_inliers" if stage == "dense" else "sparse_inliers"
-    if stage == "dense" and any(r.get("photo_refined") for r in rows):
-        stage, inl_key = "photo", "photo_inliers"  # the final poses: the photo refinement's
-    inliers = [r.get(inl_key, 0) for r in rows if r["success"]]
-    return {"scene": cell.scene.name, "method": cell.method.name, "kind": cell.method.kind,
-            "stage": stage, "num_queries": summary["num_queries"],
-            "median_translation_error": s["median_translation_error"],
-            "median_rotation_error_deg": s["median_rotation_error_deg"],
-            "recall": s["recall"], "recall_relative": s.get("recall_relative", {}),
-            "success_rate": s["success_rate"], "ms_per_query": summary["timing_ms"]["total"],
-            "median_inliers": float(np.median(inliers)) if inliers else 0.0,
-            "scene_radius": summary["scene_radius"], "mapping_s": mapping["mapping_s"],
-            "map_mb": mapping["map_mb"]}
-
-
-def _errors(rows: list[dict[str, Any]], stage: str) -> dict[str, list[float]]:
-    """Per-query translation and rotation errors of a stage (inf: failed)."""
-    def val(r: dict[str, Any], key: str) -> float:
-        v = r.get(f"{stage}_{key}")
-        return math.inf if v is None else float(v)
-
-    return {"translation": [val(r, "translation_error") for r in rows],
-            "rotation_deg": [val(r, "rotation_error_deg") for r in rows]}
-
-
 # -- running ----------------------------------------------------------------------------------
 
 
@@ -406,38 +376,10 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
                                   progress=options.progress)
     summary["method"] = cell.method.name
     write_evaluation(cell_dir, rows, summary)
-    row = _row(cell, summary, rows, mapping)
-    errors = _errors(rows, "dense" if row["stage"] == "photo" else row["stage"])  # final poses
+    row = cell_row(cell.scene.name, cell.method, summary, rows, mapping)
+    errors = stage_errors(rows, "dense" if row["stage"] == "photo" else row["stage"])  # final
     write_json(done_path, {"key": key, "row": row, "errors": errors})
     return {"row": row, "errors": errors}
-
-
-def _ratios(rows: list[dict[str, Any]], baseline: str | None) -> list[dict[str, Any]]:
-    """Per scene and method: its value / the baseline's (medians, recalls, ms per query)."""
-    if baseline is None:
-        return []
-    base = {r["scene"]: r for r in rows if r["method"] == baseline}
-
-    def ratio(a: Any, b: Any) -> float | None:
-        if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or b == 0:
-            return None
-        return a / b
-
-    out = []
-    for r in rows:
-        b = base.get(r["scene"])
-        if b is None or r["method"] == baseline:
-            continue
-        out.append({"scene": r["scene"], "method": r["method"], "baseline": baseline,
-                    "median_translation_error": ratio(r["median_translation_error"],
-                                                      b["median_translation_error"]),
-                    "median_rotation_error_deg": ratio(r["median_rotation_error_deg"],
-                                                       b["median_rotation_error_deg"]),
-                    "recall_5cm_5deg": ratio(r["recall"]["5cm_5deg"], b["recall"]["5cm_5deg"]),
-                    "recall_2pct_2deg": ratio(r["recall_relative"].get("2pct_2deg"),
-                                              b["recall_relative"].get("2pct_2deg")),
-                    "ms_per_query": ratio(r["ms_per_query"], b["ms_per_query"])})
-    return out
 
 
 def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[str, Any]:
@@ -483,7 +425,7 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
     summary = {"recipe": recipe.to_dict(), "threads": threads,
                "engine": "serial" if engine is None else "ray",
                "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-               "rows": rows, "ratios": _ratios(rows, recipe.baseline),
+               "rows": rows, "ratios": ratios(results, recipe.baseline),
                "errors": {f"{r['row']['scene']}/{r['row']['method']}": r["errors"]
                           for r in results}}
     write_json(output / "summary.json", summary)

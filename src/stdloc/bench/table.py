@@ -79,6 +79,18 @@ def _ratio(v: float | None) -> str:
     return "–" if v is None else f"{v:.2f}x"
 
 
+def _interval(stats: dict[str, Any] | None) -> str:
+    """``[lo, hi]`` of a paired comparison's ratio interval ("" without one)."""
+    ci = (stats or {}).get("ratio_ci95") or [None, None]
+    if ci[0] is None or ci[1] is None:
+        return ""
+    return f"[{_num(ci[0], '.2f')}, {_num(ci[1], '.2f')}]"
+
+
+def _wins(stats: dict[str, Any] | None) -> str:
+    return "–" if not stats else f"{stats['wins']} / {stats['losses']}"
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
     """The Markdown report of a bench ``summary`` (module docstring)."""
     rows = summary["rows"]
@@ -105,12 +117,22 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         base = summary["ratios"][0]["baseline"]
         lines += [f"## ratios against {base} (below 1: smaller error / faster; above 1: "
                   "higher recall)", "",
-                  "| scene | method | median t | median R | recall 5cm,5° | recall 2%,2° | "
-                  "ms/query |", "|---|---|---|---|---|---|---|"]
+                  "n: the queries both localized or failed on; wins / losses: queries where "
+                  f"the method's error is smaller / larger than {base}'s; [lo, hi]: the "
+                  "bootstrap 95 % interval of the ratio of medians (queries resampled in "
+                  "pairs, seeded).", "",
+                  "| scene | method | n | median t | wins / losses t | median R | "
+                  "wins / losses R | recall 5cm,5° | recall 2%,2° | ms/query |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for q in summary["ratios"]:
-            lines.append(f"| {q['scene']} | {q['method']} | "
-                         f"{_ratio(q['median_translation_error'])} | "
-                         f"{_ratio(q['median_rotation_error_deg'])} | "
+            paired = q.get("paired") or {}
+            lines.append(f"| {q['scene']} | {q['method']} | {paired.get('num_queries', '–')} | "
+                         f"{_ratio(q['median_translation_error'])} "
+                         f"{_interval(paired.get('translation'))} | "
+                         f"{_wins(paired.get('translation'))} | "
+                         f"{_ratio(q['median_rotation_error_deg'])} "
+                         f"{_interval(paired.get('rotation_deg'))} | "
+                         f"{_wins(paired.get('rotation_deg'))} | "
                          f"{_ratio(q['recall_5cm_5deg'])} | {_ratio(q['recall_2pct_2deg'])} | "
                          f"{_ratio(q['ms_per_query'])} |")
         lines.append("")
