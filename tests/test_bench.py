@@ -257,7 +257,8 @@ def test_a_recipe_map_table_takes_every_stage_of_stdloc_map(tmp_path: Path) -> N
     assert recipe.methods[0].map == {"detector": {"enabled": True}}
 
 
-@pytest.mark.parametrize("name", ["demo", "object", "realdata", "7scenes", "cambridge"])
+@pytest.mark.parametrize("name", ["demo", "object", "realdata", "realdata-folds", "7scenes",
+                                  "cambridge"])
 def test_shipped_recipes_parse(name: str) -> None:
     recipe = load_recipe(REPO / "recipes" / f"{name}.toml")
     kinds = {m.kind for m in recipe.methods}
@@ -294,3 +295,58 @@ def test_paired_comparison_counts_queries_and_bootstraps_the_ratio() -> None:
     with pytest.raises(ValueError, match="same queries: 2 against 3"):
         paired_comparison({"translation": [1, 2], "rotation_deg": [1, 2]},
                           {"translation": [1, 2, 3], "rotation_deg": [1, 2, 3]})
+
+
+def test_folds_make_every_photo_a_query_of_a_map_built_without_it(
+        small_room: Path, tmp_path: Path) -> None:
+    """``--folds 2`` on the demo room (60 + 20 photos): two maps of 40 photos each, every one
+    of the 80 photos a query exactly once, for both methods, merged into one row each with
+    its paired statistics."""
+    recipe = tmp_path / "folds.toml"
+    recipe.write_text(f"""
+[bench]
+name = "folds"
+baseline = "sift-pnp"
+threads = 2
+
+[[scenes]]
+name = "room"
+path = "{small_room}"
+[scenes.map]
+gaussians = {{steps = 30, checkpoint_every = 0}}
+
+[[methods]]
+name = "stdloc"
+localizer = {{iterations = 1}}
+
+[[methods]]
+name = "sift-pnp"
+""")
+    out = tmp_path / "out"
+    assert main(["bench", str(recipe), "--output", str(out), "--folds", "2",
+                 "--no-progress"]) == 0
+    summary = _summary(out)
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert set(rows) == {"stdloc", "sift-pnp"}
+    assert all(r["scene"] == "room" and r["folds"] == 2 and r["num_queries"] == 80
+               for r in rows.values())
+    # both localize: measured 0.34 cm at 84 % (a 30-step map: verification rejects the
+    # rest) and SIFT 0.34 cm at 99 %
+    assert rows["stdloc"]["success_rate"] > 0.7 and rows["sift-pnp"]["success_rate"] > 0.9
+    assert all(r["median_translation_error"] < 0.01 for r in rows.values()), rows
+    from stdloc.data import load_dataset
+
+    everyone = sorted(f.name for f in load_dataset(small_room).frames)
+    for method in rows:
+        names = [r["name"] for r in json.loads((out / f"cells/room/{method}/queries.json")
+                                              .read_text())]
+        assert sorted(names) == everyone, method
+    for k in (0, 1):
+        meta = json.loads((out / f"maps/room/fold{k}/map.json").read_text())
+        assert meta["scene"]["num_mapping_frames"] == 40
+        held = {r["name"] for r in json.loads((out / f"cells/room/fold{k}/stdloc/queries.json")
+                                              .read_text())}
+        assert held == set(everyone[k::2])
+    (ratio,) = summary["ratios"]
+    assert ratio["scene"] == "room" and ratio["paired"]["num_queries"] == 80
+    assert "80 queries (2 folds" in (out / "summary.md").read_text()

@@ -14,6 +14,8 @@ A recipe (``stdloc bench RECIPE.toml``; examples in the repository's ``recipes/`
     split = "test"             # the query split
     # clahe = false, masks_dir = "...", undistort_dir = "...", max_queries = 10,
     # scene_radius = 0.1, gpus = 0
+    # folds = 5                # cross-validate: 5 maps, each without a fifth of the photos,
+    #                          # those its queries (stdloc.bench.folds; split is then unused)
     # map_dir = "maps/temple"  # a map built before (used as it is, instead of [scenes.map])
     [scenes.map]               # mapping (stdloc map): a preset and overrides
     preset = "cpu-quick"
@@ -92,6 +94,7 @@ class SceneSpec:
     gpus: float = 0.0
     map: dict[str, Any] = field(default_factory=dict)
     map_dir: Path | None = None
+    folds: int = 1
 
 
 @dataclass(frozen=True)
@@ -197,7 +200,8 @@ def _map_table(r: _Reader, key: str) -> dict[str, Any]:
 def _scene(file: str, i: int, table: Any, root: Path, seen: set[str]) -> SceneSpec:
     r = _Reader(file, f"scenes[{i}]", table)
     r.check_keys(("name", "path", "synthetic", "format", "split", "clahe", "masks_dir",
-                  "undistort_dir", "max_queries", "scene_radius", "gpus", "map", "map_dir"))
+                  "undistort_dir", "max_queries", "scene_radius", "gpus", "map", "map_dir",
+                  "folds"))
     name = _name(r, seen)
     path = r.get("path", str, "a dataset folder (relative to the recipe)")
     synthetic = r.get("synthetic", dict, "a table {kind = 'room' | 'object', ...}")
@@ -222,6 +226,12 @@ def _scene(file: str, i: int, table: Any, root: Path, seen: set[str]) -> SceneSp
     gpus = r.get("gpus", (int, float), "a number of GPUs >= 0", default=0)
     if gpus < 0:
         r.fail("gpus", "a number of GPUs >= 0", gpus)
+    folds = r.get("folds", int, "a number of folds >= 1", default=1)
+    if folds < 1:
+        r.fail("folds", "a number of folds >= 1", folds)
+    if folds > 1 and map_dir is not None:
+        raise RecipeError(f"{file}: scenes[{i}] ({name}): 'folds' needs a map per fold; give "
+                          "[scenes.map] instead of 'map_dir'")
     return SceneSpec(
         name=name, path=None if path is None else (root / path).resolve(),
         synthetic=None if synthetic is None else dict(synthetic), format=fmt,
@@ -231,7 +241,7 @@ def _scene(file: str, i: int, table: Any, root: Path, seen: set[str]) -> SceneSp
         undistort_dir=None if undistort is None else (root / undistort).resolve(),
         max_queries=max_q, scene_radius=None if radius is None else float(radius),
         gpus=float(gpus), map=_map_table(r, "map"),
-        map_dir=None if map_dir is None else (root / map_dir).resolve())
+        map_dir=None if map_dir is None else (root / map_dir).resolve(), folds=folds)
 
 
 def _method(file: str, i: int, table: Any, seen: set[str]) -> MethodSpec:

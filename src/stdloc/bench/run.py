@@ -17,6 +17,11 @@ resumes from its journal. **Same queries**: every method of a scene localizes th
 frames, and its relative recalls use one scene radius (the recipe's, else that of the scene's
 stdloc map, else of the first baseline's points).
 
+**Folds** (``BenchOptions.folds``, a scene's ``folds``): a scene is cross-validated as
+``SCENE/fold{k}`` scenes (maps ``maps/SCENE/fold{k}``, cells ``cells/SCENE/fold{k}/METHOD``)
+whose rows are merged into ``cells/SCENE/METHOD`` and one summary row
+(:mod:`stdloc.bench.folds`).
+
 With a :class:`~stdloc.ray_engine.RayOptions`, mapping jobs run as Ray tasks (all scenes at
 once, each requesting the scene's ``gpus``) and each cell's queries as batches on an actor
 pool (:class:`~stdloc.ray_engine.RayEngine`); the rows are those of the serial run.
@@ -37,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from stdloc.atomic import atomic_write_text
+from stdloc.bench.folds import FoldOf, expand_folds, fold_name, fold_scene, merge_folds
 from stdloc.bench.recipe import MethodSpec, Recipe, RecipeError, SceneSpec
 from stdloc.bench.rows import cell_row, ratios, stage_errors
 from stdloc.bench.table import summary_markdown, write_recall_plot
@@ -72,12 +78,15 @@ class BenchOptions:
         ray: run on Ray (None: serially in this process).
         progress: show progress bars.
         restart: discard finished cells and journals (maps and baselines are still reused).
+        folds: cross-validate every scene with this many folds (None: each scene's own
+            ``folds``; 1: none), :mod:`stdloc.bench.folds`.
     """
 
     output: Path = Path("bench")
     ray: RayOptions | None = None
     progress: bool = True
     restart: bool = False
+    folds: int | None = None
 
 
 @dataclass(frozen=True)
@@ -345,6 +354,8 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
     queries = _queries(raw_scene if cell.method.kind == "stdloc" else scene, cell.scene)
     mapping = _mapping_record(cell)
     key = _cell_key(cell, mapping, threads, radius, queries)
+    dense = cell.method.kind == "stdloc" and bool(cell.method.localizer.get("dense", True)
+                                                  or cell.method.localizer.get("photos", True))
     done_path = cell_dir / CELL_JSON
     if options.restart:
         done_path.unlink(missing_ok=True)
@@ -352,12 +363,13 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
         done = json.loads(done_path.read_text(encoding="utf-8"))
         if done.get("key") == key:
             logger.info("%s: reused (%s)", cell.name, done_path)
-            return {"row": done["row"], "errors": done["errors"]}
+            journal = _journal(cell_dir, key, False).rows
+            return {"row": done["row"], "errors": done["errors"],
+                    "rows": [journal[f.name] for f in queries if f.name in journal],
+                    "mapping": mapping, "dense": dense}
     logger.info("%s: localizing %d queries", cell.name, len(queries))
     train = scene.split("train")
     make = functools.partial(_open_localizer, cell, train)
-    dense = cell.method.kind == "stdloc" and (cell.method.localizer.get("dense", True)
-                                              or cell.method.localizer.get("photos", True))
     if engine is None:
         with torch_threads(threads):
             localizer = make()
@@ -371,7 +383,7 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
             gpus = cell.scene.gpus if cell.method.kind == "stdloc" else 0.0
             return engine.query_rows(make, todo, num_gpus=gpus)
 
-    rows, summary = evaluate_rows(queries, rows_fn, radius, bool(dense),
+    rows, summary = evaluate_rows(queries, rows_fn, radius, dense,
                                   journal=_journal(cell_dir, key, options.restart),
                                   progress=options.progress)
     summary["method"] = cell.method.name
@@ -379,7 +391,27 @@ def _run_cell(cell: _Cell, scene: Scene, raw_scene: Scene, radius: float, output
     row = cell_row(cell.scene.name, cell.method, summary, rows, mapping)
     errors = stage_errors(rows, "dense" if row["stage"] == "photo" else row["stage"])  # final
     write_json(done_path, {"key": key, "row": row, "errors": errors})
-    return {"row": row, "errors": errors}
+    return {"row": row, "errors": errors, "rows": rows, "mapping": mapping, "dense": dense}
+
+
+def _prepare_scenes(recipe: Recipe, folds: dict[str, FoldOf], output: Path, progress: bool
+                    ) -> tuple[dict[str, Scene], dict[str, Scene]]:
+    """Every scene of the (fold-expanded) recipe, read once per dataset, and its raw
+    version (no CLAHE) where it differs; a fold is its parent scene dealt into folds."""
+    read: dict[tuple[str, bool], Scene] = {}
+
+    def scene_of(spec: SceneSpec, raw: bool) -> Scene:
+        parent, k, k_folds = folds.get(spec.name, (spec.name, 0, 1))
+        if (parent, raw) not in read:
+            base = dataclasses.replace(spec, name=parent)
+            read[parent, raw] = (_prepare_scene(base, output, False, clahe=False) if raw
+                                 else _prepare_scene(base, output, progress))
+        scene = read[parent, raw]
+        return scene if k_folds == 1 else fold_scene(scene, k_folds, k)
+
+    scenes = {s.name: scene_of(s, False) for s in recipe.scenes}
+    raw = {s.name: scene_of(s, True) if s.clahe else scenes[s.name] for s in recipe.scenes}
+    return scenes, raw
 
 
 def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[str, Any]:
@@ -389,8 +421,10 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
     (one per (scene, method): ``scene``, ``method``, ``kind``, ``stage``, ``num_queries``,
     ``median_translation_error``, ``median_rotation_error_deg``, ``recall``,
     ``recall_relative``, ``success_rate``, ``ms_per_query``, ``median_inliers``,
-    ``scene_radius``, ``mapping_s``, ``map_mb``), ``ratios`` (against the recipe's
-    ``baseline``) and ``errors`` (per cell, per query, for the recall curves).
+    ``scene_radius``, ``mapping_s``, ``map_mb``; ``folds`` for a cross-validated scene),
+    ``ratios`` (against the recipe's ``baseline``, with their ``paired`` statistics),
+    ``errors`` (per cell, per query, for the recall curves) and ``folds`` (each fold
+    scene's parent, fold and number of folds).
     """
     output = Path(options.output)
     output.mkdir(parents=True, exist_ok=True)
@@ -398,10 +432,10 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
     if options.ray is not None:
         options = dataclasses.replace(options, ray=dataclasses.replace(options.ray,
                                                                        threads=threads))
+    asked = recipe
+    recipe, folds = expand_folds(recipe, options.folds)
     cells = _cells(recipe, output)
-    scenes = {s.name: _prepare_scene(s, output, options.progress) for s in recipe.scenes}
-    raw_scenes = {s.name: _prepare_scene(s, output, False, clahe=False) if s.clahe
-                  else scenes[s.name] for s in recipe.scenes}
+    scenes, raw_scenes = _prepare_scenes(recipe, folds, output, options.progress)
     for spec in recipe.scenes:
         if spec.map_dir is not None:
             _check_prebuilt(spec, scenes[spec.name])
@@ -415,14 +449,18 @@ def run_bench(recipe: Recipe, options: BenchOptions = BenchOptions()) -> dict[st
         else:
             engine.run_jobs(jobs, gpus)
         radii = _scene_radii(cells, scenes)
+        for name, (parent, _, _) in folds.items():  # one radius for all folds
+            radii[name] = radii[fold_name(parent, 0)]
         results = [_run_cell(c, scenes[c.scene.name], raw_scenes[c.scene.name],
                              radii[c.scene.name], output, threads, engine, options)
                    for c in cells]
+        results = merge_folds(cells, results, folds, radii, output)
     finally:
         if engine is not None:
             engine.shutdown()
     rows = [r["row"] for r in results]
-    summary = {"recipe": recipe.to_dict(), "threads": threads,
+    summary = {"recipe": asked.to_dict(), "threads": threads,
+               "folds": {name: list(of) for name, of in folds.items()},
                "engine": "serial" if engine is None else "ray",
                "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                "rows": rows, "ratios": ratios(results, recipe.baseline),

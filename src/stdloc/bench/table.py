@@ -103,8 +103,11 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     for scene in dict.fromkeys(r["scene"] for r in rows):
         rs = [r for r in rows if r["scene"] == scene]
         radius = rs[0]["scene_radius"]
+        folds = rs[0].get("folds")
+        held = (f" ({folds} folds: each photo a query of the map built without its fold)"
+                if folds else "")
         lines += [f"## {scene}", "",
-                  f"{rs[0]['num_queries']} queries, scene radius {_num(radius, '.3g')} "
+                  f"{rs[0]['num_queries']} queries{held}, scene radius {_num(radius, '.3g')} "
                   f"(2 % = {_num(None if radius is None else 2 * radius, '.3g')} cm)", ""]
         lines += _table("method", [(f"{r['method']} ({r['stage']}, {r['median_inliers']:.0f}"
                                     " inliers)", _cells(r)) for r in rs])
@@ -117,8 +120,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         base = summary["ratios"][0]["baseline"]
         lines += [f"## ratios against {base} (below 1: smaller error / faster; above 1: "
                   "higher recall)", "",
-                  "n: the queries both localized or failed on; wins / losses: queries where "
-                  f"the method's error is smaller / larger than {base}'s; [lo, hi]: the "
+                  "n: the queries of the scene, the same for both; wins / losses: queries "
+                  f"where the method's error is smaller / larger than {base}'s; [lo, hi]: the "
                   "bootstrap 95 % interval of the ratio of medians (queries resampled in "
                   "pairs, seeded).", "",
                   "| scene | method | n | median t | wins / losses t | median R | "

@@ -157,6 +157,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="output folder (default ./bench); finished cells are reused")
     p.add_argument("--restart", action="store_true",
                    help="evaluate every cell again (maps and baselines are still reused)")
+    p.add_argument("--folds", type=int, default=None, metavar="K",
+                   help="cross-validate every scene: K maps, each without 1/K of the photos, "
+                        "those its queries (default: each scene's own 'folds'; 1: none)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     add_ray_args(p)
     p.set_defaults(func=_run_bench)
@@ -168,7 +171,7 @@ def _run_bench(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe)
     summary = run_bench(recipe, BenchOptions(output=args.output, ray=ray_options(args),
                                              progress=not args.no_progress,
-                                             restart=args.restart))
+                                             restart=args.restart, folds=args.folds))
     print((args.output / "summary.md").read_text(encoding="utf-8"))
     print(f"summary: {args.output / 'summary.json'} ({len(summary['rows'])} rows)")
     return 0
