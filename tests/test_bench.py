@@ -19,15 +19,19 @@ REPO = Path(__file__).resolve().parents[1]
 TIMES = ("ms_per_query", "mapping_s")
 
 
+def _bench(name: str, threads: int, localizer: str) -> tuple[str, str]:
+    """A recipe's ``[bench]`` table (sift-pnp the baseline) and its two methods: stdloc with
+    the ``localizer`` options and sift-pnp."""
+    return (f'[bench]\nname = "{name}"\nbaseline = "sift-pnp"\nthreads = {threads}\n',
+            f'[[methods]]\nname = "stdloc"\nlocalizer = {{{localizer}}}\n\n'
+            '[[methods]]\nname = "sift-pnp"\n')
+
+
 def _recipe(small_room: Path, small_map: Path, tiny: Path) -> str:
     """Two scenes (the session's room map, used as it is, and the tiny room mapped here in a
     few steps) and both methods."""
-    return f"""
-[bench]
-name = "test"
-baseline = "sift-pnp"
-threads = 1
-
+    bench, methods = _bench("test", 1, "iterations = 1, fine_longest_edge = 320")
+    return f"""{bench}
 [[scenes]]
 name = "room"
 path = "{small_room}"
@@ -41,13 +45,7 @@ path = "{tiny}"
 gaussians = {{steps = 30, checkpoint_every = 0}}
 detector = {{steps = 20}}
 
-[[methods]]
-name = "stdloc"
-localizer = {{iterations = 1, fine_longest_edge = 320}}
-
-[[methods]]
-name = "sift-pnp"
-"""
+{methods}"""
 
 
 @pytest.fixture(scope="module")
@@ -303,25 +301,15 @@ def test_folds_make_every_photo_a_query_of_a_map_built_without_it(
     of the 80 photos a query exactly once, for both methods, merged into one row each with
     its paired statistics."""
     recipe = tmp_path / "folds.toml"
-    recipe.write_text(f"""
-[bench]
-name = "folds"
-baseline = "sift-pnp"
-threads = 2
-
+    bench, methods = _bench("folds", 2, "iterations = 1")
+    recipe.write_text(f"""{bench}
 [[scenes]]
 name = "room"
 path = "{small_room}"
 [scenes.map]
 gaussians = {{steps = 30, checkpoint_every = 0}}
 
-[[methods]]
-name = "stdloc"
-localizer = {{iterations = 1}}
-
-[[methods]]
-name = "sift-pnp"
-""")
+{methods}""")
     out = tmp_path / "out"
     assert main(["bench", str(recipe), "--output", str(out), "--folds", "2",
                  "--no-progress"]) == 0
