@@ -262,6 +262,11 @@ def test_shipped_recipes_parse(name: str) -> None:
     kinds = {m.kind for m in recipe.methods}
     assert kinds == {"stdloc", "sift-pnp"} and recipe.baseline == "sift-pnp"
     assert all(math.isfinite(s.gpus) for s in recipe.scenes)
+    if name != "realdata-folds":  # every paper-facing recipe has the paper's pipeline too
+        paper = [m for m in recipe.methods if m.name == "stdloc-paper"]
+        assert len(paper) == 1 and paper[0].localizer.get("photos") is False, name
+    else:
+        assert all(s.folds == 5 for s in recipe.scenes)
 
 
 def test_paired_comparison_counts_queries_and_bootstraps_the_ratio() -> None:
