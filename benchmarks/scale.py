@@ -11,7 +11,11 @@ targets it computes first). RSS counts the pages of memory-mapped files that wer
 photos stage's scratch files, ``photos.npz``), which the kernel drops under memory pressure;
 the anonymous part (``RssAnon``) is what the process itself holds.
 
-A second child loads the map (``Localizer.from_map``: its RSS after loading) and localizes
+With ``--chunks auto|N`` the map is a chunked map (``stdloc map --chunks``): the child's
+windows are then one per chunk (closed when the chunk's photos stage is complete), and the
+table gives the slowest chunk, the largest chunk's peak and the whole process's peak RSS.
+
+A second child loads the map (``open_localizer``: its RSS after loading) and localizes
 three real queries and one uniform-noise image of the same size, each after a warm-up query,
 with the kernel's peak-RSS counter reset before each (``/proc/self/clear_refs``): per-query ms
 and the peak RSS above the RSS before the query.
@@ -19,6 +23,7 @@ and the peak RSS above the RSS before the query.
     python benchmarks/scale.py --work outputs/scale --json outputs/scale.json
     python benchmarks/scale.py --views 200 --pythonpath OLD_CHECKOUT/src   # an older tree
     python benchmarks/scale.py --views 1000 2000 --photos-only   # only the photos stage again
+    python benchmarks/scale.py --views 2000 --rooms 4 5 --chunks auto   # a chunked building
 
 Prints one table row per view count and writes the rows as JSON.
 """
@@ -51,12 +56,19 @@ data, out, *args = sys.argv[1:]
 windows, done = [], threading.Event()
 
 def sample():
-    def complete():
+    def finished(map_json):
         try:
-            stages = json.loads((Path(out) / "map.json").read_text()).get("stages", {})
+            stages = json.loads(map_json.read_text()).get("stages", {})
         except (OSError, ValueError):
             return set()
         return {k for k, v in stages.items() if v.get("status") == "complete"}
+
+    def complete():
+        if "--chunks" not in args:  # one map: a window per stage
+            return finished(Path(out) / "map.json")
+        # a chunked map: a window per chunk, closed when its photos stage is complete
+        return {p.parent.name for p in (Path(out) / "chunks").glob("*/map.json")
+                if "photos" in finished(p)}
 
     start, peak, anon, seen = time.perf_counter(), 0, 0, complete()
     while not done.is_set():
@@ -99,9 +111,9 @@ def reset_peak():
 
 map_dir, data = sys.argv[1:3]
 from stdloc.data import load_dataset
-from stdloc.localize import Localizer
+from stdloc.localize import open_localizer
 base = status("VmRSS")
-loc = Localizer.from_map(map_dir)
+loc = open_localizer(map_dir)
 loaded = status("VmRSS")
 queries = load_dataset(data).split("test")
 loc.localize(queries[0].image_path, queries[0].camera)  # warm-up
@@ -117,7 +129,8 @@ for name, image, cam in [("real", q.image_path, q.camera) for q in queries[1:4]]
     ms = 1e3 * (time.perf_counter() - t0)
     rows.append({"kind": name, "ms": ms, "success": result.success,
                  "extra_peak_rss": status("VmHWM") - before})
-print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": rows}))
+print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": rows,
+                  "rss_after_queries": status("VmRSS")}))
 """
 
 MAP_ARGS = ["--longest-edge", "320", "--set", "steps=100", "--set", "coarse_until=0",
@@ -150,7 +163,12 @@ def _child(code: str, args: list[str], pythonpath: str | None) -> dict[str, Any]
 
 
 def _files(map_dir: Path) -> dict[str, int]:
-    return {p.name: p.stat().st_size for p in sorted(map_dir.iterdir()) if p.is_file()}
+    """Bytes per file name (a chunked map's: summed over its chunks, and its own files)."""
+    sizes: dict[str, int] = {}
+    for p in sorted(map_dir.rglob("*")):
+        if p.is_file():
+            sizes[p.name] = sizes.get(p.name, 0) + p.stat().st_size
+    return sizes
 
 
 def _drop_photos(map_dir: Path) -> None:
@@ -162,17 +180,20 @@ def _drop_photos(map_dir: Path) -> None:
 
 
 def run_one(work: Path, num_views: int, pythonpath: str | None,
-            photos_only: bool = False, rooms: tuple[int, int] = (1, 1)) -> dict[str, Any]:
+            photos_only: bool = False, rooms: tuple[int, int] = (1, 1),
+            chunks: list[str] | None = None) -> dict[str, Any]:
     """Generate, map and query the room (or building) of ``num_views`` views; the
-    measurements (``photos_only``: rebuild only the photos stage of the map already there)."""
+    measurements (``photos_only``: rebuild only the photos stage of the map already there;
+    ``chunks``: ``stdloc map``'s chunk flags, e.g. ``["--chunks", "auto"]``)."""
     data = _dataset(work, num_views, rooms)
-    map_dir = work / f"map_{data.name}"
+    map_dir = work / (f"map_{data.name}" + ("_chunked" if chunks else ""))
     if photos_only:
         _drop_photos(map_dir)
     else:
         shutil.rmtree(map_dir, ignore_errors=True)
-    mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS], pythonpath)
-    row: dict[str, Any] = {"views": num_views, "mapping": mapping}
+    mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or [])],
+                     pythonpath)
+    row: dict[str, Any] = {"views": num_views, "chunked": bool(chunks), "mapping": mapping}
     if "error" in mapping or mapping.get("code"):
         return row
     row["files"] = _files(map_dir)
@@ -193,8 +214,16 @@ def print_table(rows: list[dict[str, Any]]) -> None:
         if "error" in m or m.get("code"):
             print(f"{r['views']} | failed: {m.get('error', m.get('code'))}")
             continue
-        stages = ", ".join(f"{w['stage']} {w['wall_s']:.0f} ({_mb(w['peak_rss'])}, "
-                           f"{_mb(w.get('peak_anon'))})" for w in m["windows"])
+        windows = m["windows"]
+        if r.get("chunked"):  # one window per chunk: the slowest and the largest
+            slow = max(windows, key=lambda w: w["wall_s"])
+            big = max(windows, key=lambda w: w["peak_rss"])
+            stages = (f"{len(windows)} chunks, slowest {slow['wall_s']:.0f} s, peak "
+                      f"{_mb(big['peak_rss'])} ({_mb(big.get('peak_anon'))}), process peak "
+                      f"{_mb(m['peak_rss'])}")
+        else:
+            stages = ", ".join(f"{w['stage']} {w['wall_s']:.0f} ({_mb(w['peak_rss'])}, "
+                               f"{_mb(w.get('peak_anon'))})" for w in windows)
         files = ", ".join(f"{k} {_mb(v)}" for k, v in r["files"].items())
         q = r["query"]
         if "error" in q:
@@ -216,6 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rooms", type=int, nargs=2, default=(1, 1), metavar=("ROWS", "COLS"),
                    help="a synthetic building of ROWS x COLS rooms (10 queries per room) "
                         "instead of the single room")
+    p.add_argument("--chunks", default=None, metavar="auto|N",
+                   help="map a chunked map (stdloc map --chunks)")
+    p.add_argument("--chunk-views", type=int, default=None,
+                   help="views per chunk of --chunks auto")
     p.add_argument("--photos-only", action="store_true",
                    help="rebuild only the photos stage of the maps already under --work")
     p.add_argument("--pythonpath", default=None,
@@ -223,11 +256,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s",
                         datefmt="%H:%M:%S")
+    chunks = None
+    if args.chunks:
+        chunks = ["--chunks", args.chunks]
+        if args.chunk_views:
+            chunks += ["--chunk-views", str(args.chunk_views)]
     rows = []
     for n in args.views:
         logging.info("views %d", n)
         rows.append(run_one(args.work, n, args.pythonpath, args.photos_only,
-                            tuple(args.rooms)))
+                            tuple(args.rooms), chunks))
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=2))

@@ -95,10 +95,11 @@ def test_sparse_and_dense_accuracy(evaluation) -> None:
     # refinement accepted the dense stage does not run (its times are 0); the stages are
     # disjoint parts of the query's total, and the totals are parts of the evaluation's
     # wall time
-    assert summary["timing_ms"].keys() == set(TIMING_KEYS)
+    assert summary["timing_ms"].keys() == set(TIMING_KEYS) - {"routing"}  # chunked maps' only
     dense_keys = ("rasterization", "dense_matching", "dense_pnp")
     for row in rows:
-        ran = [k for k in TIMING_KEYS[:-1] if k not in dense_keys or not row["photo_refined"]]
+        ran = [k for k in TIMING_KEYS[:-1] if k != "routing"
+               and (k not in dense_keys or not row["photo_refined"])]
         parts = [row[f"ms_{key}"] for key in ran]
         assert all(math.isfinite(ms) and ms > 0.0 for ms in parts), row
         assert sum(row[f"ms_{key}"] for key in TIMING_KEYS[:-1]) <= row["ms_total"] + 1e-6, row

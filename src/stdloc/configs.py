@@ -20,7 +20,7 @@ MAP_STAGE_TABLES = ("gaussians", "landmarks", "detector", "photos")
 #: The keys of a mapping-settings table (``stdloc map --set/--config``, a bench recipe's
 #: ``[scenes.map]``): a preset, the Gaussian stage's resolution / init / background, and
 #: per-stage tables of config fields (:func:`stdloc.mapping.pipeline.map_config_from_table`).
-MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", *MAP_STAGE_TABLES)
+MAP_TABLE_KEYS = ("preset", "longest_edge", "init", "background", "chunks", *MAP_STAGE_TABLES)
 
 
 class ConfigDict:

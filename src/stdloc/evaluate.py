@@ -14,8 +14,9 @@ success, reason, errors per stage, inliers, per-stage milliseconds) and ``summar
      "dense": {... same keys ...},   # the final poses, when the dense stage or the photo
                                      # refinement ran
      "timing_ms": {"feature_extraction", "detector", "sparse_matching", "sparse_pnp",
-                   "rasterization", "dense_matching", "dense_pnp", "verification",
-                   "total"}}   # medians
+                   "rasterization", "dense_matching", "dense_pnp", "photo_refinement",
+                   "verification", "routing", "total"}}   # medians; "routing": a chunked
+                                                           # map's only
 
 With a scene radius (``--scene-radius``, default :func:`scene_radius` of the map's Gaussian
 centres) each stage also has ``recall_relative`` at :data:`RELATIVE_THRESHOLDS` and the
@@ -46,7 +47,7 @@ import numpy as np
 
 from stdloc.atomic import atomic_write_text
 from stdloc.data.frames import Frame
-from stdloc.geometry import pose_errors, rotmat_to_quat
+from stdloc.geometry import pose_errors, rotmat_to_quat, scene_radius
 from stdloc.jsonio import jsonable
 from stdloc.localize.localizer import TIMING_KEYS, LocalizationResult, Localizer
 from stdloc.localize.timing import DENSE_TIMING_KEYS
@@ -74,19 +75,6 @@ RELATIVE_THRESHOLDS: dict[str, tuple[float, float]] = {
     "2pct_2deg": (0.02, 2.0),
     "5pct_5deg": (0.05, 5.0),
 }
-
-
-def scene_radius(points: np.ndarray) -> float:
-    """Half the diagonal of the box holding the central 90 % of ``points`` # [N, 3] per axis.
-
-    The scale of :data:`RELATIVE_THRESHOLDS`: for an object-centric map, about the object's
-    radius; percentiles keep a few floaters from inflating it.
-    """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) == 0:
-        return math.nan
-    lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
-    return float(np.linalg.norm(hi - lo) / 2.0)
 
 
 def _errors(w2c: np.ndarray | None, gt: np.ndarray) -> tuple[float, float]:
@@ -152,6 +140,8 @@ def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
                     "photo_inliers": result.photo.num_inliers,
                     "photo_retrieval": result.photo.retrieval,
                     "photo_reason": result.photo.reason})
+    if result.chunk is not None:
+        row["chunk"] = result.chunk
     row["pose"] = _pose7(result.w2c) if result.success else None
     row.update({f"ms_{k}": result.timing_ms.get(k, 0.0) for k in TIMING_KEYS})
     return row
@@ -258,8 +248,7 @@ def _unjson(row: dict[str, Any]) -> dict[str, Any]:
 def refines(localizer: Localizer) -> bool:
     """Whether ``localizer`` refines the sparse pose (a dense stage, or the photo refinement
     on a map with photos): its summaries then have the final poses' ``dense`` block."""
-    return localizer.config.dense is not None or (localizer.config.photos is not None
-                                                  and localizer.photos is not None)
+    return localizer.config.dense is not None or localizer.photos_enabled
 
 
 def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bool = True,
@@ -276,7 +265,7 @@ def evaluate_queries(localizer: Localizer, frames: Sequence[Frame], progress: bo
     reuse its rows and record new ones as they are made (module docstring).
     """
     if radius is None:
-        radius = scene_radius(localizer.gaussians.means.detach().cpu().numpy())
+        radius = localizer.scene_radius
     if dense is None:
         dense = refines(localizer)
     return evaluate_rows(frames, lambda todo: (localize_row(localizer, f) for f in todo),
@@ -341,6 +330,8 @@ def summarize(rows: Sequence[dict[str, Any]], dense: bool,
                                          radius)
     refinement = (*DENSE_TIMING_KEYS, "photo_refinement")
     keys = TIMING_KEYS if dense else tuple(k for k in TIMING_KEYS if k not in refinement)
+    if not any(r.get("chunk") for r in rows):  # routing: a chunked map's only
+        keys = tuple(k for k in keys if k != "routing")
     summary["timing_ms"] = {k: float(np.median([r[f"ms_{k}"] for r in rows])) if rows else None
                             for k in keys}
     return summary

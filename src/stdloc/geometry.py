@@ -7,6 +7,7 @@ arrays or torch tensors and return the same kind; ``K`` and ``w2c`` may be eithe
 
 from __future__ import annotations
 
+import math
 from typing import TypeVar
 
 import numpy as np
@@ -14,6 +15,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "scene_radius",
     "triangulate_observations",
     "look_at",
     "perturb_pose",
@@ -241,3 +243,16 @@ def triangulate_observations(projections: np.ndarray, xy: np.ndarray, valid: np.
     good = (proj[..., 2] > 0) & (err < max_error_px)
     ok &= (good | ~valid).all(axis=1)
     return points, ok
+
+
+def scene_radius(points: np.ndarray) -> float:
+    """Half the diagonal of the box holding the central 90 % of ``points`` # [N, 3] per axis.
+
+    The scale of :data:`stdloc.evaluate.RELATIVE_THRESHOLDS`: for an object-centric map,
+    about the object's radius; percentiles keep a few floaters from inflating it.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return math.nan
+    lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
+    return float(np.linalg.norm(hi - lo) / 2.0)

@@ -231,6 +231,10 @@ def read_map_json(map_dir: str | os.PathLike[str]) -> dict[str, Any]:
             JSON, or invalid (see :func:`validate_map_meta`).
     """
     path = Path(map_dir) / MAP_JSON
+    if not path.is_file() and (Path(map_dir) / "chunks.json").is_file():
+        raise MapFormatError(
+            f"{path}: not found; {Path(map_dir)} is a chunked map (chunks.json): open it with "
+            "stdloc.localize.open_localizer, or one chunk's folder under chunks/")
     if not path.is_file():
         raise MapFormatError(
             f"{path}: not found; {Path(map_dir)} is not a complete stdloc map directory "

@@ -46,13 +46,7 @@ import torch
 
 from stdloc.atomic import atomic_write, npz_json_object, read_npz
 from stdloc.cameras import Camera
-from stdloc.retrieval import (
-    VOCABULARY_SAMPLE_MAX,
-    VOCABULARY_SAMPLE_PER_PHOTO,
-    GlobalIndex,
-    build_global_index,
-    train_vocabulary,
-)
+from stdloc.retrieval import GlobalIndex, build_global_index, index_photos
 
 __all__ = ["PHOTOS_NPZ", "PhotoDatabase", "PhotoFormatError", "load_photos", "save_photos"]
 
@@ -158,15 +152,9 @@ class PhotoDatabase:
         vocabulary of ``num_words`` words trained on up to
         :data:`~stdloc.retrieval.VOCABULARY_SAMPLE_PER_PHOTO` strongest descriptors per
         photo, one VLAD vector per photo."""
-        per_photo = max(1, min(VOCABULARY_SAMPLE_PER_PHOTO,
-                               VOCABULARY_SAMPLE_MAX // max(len(self), 1)))
-        sample = [np.asarray(self.descriptors[lo:min(hi, lo + per_photo)], dtype=np.float32)
-                  for lo, hi in zip(self.offsets[:-1], self.offsets[1:], strict=True)]
-        sample = np.concatenate(sample) if sample else np.zeros((0, 1), np.float32)
-        if len(sample) == 0:
+        index = index_photos(self.photo_descriptors, len(self), num_words, seed)
+        if index is None:
             return self
-        vocabulary = train_vocabulary(sample, num_words, seed)
-        index = build_global_index(self.photo_descriptors(), vocabulary)
         return dataclasses.replace(self, index=index)
 
     @property

@@ -17,13 +17,14 @@ nearest neighbours with each shortlisted photo (:func:`stdloc.localize.photos.re
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import faiss
 import numpy as np
 
-__all__ = ["GlobalIndex", "build_global_index", "train_vocabulary", "vlad"]
+__all__ = ["GlobalIndex", "build_global_index", "index_photos", "train_vocabulary",
+           "vocabulary_sample", "vlad"]
 
 #: Descriptors per photo (its strongest) that the vocabulary is trained on.
 VOCABULARY_SAMPLE_PER_PHOTO = 64
@@ -121,3 +122,25 @@ def build_global_index(photos: Iterable[np.ndarray], vocabulary: np.ndarray) -> 
     if batch:
         index.add(np.stack(batch))
     return GlobalIndex(np.ascontiguousarray(vocabulary, dtype=np.float32), index)
+
+
+def vocabulary_sample(photos: Iterable[np.ndarray], num_photos: int) -> np.ndarray:
+    """The descriptors a vocabulary is trained on: the first (strongest) ones of each photo
+    (``photos`` yields one ``[N_f, D]`` array per photo, strongest first), up to
+    :data:`VOCABULARY_SAMPLE_PER_PHOTO` each and :data:`VOCABULARY_SAMPLE_MAX` in all.
+    # [S, D] float32 (``[0, 1]`` for no descriptors)"""
+    per_photo = max(1, min(VOCABULARY_SAMPLE_PER_PHOTO,
+                           VOCABULARY_SAMPLE_MAX // max(num_photos, 1)))
+    sample = [np.asarray(desc[:per_photo], dtype=np.float32) for desc in photos]
+    return np.concatenate(sample) if sample else np.zeros((0, 1), np.float32)
+
+
+def index_photos(photos: Callable[[], Iterable[np.ndarray]], num_photos: int, num_words: int,
+                 seed: int = 0) -> GlobalIndex | None:
+    """A vocabulary of ``num_words`` words trained on :func:`vocabulary_sample` and the index
+    of every photo; ``photos()`` yields the photos' descriptors (``[N_f, D]``, strongest
+    first) one at a time and is called twice. None when there are no descriptors."""
+    sample = vocabulary_sample(photos(), num_photos)
+    if len(sample) == 0:
+        return None
+    return build_global_index(photos(), train_vocabulary(sample, num_words, seed))

@@ -256,6 +256,36 @@ def _add_queries(server: Any, scene: Scene, eval_dir: str | os.PathLike[str], sc
         record.queries.append(query)
 
 
+def map_content(map_dir: str | os.PathLike[str], max_splats: int | None = None
+                ) -> tuple[FeatureGaussians, np.ndarray | None, dict[str, Any]]:
+    """A map's Gaussians, landmark positions (None without) and ``map.json``; of a chunked
+    map (:mod:`stdloc.chunkmap`), every chunk's together (each chunk's ``max_splats /
+    chunks`` most opaque, read one chunk at a time) and its first chunk's ``map.json``.
+    # [N] Gaussians, [L, 3]"""
+    from stdloc.chunkmap import is_chunked_map, read_chunk_plan
+    from stdloc.landmarks import load_landmarks
+    from stdloc.mapdir import load_map
+    from stdloc.mapping.pipeline import LANDMARKS_NPZ
+
+    dirs = [Path(map_dir)]
+    if is_chunked_map(map_dir):
+        dirs = [Path(map_dir) / c.dir for c in read_chunk_plan(map_dir).chunks]
+    per_chunk = None if max_splats is None else max(1, max_splats // len(dirs))
+    parts, landmarks, meta = [], [], {}
+    for d in dirs:
+        loaded = load_map(d)
+        g = loaded.gaussians
+        if per_chunk is not None and len(g) > per_chunk:
+            keep = torch.argsort(g.opacities, descending=True, stable=True)[:per_chunk]
+            g = g.select(torch.sort(keep).values)
+        parts.append(g)
+        meta = meta or loaded.meta
+        if (d / LANDMARKS_NPZ).is_file():
+            landmarks.append(load_landmarks(d / LANDMARKS_NPZ).positions)
+    gaussians = parts[0] if len(parts) == 1 else FeatureGaussians.cat(parts)
+    return gaussians, (np.concatenate(landmarks) if landmarks else None), meta
+
+
 def serve(map_dir: str | os.PathLike[str], data_dir: str | os.PathLike[str] | None = None,
           eval_dir: str | os.PathLike[str] | None = None, *, host: str = "127.0.0.1",
           port: int = 8080, max_splats: int | None = 200_000,
@@ -270,20 +300,15 @@ def serve(map_dir: str | os.PathLike[str], data_dir: str | os.PathLike[str] | No
     except ImportError as exc:
         raise ImportError("stdloc view needs viser: pip install 'stdloc[viewer]'") from exc
     from stdloc.data import load_dataset
-    from stdloc.landmarks import load_landmarks
-    from stdloc.mapdir import load_map
-    from stdloc.mapping.pipeline import LANDMARKS_NPZ
 
-    loaded = load_map(map_dir)
+    gaussians, landmarks, meta = map_content(map_dir, max_splats)
     if data_dir is None:
-        root = (loaded.meta.get("scene") or {}).get("root")
+        root = (meta.get("scene") or {}).get("root")
         data_dir = root if root and Path(root).is_dir() else None
     scene = load_dataset(data_dir) if data_dir is not None else None
-    lm_path = Path(map_dir) / LANDMARKS_NPZ
-    landmarks = load_landmarks(lm_path).positions if lm_path.is_file() else None
     server = viser.ViserServer(host=host, port=port, verbose=False)
     try:
-        record = build_scene(server, loaded.gaussians, scene, landmarks=landmarks,
+        record = build_scene(server, gaussians, scene, landmarks=landmarks,
                              eval_dir=eval_dir, max_splats=max_splats)
         logger.info("viewer of %s at http://%s:%d (%d splats, %d mapping cameras, %d "
                     "queries)", map_dir, host, server.get_port(), record.num_splats,

@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import json
 import logging
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -46,6 +47,7 @@ from stdloc.bench.folds import FoldOf, expand_folds, fold_name, fold_scene, merg
 from stdloc.bench.recipe import MethodSpec, Recipe, RecipeError, SceneSpec
 from stdloc.bench.rows import cell_row, ratios, stage_errors
 from stdloc.bench.table import summary_markdown, write_recall_plot
+from stdloc.chunkmap import CHUNKS_JSON, is_chunked_map, read_chunk_plan
 from stdloc.configs import toml_tuples
 from stdloc.data.frames import Frame, Scene
 from stdloc.evaluate import (
@@ -125,8 +127,11 @@ def map_config(table: dict[str, Any]):
 
 def _check_map_config(recipe: Recipe, scene: SceneSpec, method: MethodSpec,
                       table: dict[str, Any]) -> None:
+    from stdloc.mapping.chunks import chunk_config_from_setting
+
     try:
         map_config(table)
+        chunk_config_from_setting(table.get("chunks"))
     except (TypeError, ValueError) as err:
         raise RecipeError(f"{recipe.source or recipe.name}: scene {scene.name!r}, method "
                           f"{method.name!r}: mapping settings {table}: {err}") from None
@@ -167,6 +172,9 @@ def _check_prebuilt(spec: SceneSpec, scene: Scene) -> None:
     from stdloc.mapdir import read_map_json
     from stdloc.mapping.train import scene_fingerprint
 
+    if is_chunked_map(spec.map_dir):
+        read_chunk_plan(spec.map_dir)  # complete, or an error naming what is missing
+        return
     meta = read_map_json(spec.map_dir)
     built = meta.get("scene", {}).get("sha256")
     if built is not None and built != scene_fingerprint(scene)["sha256"]:
@@ -191,9 +199,9 @@ def _queries(scene: Scene, spec: SceneSpec) -> list[Frame]:
 
 def _map_job(scene: Scene, map_dir: Path, table: dict[str, Any], device: str,
              progress: bool) -> str:
-    from stdloc.mapping.pipeline import build_map
+    from stdloc.mapping.chunks import build_from_settings
 
-    build_map(scene, map_dir, map_config(table), progress=progress, device=device)
+    build_from_settings(scene, map_dir, table, progress=progress, device=device)
     return str(map_dir)
 
 
@@ -214,9 +222,9 @@ def _baseline_job(frames: list[Frame], work_dir: Path, method: MethodSpec,
 def _open_localizer(cell: _Cell, frames_train: list[Frame]) -> Any:
     """The cell's localizer (built where it runs: this process or a Ray actor)."""
     if cell.method.kind == "stdloc":
-        from stdloc.localize import Localizer, LocalizerConfig
+        from stdloc.localize import LocalizerConfig, open_localizer
 
-        return Localizer.from_map(cell.map_dir, LocalizerConfig.from_options(
+        return open_localizer(cell.map_dir, LocalizerConfig.from_options(
             cell.method.localizer), device=cell.device)
     from stdloc.baselines import SiftPnPLocalizer
 
@@ -283,13 +291,12 @@ def _mapping_record(cell: _Cell) -> dict[str, Any]:
     ``map_sha256`` (what the cell's results depend on) and the scene radius it implies."""
     from stdloc.baselines.sift_pnp import BASELINE_JSON
 
-    if cell.method.kind == "stdloc":
-        meta = json.loads((cell.map_dir / MAP_JSON).read_text(encoding="utf-8"))
-        st = meta["stages"]
-        # the whole build's wall time (map.json build.total_seconds); older maps: the stages'
-        seconds = (meta.get("build") or {}).get("total_seconds") or (
-            st["gaussians"]["metrics"]["total_seconds"] + st["landmarks"]["metrics"]["seconds"]
-            + st.get("detector", {}).get("metrics", {}).get("seconds", 0.0))
+    if cell.method.kind == "stdloc" and is_chunked_map(cell.map_dir):
+        plan = read_chunk_plan(cell.map_dir)
+        seconds = sum(_build_seconds(cell.map_dir / c.dir) for c in plan.chunks)
+        sha = file_sha256(cell.map_dir / CHUNKS_JSON)
+    elif cell.method.kind == "stdloc":
+        seconds = _build_seconds(cell.map_dir)
         sha = file_sha256(cell.map_dir / MAP_JSON)
     else:
         record = json.loads((cell.map_dir / BASELINE_JSON).read_text(encoding="utf-8"))
@@ -298,8 +305,20 @@ def _mapping_record(cell: _Cell) -> dict[str, Any]:
     return {"mapping_s": float(seconds), "map_mb": _folder_mb(cell.map_dir), "map_sha256": sha}
 
 
+def _build_seconds(map_dir: Path) -> float:
+    """A map's whole build wall time (map.json ``build.total_seconds``; older maps: the
+    stages')."""
+    meta = json.loads((map_dir / MAP_JSON).read_text(encoding="utf-8"))
+    st = meta["stages"]
+    return float((meta.get("build") or {}).get("total_seconds") or (
+        st["gaussians"]["metrics"]["total_seconds"] + st["landmarks"]["metrics"]["seconds"]
+        + st.get("detector", {}).get("metrics", {}).get("seconds", 0.0)))
+
+
 def _radius_of(cell: _Cell, scene: Scene) -> float:
     """The scene radius a cell's map implies (Gaussian centres or triangulated points)."""
+    if cell.method.kind == "stdloc" and is_chunked_map(cell.map_dir):
+        return float(read_chunk_plan(cell.map_dir).scene_radius or math.nan)
     if cell.method.kind == "stdloc":
         from stdloc.gaussians import load_ply
 

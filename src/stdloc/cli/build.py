@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import sys
 from pathlib import Path
@@ -17,10 +18,12 @@ else:  # pragma: no cover
 from stdloc.cli.common import (
     add_dataset_args,
     add_device_arg,
+    add_ray_args,
     add_synthetic_args,
     device_from_args,
     key_value,
     parse_floats,
+    ray_options,
     scene_from_args,
     synthetic_config,
 )
@@ -98,13 +101,34 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                         "(detector.steps=200, landmarks.num_anchors=4096) or a top-level key "
                         "(longest_edge=320); values are TOML (true, 1e-3, \"alike-n\", "
                         "[0, 0, 0]; bare words are strings)")
+    p.add_argument("--chunks", type=_chunks, default=None, metavar="auto|N",
+                   help="a chunked map: the scene split by camera positions into N "
+                        "overlapping chunks (auto: one per --chunk-views views), each an "
+                        "ordinary map, with a routing index; localize, evaluate, serve, bench "
+                        "and view treat it as one map")
+    p.add_argument("--chunk-views", type=int, default=None, metavar="N",
+                   help="views per chunk of --chunks auto (default 250)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads of the build, or of each chunk's Ray task (default: "
+                        "every core here, 1 per Ray task; the same number gives the same map "
+                        "either way)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument("--force", action="store_true",
                    help="rebuild from scratch: remove the map files in MAP_DIR first (needed "
                         "to reuse the folder of another scene or config)")
     add_device_arg(p)
+    add_ray_args(p)
     add_dataset_args(p)
     p.set_defaults(func=_run_map)
+
+
+def _chunks(text: str) -> str | int:
+    """``auto`` or a number of chunks >= 1."""
+    if text == "auto":
+        return text
+    if text.isdigit() and int(text) >= 1:
+        return int(text)
+    raise argparse.ArgumentTypeError(f"expected auto or a number of chunks >= 1, got {text!r}")
 
 
 def map_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -145,20 +169,45 @@ def map_settings(args: argparse.Namespace) -> dict[str, Any]:
         table["init"] = args.init
     if args.background is not None:
         table["background"] = list(parse_floats(args.background, 3, "--background"))
+    if args.chunks is not None or args.chunk_views is not None:
+        chunks = table.get("chunks")
+        chunks = dict(chunks) if isinstance(chunks, dict) else (
+            {} if chunks in (None, "auto", True) else {"num_chunks": chunks})
+        if args.chunks is not None:
+            chunks["num_chunks"] = None if args.chunks == "auto" else args.chunks
+        if args.chunk_views is not None:
+            chunks["views_per_chunk"] = args.chunk_views
+        table["chunks"] = chunks
     return table
 
 
 def _run_map(args: argparse.Namespace) -> int:
-    from stdloc.mapping.pipeline import STAGES, build_map, map_config_from_table
+    from stdloc.mapping.chunks import build_from_settings, chunk_config_from_setting
+    from stdloc.mapping.pipeline import STAGES, map_config_from_table
 
     settings = map_settings(args)
-    config = map_config_from_table(settings)
+    map_config_from_table(settings)  # every key checked before anything is read
+    chunked = chunk_config_from_setting(settings.get("chunks")) is not None
+    if args.ray is not None and not chunked:
+        raise ValueError("--ray builds the chunks of a chunked map in parallel; add --chunks")
     log.info("mapping settings: %s", settings)
     stages = STAGES if args.stage == "all" else STAGES[:STAGES.index(args.stage) + 1]
-    build_map(scene_from_args(args), args.map_dir, config, stages=stages,
-              progress=not args.no_progress, force=args.force, device=device_from_args(args),
-              settings=settings)
-    print(f"map written to {args.map_dir} (stages: {', '.join(stages)})")
+    options = ray_options(args, threads=args.threads or 1) if args.ray is not None else None
+    build = functools.partial(build_from_settings, scene_from_args(args), args.map_dir,
+                              settings, stages=stages, progress=not args.no_progress,
+                              force=args.force, device=device_from_args(args))
+    if options is None:
+        from stdloc.threads import torch_threads
+
+        with torch_threads(args.threads):
+            build()
+    else:
+        from stdloc.ray_engine import RayEngine
+
+        with RayEngine(options) as engine:
+            build(engine=engine)
+    what = "chunked map" if chunked else "map"
+    print(f"{what} written to {args.map_dir} (stages: {', '.join(stages)})")
     return 0
 
 

@@ -87,7 +87,7 @@ def _write_report(args: argparse.Namespace, rows, summary, mapping_frames, frame
     """``OUTPUT/report/``: the evaluation's report (:mod:`stdloc.report.evaluation`)."""
     from stdloc.report.evaluation import write_evaluation_report
 
-    what = (f"{len(localizer.gaussians)} Feature Gaussians, {len(localizer.landmarks)} "
+    what = (f"{localizer.num_gaussians} Feature Gaussians, {localizer.num_landmarks} "
             "landmarks" if localizer is not None else "the SIFT + PnP baseline")
     intro = (f"{summary['num_queries']} queries of {args.data_dir} (split {args.split!r}) "
              f"localized by {args.method} with the map {args.map_dir} ({what}); "
@@ -101,7 +101,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     import functools
 
     from stdloc.evaluate import evaluate_queries, refines, scene_radius, write_evaluation
-    from stdloc.localize import Localizer
+    from stdloc.localize import open_localizer
 
     if args.clahe and args.method == "stdloc":
         raise ValueError("--clahe: a map records its preprocessing (map.json 'scene.preprocess')"
@@ -128,16 +128,15 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     else:
         config = localizer_config(args)
         device = device_from_args(args)
-        localizer = Localizer.from_map(args.map_dir, config, device=device)
+        localizer = open_localizer(args.map_dir, config, device=device)
         if ray is None:
             rows, summary = evaluate_queries(localizer, frames, progress=not args.no_progress,
                                              radius=args.scene_radius,
                                              journal=_journal(args, config))
         else:
-            means = localizer.gaussians.means.detach().cpu().numpy()
-            radius = args.scene_radius or scene_radius(means)
+            radius = args.scene_radius or localizer.scene_radius
             rows, summary = _evaluate_on_ray(
-                args, ray, functools.partial(Localizer.from_map, args.map_dir, config,
+                args, ray, functools.partial(open_localizer, args.map_dir, config,
                                              device=device),
                 frames, radius, refines(localizer), config)
     summary["method"] = args.method

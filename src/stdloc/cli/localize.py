@@ -69,13 +69,13 @@ def _run_localize(args: argparse.Namespace) -> int:
     from stdloc.data.intrinsics import read_cameras_text
     from stdloc.evaluate import pose_lines
     from stdloc.imageio import image_size
-    from stdloc.localize import Localizer
+    from stdloc.localize import open_localizer
 
     if args.track and args.prior is None:
         raise ValueError("--track needs --prior (the first image's pose prior)")
     prior = None if args.prior is None else _parse_prior(args.prior)
-    localizer = Localizer.from_map(args.map_dir, localizer_config(args),
-                                   device=device_from_args(args))
+    localizer = open_localizer(args.map_dir, localizer_config(args),
+                               device=device_from_args(args))
     results = {}
     poses = {}
     for path in args.images:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from stdloc.localize.cancel import LocalizationCancelledError
-from stdloc.localize.config import LocalizerConfig
+from stdloc.localize.chunked import ChunkedLocalizer, open_localizer
+from stdloc.localize.config import LocalizerConfig, RoutingConfig
 from stdloc.localize.dense import (
     DENSE_INDOOR,
     DENSE_OUTDOOR,
@@ -39,6 +40,7 @@ __all__ = [
     "DENSE_RANSAC",
     "SPARSE_RANSAC",
     "TIMING_KEYS",
+    "ChunkedLocalizer",
     "DenseConfig",
     "DenseIteration",
     "DenseMatches",
@@ -50,6 +52,7 @@ __all__ = [
     "LocalizerConfig",
     "PoseEstimate",
     "RansacConfig",
+    "RoutingConfig",
     "SparseConfig",
     "SparseResult",
     "batched_mutual_nearest_neighbours",
@@ -60,6 +63,7 @@ __all__ = [
     "localize_sparse",
     "match_landmarks",
     "mutual_nearest_neighbours",
+    "open_localizer",
     "refine_dense",
     "top1",
 ]

@@ -8,13 +8,52 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from stdloc.configs import check_override_types
+from stdloc.configs import check_override_types, check_values
 from stdloc.localize.dense import DenseConfig
 from stdloc.localize.photos import PhotoConfig
 from stdloc.localize.sparse import SparseConfig
 from stdloc.localize.verify import VerifyConfig
 
-__all__ = ["LocalizerConfig", "photo_config_from_option"]
+__all__ = ["LocalizerConfig", "RoutingConfig", "photo_config_from_option"]
+
+
+@dataclass(frozen=True)
+class RoutingConfig:
+    """How a chunked map (:mod:`stdloc.chunkmap`) chooses the chunks a query is localized in
+    (:class:`~stdloc.localize.chunked.ChunkedLocalizer`; no effect on an ordinary map).
+
+    Attributes:
+        shortlist: photos of all chunks the routing index returns; each is ranked by its
+            mutual nearest neighbours with the query, and a chunk scores its best photo's.
+        max_chunks: the most chunks a query is tried in, best score first, until one
+            verifies a pose.
+        min_score_ratio: a later chunk is tried only if its score is at least this share of
+            the best chunk's (a query near a boundary scores two chunks alike; a chunk far
+            behind holds no view of it).
+        max_loaded: chunk localizers kept in memory (the least recently used is dropped).
+        min_match_ratio: a query whose best routed photo has fewer mutual matches than this
+            share of the map's typical photo-to-photo count (``routing.npz``'s
+            ``match_scale``) fails at once, without trying a chunk: a junk image then costs
+            the routing alone. 0 turns the gate off. On the real scenes measured (temple-ring,
+            herz-jesus-p25, each fold) real queries had 0.83-0.97 of the scale, uniform noise
+            0.00-0.01 and photos of another scene 0.14-0.22; on the synthetic rooms, whose
+            textures are noise-like, real queries 0.53-0.67 and noise 0.16-0.32, so 0.1
+            stops noise on real scenes only and never came near a real query
+            (docs/tuning.md).
+    """
+
+    shortlist: int = 20
+    max_chunks: int = 2
+    min_score_ratio: float = 0.5
+    max_loaded: int = 3
+    min_match_ratio: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_values(self, {"shortlist": (self.shortlist >= 1, ">= 1"),
+                            "max_chunks": (self.max_chunks >= 1, ">= 1"),
+                            "min_score_ratio": (0 <= self.min_score_ratio <= 1, "in [0, 1]"),
+                            "max_loaded": (self.max_loaded >= 1, ">= 1"),
+                            "min_match_ratio": (0 <= self.min_match_ratio <= 1, "in [0, 1]")})
 
 
 def photo_config_from_option(value: bool | Mapping[str, Any] | None) -> PhotoConfig | None:
@@ -78,6 +117,7 @@ class LocalizerConfig:
             stage and verification render its ``d`` channels and decode them, as training
             rendered them (default). False: they render the ``D``-dim decoded features the
             map stores. No effect on other maps.
+        routing: how a chunked map routes a query to its chunks (:class:`RoutingConfig`).
     """
 
     sparse_longest_edge: int | None = None
@@ -90,6 +130,7 @@ class LocalizerConfig:
     photos: PhotoConfig | None = field(default_factory=PhotoConfig)
     dense_always: bool = False
     low_dim_features: bool = True
+    routing: RoutingConfig = field(default_factory=RoutingConfig)
 
     #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
     OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",

@@ -55,7 +55,7 @@ from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
 from stdloc.features.keypoints import detect_and_describe
 from stdloc.gaussians import FeatureGaussians, encode_features
-from stdloc.geometry import look_at
+from stdloc.geometry import look_at, scene_radius
 from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.cancel import LocalizationCancelledError, StopCheck, check_stop
 from stdloc.localize.config import LocalizerConfig
@@ -167,14 +167,37 @@ class Localizer:
         stage can refine a prior."""
         return self.photos_enabled or self.dense_enabled
 
+    @property
+    def num_gaussians(self) -> int:
+        """The map's Feature Gaussians."""
+        return len(self.gaussians)
+
+    @property
+    def num_landmarks(self) -> int:
+        """The map's landmarks."""
+        return int(len(self.landmarks.positions))
+
+    @property
+    def scene_radius(self) -> float:
+        """The scale of the relative recalls: :func:`stdloc.evaluate.scene_radius` of the
+        Gaussians' centres."""
+        return scene_radius(self.gaussians.means.detach().cpu().numpy())
+
+    def localizer_for(self, result: LocalizationResult) -> Localizer:
+        """The localizer (map) that made ``result``: this one (a chunked map's names the
+        chunk, :meth:`~stdloc.localize.chunked.ChunkedLocalizer.localizer_for`)."""
+        return self
+
     @classmethod
     def from_map(cls, map_dir: str | os.PathLike[str],
                  config: LocalizerConfig = LocalizerConfig(), *,
-                 device: torch.device | str = "cpu") -> Localizer:
+                 device: torch.device | str = "cpu",
+                 extractor: DenseExtractor | None = None) -> Localizer:
         """Load a complete map directory and its feature extractor. The detector and the
         photos are optional: without a detector the sparse stage takes the extractor's
         keypoints (``SparseConfig.keypoints="auto"``), without photos there is no photo
-        refinement.
+        refinement. ``extractor``: the map's feature extractor, already made (the chunks of
+        a chunked map share one); None: made here.
 
         Raises:
             MapFormatError: the map misses its Gaussians or landmarks, a file, or the detector
@@ -195,7 +218,8 @@ class Localizer:
         detector = None
         if loaded.stage("detector") is not None:
             detector = load_detector(map_dir / loaded.stage("detector")["file"], device)
-        extractor = create_extractor(loaded.extractor_name, device=device)
+        if extractor is None or extractor.name != loaded.extractor_name:
+            extractor = create_extractor(loaded.extractor_name, device=device)
         longest = loaded.stage("gaussians")["config"].get("longest_edge")
         recorded = loaded.meta.get("scene", {}).get("preprocess", [])
         preprocess = tuple(p for p in recorded if p in QUERY_PREPROCESSING)

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
 from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict, check_values
@@ -57,8 +58,8 @@ from stdloc.localize.pnp import (
 )
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
-__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "keypoints_rule", "photo_camera",
-           "refine_with_photos", "retrieve_photos", "similarity_rule"]
+__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "keypoints_rule", "match_counts",
+           "photo_camera", "refine_with_photos", "retrieve_photos", "similarity_rule"]
 
 #: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
 #: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
@@ -194,13 +195,23 @@ def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
         candidates = np.arange(len(db))
     else:
         candidates, _ = db.index.search(query.descriptors.numpy(), max(shortlist, k))
-    q = query.descriptors[:RETRIEVAL_KEYPOINTS]  # [R, D]
-    counts = np.zeros(len(candidates), dtype=np.int64)
-    for i, f in enumerate(candidates):
+    counts = match_counts(db, query.descriptors, candidates, min_similarity)
+    return candidates[np.argsort(-counts, kind="stable")[:k]]
+
+
+def match_counts(db: PhotoDatabase, descriptors: torch.Tensor, photos: np.ndarray,
+                 min_similarity: float) -> np.ndarray:
+    """The mutual nearest neighbours of the query's strongest descriptors # [N, D] (strongest
+    first) and each of ``photos``' # [k], the first :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS`
+    of both, with similarity above ``min_similarity``: how surely a photo sees the query.
+    # [k] int64"""
+    q = descriptors[:RETRIEVAL_KEYPOINTS]  # [R, D]
+    counts = np.zeros(len(photos), dtype=np.int64)
+    for i, f in enumerate(photos):
         desc = db.retrieval_descriptors(int(f))
         if len(desc) and len(q):
             counts[i] = len(mutual_nearest_neighbours(q @ desc.T, min_similarity)[0])
-    return candidates[np.argsort(-counts, kind="stable")[:k]]
+    return counts
 
 
 def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,

@@ -39,6 +39,8 @@ class LocalizationResult:
             when it fails) or ``"tracking"`` (the photo refinement or the dense stage from a
             prior; ``sparse`` is None).
         photo: the photo refinement (None if the map has no photos or it is disabled).
+        chunk: the chunk of a chunked map (:mod:`stdloc.chunkmap`) the pose was found in
+            (on failure: the first chunk tried); None on an ordinary map.
     """
 
     success: bool
@@ -50,6 +52,7 @@ class LocalizationResult:
     verification: Verification | None = None
     mode: str = "full"
     photo: PhotoResult | None = None
+    chunk: str | None = None
 
     @property
     def confidence(self) -> float:
@@ -92,6 +95,8 @@ class LocalizationResult:
         if self.verification is not None:
             out["verification"] = self.verification.to_dict()
         out["num_inliers"] = self.num_inliers
+        if self.chunk is not None:
+            out["chunk"] = self.chunk
         return out
 
 

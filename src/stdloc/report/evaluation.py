@@ -91,6 +91,7 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     ``image`` is the query as :func:`~stdloc.localize.load_image` reads ``frame.image_path``
     (read here when None). # [H, W, 3]
     """
+    localizer = localizer.localizer_for(result)  # a chunked map's: the chunk that made it
     full = load_image(frame.image_path) if image is None else image
     image, cam, scale = _display(frame, to_numpy(full))
     sp = result.sparse

@@ -56,7 +56,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from stdloc.jsonio import jsonable
-from stdloc.localize import LocalizationInputError, Localizer
+from stdloc.localize import ChunkedLocalizer, LocalizationInputError, Localizer
 from stdloc.localize.localizer import TIMING_KEYS
 from stdloc.service.admission import Admission, OverloadedError, Workers, discard_outcome
 from stdloc.service.engines import LocalEngine, MapEngine
@@ -134,8 +134,9 @@ def _error(status: int, code: str, message: str,
                         headers=dict(headers or {}))
 
 
-def _engines(localizers: Mapping[str, Localizer | MapEngine]) -> dict[str, MapEngine]:
-    return {name: LocalEngine(m) if isinstance(m, Localizer) else m
+def _engines(localizers: Mapping[str, Localizer | ChunkedLocalizer | MapEngine]
+             ) -> dict[str, MapEngine]:
+    return {name: LocalEngine(m) if isinstance(m, Localizer | ChunkedLocalizer) else m
             for name, m in localizers.items()}
 
 

@@ -49,8 +49,8 @@ class MapEngine(Protocol):
 
 def localizer_info(localizer: Localizer) -> dict[str, Any]:
     """The map summary ``GET /v1/maps`` lists for a loaded :class:`Localizer`."""
-    return {"num_gaussians": len(localizer.gaussians),
-            "num_landmarks": int(len(localizer.landmarks.positions)),
+    return {"num_gaussians": localizer.num_gaussians,
+            "num_landmarks": localizer.num_landmarks,
             "feature_dim": localizer.feature_dim,
             "extractor": localizer.extractor.name,
             "longest_edge": localizer.map_longest_edge,

@@ -98,11 +98,11 @@ class MapReplica:
                  threads: int) -> None:
         import torch
 
-        from stdloc.localize import Localizer
+        from stdloc.localize import open_localizer
 
         torch.set_num_threads(threads)  # the replica's CPUs, not the machine's
         device = "cuda" if torch.cuda.is_available() else "cpu"
-        self._localizer = Localizer.from_map(Path(map_dir), config, device=device)
+        self._localizer = open_localizer(Path(map_dir), config, device=device)
         self._pool = concurrent.futures.ThreadPoolExecutor(1, "stdloc-replica")
         #: the seconds the replica's warm-up took (0: not warmed up)
         self.warm_up_s = self._localizer.warm_up() if warm_up else 0.0

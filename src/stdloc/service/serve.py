@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from stdloc.localize import Localizer, LocalizerConfig
+from stdloc.localize import Localizer, LocalizerConfig, open_localizer
 
 __all__ = ["API_KEY_ENV", "free_loopback_port", "is_loopback", "launch_local", "load_maps",
            "map_folders", "read_api_key", "serve", "stop"]
@@ -57,9 +57,9 @@ def load_maps(specs: Sequence[str], config: LocalizerConfig | None = None,
     config = LocalizerConfig() if config is None else config
     maps: dict[str, Localizer] = {}
     for name, path in map_folders(specs).items():
-        maps[name] = Localizer.from_map(path, config, device=device)
+        maps[name] = open_localizer(path, config, device=device)
         logger.info("map %r loaded from %s (%d Gaussians)", name, path,
-                    len(maps[name].gaussians))
+                    maps[name].num_gaussians)
     return maps
 
 

@@ -1,0 +1,376 @@
+"""``stdloc map --chunks auto|N``: a scene split by camera positions into overlapping chunks,
+each an ordinary map, and a routing index over all of them (:mod:`stdloc.chunkmap`).
+
+1. **Plan** (:func:`plan_chunks`). The mapping views' camera centres are clustered by
+   k-means (faiss, seeded) into ``N`` groups, ``auto`` giving ``ceil(views /
+   views_per_chunk)``. A view belongs to every chunk whose centroid is at most ``overlap``
+   times the centroids' typical spacing farther than its nearest centroid, so the views near
+   a boundary (a door, a corner) are in both chunks.
+2. **Chunks** (:func:`build_chunked_map`). Each chunk's scene (its views and the dataset's
+   points seen by one of them) goes through :func:`stdloc.mapping.pipeline.build_map` into
+   ``chunks/chunk-NNN``, in sequence, or as Ray tasks (:class:`stdloc.ray_engine.RayEngine`).
+   Every chunk's stages write atomically and resume, so an interrupted build continues with
+   the chunk it was building; a complete chunk is skipped.
+3. **Routing** (:func:`build_routing`). One vocabulary is trained on all chunks' photos and
+   each chunk's photos get a VLAD vector in one index (``routing.npz``): a query goes to the
+   chunks whose photos it resembles most.
+
+Memory and time per chunk do not depend on the scene's size: a chunk's stages see only its
+views; the routing index holds 8 KB a photo.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import faiss
+import numpy as np
+import torch
+
+from stdloc.chunkmap import (
+    CHUNKS_DIR,
+    CHUNKS_JSON,
+    ROUTING_NPZ,
+    STATUS_COMPLETE,
+    ChunkEntry,
+    ChunkPlan,
+    RoutingIndex,
+    read_chunk_plan,
+    save_routing,
+    write_chunk_plan,
+)
+from stdloc.configs import ConfigDict, check_keys, check_override_types, check_values
+from stdloc.data.frames import Frame, PointCloud, Scene
+from stdloc.gaussians import load_ply
+from stdloc.geometry import scene_radius
+from stdloc.mapdir import read_map_json
+from stdloc.mapping.pipeline import STAGES, MapConfig, build_map, map_config_from_table
+from stdloc.photodb import load_photos
+from stdloc.progress import progress_bar
+from stdloc.retrieval import build_global_index, train_vocabulary, vocabulary_sample
+
+__all__ = ["ChunkConfig", "build_chunked_map", "build_from_settings", "build_routing",
+           "chunk_config_from_setting", "chunk_scene", "plan_chunks", "views_scene"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ChunkConfig(ConfigDict):
+    """How a scene is split into chunks (saved in ``chunks.json``).
+
+    Attributes:
+        num_chunks: the number of chunks (None: ``auto``, ``ceil(views / views_per_chunk)``).
+        views_per_chunk: ``auto``'s views per chunk before the overlap.
+        overlap: a view also belongs to a chunk whose centroid is at most this many times
+            the centroids' median nearest-neighbour spacing farther than its own.
+        seed: the k-means seed.
+        retrieval_words: visual words of the routing index's vocabulary.
+    """
+
+    num_chunks: int | None = None
+    views_per_chunk: int = 250
+    overlap: float = 0.25
+    seed: int = 0
+    retrieval_words: int = 32
+
+    def __post_init__(self) -> None:
+        check_values(self, {
+            "num_chunks": (self.num_chunks is None or self.num_chunks >= 1, "None or >= 1"),
+            "views_per_chunk": (self.views_per_chunk >= 1, ">= 1"),
+            "overlap": (self.overlap >= 0, ">= 0"),
+            "retrieval_words": (self.retrieval_words >= 1, ">= 1")})
+
+    def chunks_for(self, num_views: int) -> int:
+        """The number of chunks of a scene with ``num_views`` mapping views."""
+        n = self.num_chunks or math.ceil(num_views / self.views_per_chunk)
+        return max(1, min(n, num_views))
+
+
+def camera_centres(frames: list[Frame]) -> np.ndarray:
+    """The frames' camera centres in world coordinates. # [V, 3]"""
+    w2c = np.stack([f.camera.w2c for f in frames])  # [V, 4, 4]
+    return -np.einsum("vji,vj->vi", w2c[:, :3, :3], w2c[:, :3, 3])
+
+
+def _kmeans(points: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """k-means centroids of ``points`` # [V, 3] (faiss, 5 restarts), sorted by x, y, z so
+    the chunks' order does not depend on faiss' numbering. # [k, 3]"""
+    if k == 1:
+        return points.mean(axis=0, keepdims=True)
+    kmeans = faiss.Kmeans(3, k, niter=50, nredo=5, seed=seed, verbose=False,
+                          min_points_per_centroid=1, max_points_per_centroid=1 << 20)
+    kmeans.train(np.ascontiguousarray(points, dtype=np.float32))
+    centroids = kmeans.centroids.astype(np.float64)
+    return centroids[np.lexsort(np.round(centroids, 6).T[::-1])]
+
+
+def plan_chunks(frames: list[Frame], config: ChunkConfig, settings: Mapping[str, Any],
+                preprocess: tuple[str, ...] = ()) -> ChunkPlan:
+    """The chunks of the mapping ``frames`` (module docstring, step 1).
+
+    Raises:
+        ValueError: no frames.
+    """
+    if not frames:
+        raise ValueError("plan_chunks: the scene has no mapping views")
+    centres = camera_centres(frames)  # [V, 3]
+    k = config.chunks_for(len(frames))
+    centroids = _kmeans(centres, k, config.seed)  # [k, 3]
+    dist = np.linalg.norm(centres[:, None] - centroids[None], axis=2)  # [V, k]
+    own = np.argmin(dist, axis=1)  # [V]
+    spacing = 0.0
+    if k > 1:
+        between = np.linalg.norm(centroids[:, None] - centroids[None], axis=2)  # [k, k]
+        np.fill_diagonal(between, np.inf)
+        spacing = float(np.median(between.min(axis=1)))
+    member = dist <= dist.min(axis=1, keepdims=True) + config.overlap * spacing  # [V, k]
+    chunks = []
+    for c in range(k):
+        core = np.nonzero(own == c)[0]
+        if len(core) == 0:  # k-means left a centroid without views: no chunk
+            continue
+        extra = np.nonzero(member[:, c] & (own != c))[0]
+        names = tuple(frames[i].name for i in core) + tuple(frames[i].name for i in extra)
+        chunks.append(ChunkEntry(f"chunk-{len(chunks):03d}",
+                                 tuple(float(x) for x in centres[core].mean(axis=0)), names,
+                                 len(core)))
+    logger.info("%d mapping views in %d chunks of %d-%d views (%d with the overlap)",
+                len(frames), len(chunks), min(c.core_views for c in chunks),
+                max(c.core_views for c in chunks), sum(len(c.views) for c in chunks))
+    return ChunkPlan(tuple(chunks), config.to_dict(), dict(settings), tuple(preprocess))
+
+
+def _points_seen(points: PointCloud, frames: list[Frame], batch: int = 200_000) -> PointCloud:
+    """The points in front of and inside the image of at least one of ``frames``."""
+    seen = np.zeros(len(points.xyz), dtype=bool)
+    for lo in range(0, len(points.xyz), batch):
+        xyz = points.xyz[lo:lo + batch]  # [B, 3]
+        hit = np.zeros(len(xyz), dtype=bool)
+        for f in frames:
+            cam = f.camera
+            pc = xyz @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [B, 3]
+            z = pc[:, 2]
+            front = z > 1e-6
+            uv = pc[front, :2] / z[front, None] @ np.asarray(cam.K)[:2, :2].T + np.asarray(
+                cam.K)[:2, 2]
+            inside = ((uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
+                      & (uv[:, 1] < cam.height))
+            idx = np.nonzero(front)[0][inside]
+            hit[idx] = True
+        seen[lo:lo + batch] = hit
+    return PointCloud(points.xyz[seen], points.rgb[seen])
+
+
+def chunk_scene(scene: Scene, chunk: ChunkEntry) -> Scene:
+    """The scene of one chunk: its mapping views (no queries) and the dataset's points that
+    one of them sees (None without points)."""
+    by_name = {f.name: f for f in scene.split("train")}
+    missing = [n for n in chunk.views if n not in by_name]
+    if missing:
+        raise ValueError(f"{chunk.name}: the scene has no mapping views {missing[:5]}; the "
+                         "chunked map was planned from another scene (use --force)")
+    return views_scene(scene, [by_name[n] for n in chunk.views])
+
+
+def views_scene(scene: Scene, frames: list[Frame]) -> Scene:
+    """A scene of ``frames`` (mapping views of ``scene``) and the points one of them sees."""
+    points = None if scene.points is None else _points_seen(scene.points, frames)
+    return Scene(scene.root, frames, points, dict(scene.info))
+
+
+def _chunk_complete(chunk_dir: Path, stages: tuple[str, ...]) -> bool:
+    """Every one of ``stages`` (the enabled ones) is complete in the chunk's map.json."""
+    try:
+        records = read_map_json(chunk_dir)["stages"]
+    except ValueError:
+        return False
+    return all(records.get(s, {}).get("status") == STATUS_COMPLETE for s in stages)
+
+
+def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConfig,
+                 stages: tuple[str, ...], device: str, settings: Mapping[str, Any],
+                 progress: bool) -> str:
+    """One chunk's map (a Ray task's body, or one step of the sequential loop)."""
+    t0 = time.perf_counter()
+    build_map(chunk_scene(scene, chunk), map_dir / chunk.dir, config, stages=stages,
+              progress=progress, device=device, settings=settings)
+    logger.info("%s: %d views mapped in %.1f s", chunk.name, len(chunk.views),
+                time.perf_counter() - t0)
+    return chunk.name
+
+
+def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
+                  ) -> RoutingIndex:
+    """The routing index of a chunked map's built chunks (module docstring, step 3): the
+    photos are read one at a time from each chunk's memory-mapped ``photos.npz``."""
+    dbs = [load_photos(map_dir / c.dir / "photos.npz") for c in plan.chunks]
+
+    def photos():
+        for db in dbs:
+            for f in range(len(db)):
+                yield db.retrieval_descriptors(f).numpy()
+
+    total = sum(len(db) for db in dbs)
+    sample = vocabulary_sample(photos(), total)
+    vocabulary = train_vocabulary(sample, num_words, seed)
+    index = build_global_index(photos(), vocabulary)
+    chunk = np.concatenate([np.full(len(db), i, np.int64) for i, db in enumerate(dbs)])
+    photo = np.concatenate([np.arange(len(db), dtype=np.int64) for db in dbs])
+    longest = max(db.longest_edge for db in dbs)
+    scale = float(np.median(np.concatenate([_photo_matches(db) for db in dbs])))
+    return RoutingIndex(index, chunk, photo, longest, scale)
+
+
+def _photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
+    """How many mutual matches a mapping photo has with its best other photo (its
+    retrieval shortlist in its own chunk, as a query's is ranked), for up to ``sample``
+    photos evenly spread: the scale a query's routing matches are compared with. # [S]"""
+    from stdloc.localize.photos import PhotoConfig, match_counts
+
+    min_similarity = PhotoConfig().min_similarity
+    picks = np.unique(np.linspace(0, len(db) - 1, min(sample, len(db))).round().astype(int))
+    out = []
+    for f in picks:
+        desc = db.retrieval_descriptors(int(f))  # [R, D]
+        candidates, _ = db.index.search(desc.numpy(), shortlist + 1)
+        candidates = candidates[candidates != f][:shortlist]
+        out.append(match_counts(db, desc, candidates, min_similarity).max(initial=0))
+    return np.asarray(out, dtype=np.float64)
+
+
+def _scene_radius(map_dir: Path, plan: ChunkPlan) -> float:
+    """:func:`stdloc.geometry.scene_radius` of the core chunks' Gaussian means together
+    (every fourth Gaussian of each chunk)."""
+    means = [load_ply(map_dir / c.dir / "gaussians.ply").means.detach().numpy()[::4]
+             for c in plan.chunks]
+    return scene_radius(np.concatenate(means))
+
+
+def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig,
+                      chunks: ChunkConfig = ChunkConfig(), *,
+                      stages: tuple[str, ...] = STAGES, progress: bool = True,
+                      device: torch.device | str = "cpu", force: bool = False,
+                      settings: Mapping[str, Any] | None = None, engine: Any = None) -> Path:
+    """Build (or resume) a chunked map of ``scene`` (module docstring).
+
+    Args:
+        scene: posed frames and SfM points.
+        map_dir: the chunked map directory.
+        config: every chunk's mapping config; its ``photos`` stage must be enabled (the
+            routing index is built from the chunks' photos).
+        chunks: the split.
+        stages: the stages each chunk runs; the chunked map is complete (and routable) only
+            with all of them.
+        progress: show progress bars (chunks in sequence only).
+        device: where each chunk trains.
+        force: rebuild from scratch (the plan and every chunk).
+        settings: the mapping-settings table ``config`` came from (recorded with each chunk).
+        engine: a :class:`~stdloc.ray_engine.RayEngine` to build the chunks as parallel Ray
+            tasks (None: in sequence, in this process).
+
+    Returns:
+        ``map_dir`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        ValueError: the photos stage disabled, or ``map_dir`` holds an ordinary map or a
+            chunked map of another plan (unless ``force``).
+    """
+    if not config.photos.enabled:
+        raise ValueError("a chunked map needs the photos stage (its routing index is built "
+                         "from the chunks' photos); leave photos.enabled on")
+    map_dir = Path(map_dir)
+    if (map_dir / "map.json").is_file() and not force:
+        raise ValueError(f"{map_dir} holds an ordinary map; choose another folder for a "
+                         "chunked map, or --force to replace it")
+    preprocess = tuple(scene.info.get("preprocess", []) or ())
+    settings = dict(settings or {})
+    plan = plan_chunks(scene.split("train"), chunks, settings, preprocess)
+    plan = _resumable(map_dir, plan, force)
+    write_chunk_plan(map_dir, plan)
+    required = tuple(s for s in stages if s != "detector" or config.detector.enabled)
+    todo = [c for c in plan.chunks if not _chunk_complete(map_dir / c.dir, required)]
+    logger.info("%s: %d of %d chunks to build", map_dir, len(todo), len(plan.chunks))
+    job = functools.partial(_build_chunk, scene, map_dir=map_dir, config=config,
+                            stages=stages, device=str(device), settings=settings)
+    if engine is not None and todo:
+        engine.run_jobs([functools.partial(job, chunk=c, progress=False) for c in todo])
+    else:
+        for c in progress_bar(todo, desc="chunks", unit="chunk", disable=not progress):
+            job(chunk=c, progress=progress)
+    if tuple(stages) != STAGES:
+        logger.info("%s: chunks built up to %s; rerun with every stage to route queries",
+                    map_dir, stages[-1])
+        return map_dir
+    routing = build_routing(map_dir, plan, chunks.retrieval_words, chunks.seed)
+    save_routing(routing, map_dir / ROUTING_NPZ)
+    plan = ChunkPlan(plan.chunks, plan.config, plan.settings, plan.preprocess, STATUS_COMPLETE,
+                     _scene_radius(map_dir, plan))
+    write_chunk_plan(map_dir, plan)
+    logger.info("chunked map %s: %d chunks, %d photos routed", map_dir, len(plan.chunks),
+                len(routing.chunk))
+    return map_dir
+
+
+def _resumable(map_dir: Path, plan: ChunkPlan, force: bool) -> ChunkPlan:
+    """``plan``, after checking that ``map_dir`` holds no other plan (or clearing it with
+    ``force``)."""
+    if not (map_dir / CHUNKS_JSON).is_file():
+        return plan
+    if force:
+        (map_dir / CHUNKS_JSON).unlink()
+        (map_dir / ROUTING_NPZ).unlink(missing_ok=True)
+        shutil.rmtree(map_dir / CHUNKS_DIR, ignore_errors=True)
+        return plan
+    old = read_chunk_plan(map_dir, complete=False)
+    if not old.same_plan(plan):
+        raise ValueError(f"{map_dir / CHUNKS_JSON} holds another plan (other views, chunk "
+                         "settings or mapping settings); use --force to rebuild it")
+    return plan
+
+
+
+def chunk_config_from_setting(value: Any) -> ChunkConfig | None:
+    """The :class:`ChunkConfig` of a mapping-settings table's ``chunks`` key: absent, 0 or
+    False (None: one map), ``"auto"``, a number of chunks, or a table of ChunkConfig fields.
+
+    Raises:
+        ValueError: any other value, or a table key that is no field (naming them).
+    """
+    if value is None or value is False or value == 0:
+        return None
+    if value == "auto" or value is True:
+        return ChunkConfig()
+    if isinstance(value, int) and value >= 1:
+        return ChunkConfig(num_chunks=value)
+    if isinstance(value, Mapping):
+        check_keys(ChunkConfig, value, "chunks setting")
+        check_override_types(ChunkConfig(), {k: v for k, v in value.items()
+                                             if v is not None}, "chunks setting")
+        return ChunkConfig.from_dict(value)
+    raise ValueError(f"mapping setting 'chunks': expected \"auto\", a number of chunks >= 1 or "
+                     f"a table of ChunkConfig fields, got {value!r}")
+
+
+def build_from_settings(scene: Scene, map_dir: str | os.PathLike[str],
+                        settings: Mapping[str, Any], *, stages: tuple[str, ...] = STAGES,
+                        progress: bool = True, device: torch.device | str = "cpu",
+                        force: bool = False, engine: Any = None) -> Path:
+    """The map of a mapping-settings table: chunked (:func:`build_chunked_map`) when it has a
+    ``chunks`` setting, else one :func:`~stdloc.mapping.pipeline.build_map`."""
+    config = map_config_from_table(settings)
+    chunks = chunk_config_from_setting(settings.get("chunks"))
+    if chunks is None:
+        return build_map(scene, map_dir, config, stages=stages, progress=progress,
+                         device=device, force=force, settings=settings)
+    return build_chunked_map(scene, map_dir, config, chunks, stages=stages, progress=progress,
+                             device=device, force=force, settings=settings, engine=engine)

@@ -1,0 +1,267 @@
+"""Chunked maps (``stdloc map --chunks``): the plan, routing each room's queries to its chunk,
+accuracy per room, the same map on Ray as in sequence, resuming, and serving a chunked map."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stdloc.chunkmap import read_chunk_plan
+from stdloc.cli import main
+from stdloc.data import load_dataset
+from stdloc.data.synthetic import SyntheticConfig, generate
+from stdloc.data.synthetic.building import room_of
+from stdloc.geometry import pose_errors
+from stdloc.localize import ChunkedLocalizer, LocalizerConfig, RoutingConfig, open_localizer
+from stdloc.mapdir import MapFormatError
+from stdloc.mapping.chunks import (
+    ChunkConfig,
+    camera_centres,
+    chunk_config_from_setting,
+    plan_chunks,
+)
+
+#: Two rooms side by side, 50 mapping views and 8 queries each (and the door's walks).
+BUILDING = SyntheticConfig(seed=3, num_train=110, num_test=16, num_points=8000, rooms=(1, 2))
+#: A short schedule: every chunk trains 150 steps (about 15 s each on two cores).
+MAP_ARGS = ["--set", "steps=150", "--chunks", "2", "--threads", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def building(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return generate(tmp_path_factory.mktemp("building") / "data", BUILDING)
+
+
+@pytest.fixture(scope="module")
+def chunked_map(building: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("chunked") / "map"
+    assert main(["map", str(building), str(out), *MAP_ARGS]) == 0
+    return out
+
+
+def _room_of_chunks(plan, scene) -> list[int]:
+    """The room most of each chunk's core views stand in."""
+    by_name = {f.name: f for f in scene.split("train")}
+    rooms = []
+    for c in plan.chunks:
+        core = [by_name[n] for n in c.views[:c.core_views]]
+        rooms.append(int(np.bincount(room_of(BUILDING, camera_centres(core)[:, :2])).argmax()))
+    return rooms
+
+
+def test_the_plan_splits_by_room_with_the_doors_in_both(building: Path) -> None:
+    scene = load_dataset(building)
+    frames = scene.split("train")
+    plan = plan_chunks(frames, ChunkConfig(num_chunks=2), {})
+    assert plan_chunks(frames, ChunkConfig(num_chunks=2), {}) == plan  # deterministic
+    assert _room_of_chunks(plan, scene) == [0, 1]  # ordered by x: the left room first
+    views = [set(c.views) for c in plan.chunks]
+    assert views[0] | views[1] == {f.name for f in frames}
+    shared = views[0] & views[1]
+    assert 0 < len(shared) < 0.3 * len(frames), len(shared)  # an overlap, not a copy
+    centres = {f.name: c for f, c in zip(frames, camera_centres(frames), strict=True)}
+    # the shared views stand near the wall between the rooms (x = 0), within a metre
+    assert max(abs(centres[n][0]) for n in shared) < 1.0
+    # auto: one chunk per views_per_chunk views
+    assert len(plan_chunks(frames, ChunkConfig(views_per_chunk=40), {}).chunks) == 3
+    assert len(plan_chunks(frames, ChunkConfig(), {}).chunks) == 1
+
+
+def test_chunk_settings_are_checked() -> None:
+    assert chunk_config_from_setting(None) is None
+    assert chunk_config_from_setting("auto") == ChunkConfig()
+    assert chunk_config_from_setting(3) == ChunkConfig(num_chunks=3)
+    assert chunk_config_from_setting({"views_per_chunk": 100}).views_per_chunk == 100
+    with pytest.raises(ValueError, match="overlap"):
+        chunk_config_from_setting({"overlap": -1.0})
+    with pytest.raises(ValueError, match="unknown chunks setting keys"):
+        chunk_config_from_setting({"size": 3})
+    with pytest.raises(ValueError, match="'chunks'"):
+        chunk_config_from_setting("many")
+
+
+def test_each_room_is_routed_to_its_chunk_and_localized_there(chunked_map: Path,
+                                                               building: Path) -> None:
+    scene = load_dataset(building)
+    loc = open_localizer(chunked_map)
+    assert isinstance(loc, ChunkedLocalizer) and loc.num_chunks == 2
+    assert loc.loaded_chunks == []  # chunks load when first routed to
+    room_chunk = _room_of_chunks(loc.plan, scene)
+    queries = scene.split("test")
+    errors = []
+    for frame in queries:
+        room = int(room_of(BUILDING, camera_centres([frame])[:, :2])[0])
+        if room not in room_chunk:  # a query in the doorway
+            continue
+        result = loc.localize(frame.image_path, frame.camera)
+        assert result.chunk == loc.plan.chunks[room_chunk.index(room)].name, frame.name
+        assert result.timing_ms["routing"] > 0
+        errors.append(pose_errors(result.w2c, frame.camera.w2c)[1] if result.success
+                      else np.inf)
+    assert len(errors) >= 14
+    assert np.median(errors) < 0.01, errors  # scene units (m)
+    assert np.mean(np.isfinite(errors)) >= 0.9, errors
+    assert loc.num_gaussians == sum(json.loads((chunked_map / c.dir / "map.json").read_text())
+                                    ["stages"]["gaussians"]["num_gaussians"]
+                                    for c in loc.plan.chunks)
+
+
+def test_tracking_takes_the_chunk_nearest_the_prior(chunked_map: Path, building: Path) -> None:
+    from stdloc.geometry import perturb_pose
+
+    scene = load_dataset(building)
+    loc = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(max_chunks=1)))
+    frame = scene.split("test")[0]
+    prior = perturb_pose(frame.camera.w2c, 0.03, 2.0, np.random.default_rng(0))
+    result = loc.localize(frame.image_path, frame.camera, prior_w2c=prior)
+    assert result.success and result.mode == "tracking"
+    centre = camera_centres([frame])[0]
+    nearest = int(np.argmin(np.linalg.norm(loc.plan.centers - centre, axis=1)))
+    assert result.chunk == loc.plan.chunks[nearest].name
+    assert pose_errors(result.w2c, frame.camera.w2c)[1] < 0.01
+
+
+def test_memory_holds_at_most_max_loaded_chunks(chunked_map: Path, building: Path) -> None:
+    loc = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(max_loaded=1)))
+    for i in (0, 1, 0):
+        loc.chunk(i)
+        assert loc.loaded_chunks == [loc.plan.chunks[i].name]
+
+
+def _digests(map_dir: Path) -> dict[str, str]:
+    return {str(p.relative_to(map_dir)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(map_dir.rglob("gaussians.ply"))}
+
+
+def test_ray_builds_the_same_chunks_as_the_sequential_run(chunked_map: Path, building: Path,
+                                                          tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert main(["map", str(building), str(out), *MAP_ARGS, "--ray", "--ray-cpus", "2"]) == 0
+    assert read_chunk_plan(out).chunks == read_chunk_plan(chunked_map).chunks
+    ray_digests = _digests(out)
+    assert len(ray_digests) == 2 and ray_digests == _digests(chunked_map)
+
+
+def test_an_interrupted_build_resumes_and_another_plan_is_refused(
+        chunked_map: Path, building: Path, tmp_path: Path,
+        caplog: pytest.LogCaptureFixture) -> None:
+    out = tmp_path / "map"
+    shutil.copytree(chunked_map, out)
+    plan = json.loads((out / "chunks.json").read_text())
+    plan["status"] = "building"  # as a build stopped while mapping chunk-001
+    (out / "chunks.json").write_text(json.dumps(plan))
+    shutil.rmtree(out / "chunks" / "chunk-001")
+    (out / "routing.npz").unlink()
+    with pytest.raises(MapFormatError, match="not complete"):
+        open_localizer(out)
+    assert main(["map", str(building), str(out), *MAP_ARGS]) == 0
+    assert _digests(out) == _digests(chunked_map)  # chunk-000 reused, chunk-001 rebuilt
+    assert isinstance(open_localizer(out), ChunkedLocalizer)
+    assert main(["map", str(building), str(out), "--set", "steps=150", "--chunks", "3",
+                 "--no-progress"]) == 2
+    assert "holds another plan" in caplog.text and "--force" in caplog.text
+    with pytest.raises(MapFormatError, match="chunked map"):
+        from stdloc.mapdir import read_map_json
+
+        read_map_json(out)
+
+
+def test_a_chunked_map_through_the_service(chunked_map: Path, building: Path) -> None:
+    pytest.importorskip("fastapi")
+    from fastapi.testclient import TestClient
+
+    from stdloc.service.app import create_app
+
+    frame = load_dataset(building).split("test")[3]
+    cam = frame.camera
+    app = create_app({"building": open_localizer(chunked_map)})
+    with TestClient(app) as http:
+        info = http.get("/v1/maps").json()["maps"][0]
+        r = http.post("/v1/maps/building/localize",
+                      data={"intrinsics": json.dumps({"fx": cam.fx, "fy": cam.fy, "cx": cam.cx,
+                                                      "cy": cam.cy})},
+                      files={"image": ("q.png", Path(frame.image_path).read_bytes())})
+    assert info["tracking"] and info["num_gaussians"] > 0
+    out = r.json()
+    assert r.status_code == 200 and out["success"], r.text
+    assert out["chunk"].startswith("chunk-")
+    assert pose_errors(np.asarray(out["w2c"]), frame.camera.w2c)[1] < 0.01
+
+
+def test_bench_takes_a_chunked_map_as_one_map(chunked_map: Path, building: Path,
+                                              tmp_path: Path) -> None:
+    recipe = tmp_path / "chunked.toml"
+    recipe.write_text(f"""[bench]
+name = "chunked"
+threads = 2
+
+[[scenes]]
+name = "building"
+path = "{building}"
+map_dir = "{chunked_map}"
+max_queries = 6
+
+[[methods]]
+name = "stdloc"
+""")
+    out = tmp_path / "bench"
+    assert main(["bench", str(recipe), "--output", str(out), "--no-progress"]) == 0
+    (row,) = json.loads((out / "summary.json").read_text())["rows"]
+    assert row["num_queries"] == 6 and row["success_rate"] == 1.0, row
+    assert row["map_mb"] > 0 and row["mapping_s"] > 0
+
+
+def test_routing_reads_a_shortlist_of_photos_whatever_the_chunks(
+        chunked_map: Path, building: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Routing ranks at most ``shortlist`` photos of all chunks (counted reads, not time)."""
+    from stdloc.localize.query import as_image
+    from stdloc.photodb import PhotoDatabase
+
+    reads = []
+    original = PhotoDatabase.retrieval_descriptors
+    monkeypatch.setattr(PhotoDatabase, "retrieval_descriptors",
+                        lambda self, f: reads.append(f) or original(self, f))
+    frame = load_dataset(building).split("test")[0]
+    for shortlist in (3, 8):
+        reads.clear()
+        loc = open_localizer(chunked_map, LocalizerConfig(
+            routing=RoutingConfig(shortlist=shortlist)))
+        loc.route(as_image(frame.image_path), frame.camera)
+        assert len(reads) == shortlist
+        assert loc.loaded_chunks == []  # routing loads no chunk's Gaussians
+
+
+def test_junk_fails_at_the_routing_gate_without_loading_a_chunk(chunked_map: Path,
+                                                                building: Path) -> None:
+    frame = load_dataset(building).split("test")[0]
+    cam = frame.camera
+    noise = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3), np.uint8)
+    # the synthetic rooms' textures are noise-like: uniform noise keeps 0.16-0.32 of the
+    # photos' typical matches there (0.00-0.01 on real scenes), so the gate is raised here
+    strict = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
+        min_match_ratio=0.5)))
+    assert strict.routing.match_scale > 50
+    result = strict.localize(noise, cam)
+    assert not result.success and result.reason.startswith("routing:"), result.reason
+    assert result.chunk is None and strict.loaded_chunks == []
+    assert strict.localize(frame.image_path, cam).success  # a real query passes the gate
+    off = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
+        min_match_ratio=0.0)))
+    assert off.localize(noise, cam).chunk is not None  # without the gate: tried in a chunk
+
+
+def test_the_viewer_shows_every_chunk(chunked_map: Path) -> None:
+    from stdloc.viewer import map_content
+
+    loc = open_localizer(chunked_map)
+    gaussians, landmarks, meta = map_content(chunked_map)
+    assert len(gaussians) == loc.num_gaussians and len(landmarks) == loc.num_landmarks
+    assert meta["scene"]["root"]  # the first chunk's map.json: the dataset to draw
+    few, _, _ = map_content(chunked_map, max_splats=1000)
+    assert len(few) == 1000  # the most opaque 500 of each chunk
