@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         by_name.update({r["name"]: r for r in rows})
     r_rows = [by_name[q.name] for q in queries]
 
-    errors = {"chunked": stage_errors(c_rows, "dense"), "room": stage_errors(r_rows, "dense"),
+    errors = {"chunked": stage_errors(c_rows, "dense"), "one-room": stage_errors(r_rows, "dense"),
               "sift-pnp": stage_errors(s_rows, "sparse")}
     chunk_of = [r.get("chunk") for r in c_rows]
     rooms = []
@@ -111,11 +111,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         rooms.append({
             "room": "all" if room is None else room, "num_queries": int(keep.sum()),
             **{m: _summary(e) for m, e in sub.items()},
-            "chunked_vs_room": paired_comparison(sub["chunked"], sub["room"]),
+            "chunked_vs_room": paired_comparison(sub["chunked"], sub["one-room"]),
             "chunked_vs_sift": paired_comparison(sub["chunked"], sub["sift-pnp"]),
             "chunks": sorted({c for c, k in zip(chunk_of, keep, strict=True) if k and c})})
     ms = {m: float(np.median([r["ms_total"] for r in rows]))
-          for m, rows in (("chunked", c_rows), ("room", r_rows), ("sift-pnp", s_rows))}
+          for m, rows in (("chunked", c_rows), ("one-room", r_rows), ("sift-pnp", s_rows))}
     return {"config": config.to_dict(), "settings": settings, "times": times,
             "ms_per_query": ms, "rooms": rooms}
 
@@ -135,7 +135,7 @@ def print_table(result: dict[str, Any]) -> None:
     print("room | n | chunked | one-room map | sift-pnp | chunked vs room (t wins/losses, "
           "ratio CI) | chunked vs sift | chunks")
     for r in result["rooms"]:
-        print(f"{r['room']} | {r['num_queries']} | {_fmt(r['chunked'])} | {_fmt(r['room'])} | "
+        print(f"{r['room']} | {r['num_queries']} | {_fmt(r['chunked'])} | {_fmt(r['one-room'])} | "
               f"{_fmt(r['sift-pnp'])} | {_ci(r['chunked_vs_room'])} | "
               f"{_ci(r['chunked_vs_sift'])} | {', '.join(r['chunks'])}")
     print("mapping s:", {k: round(v) for k, v in result["times"].items()},

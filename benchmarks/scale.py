@@ -16,9 +16,11 @@ windows are then one per chunk (closed when the chunk's photos stage is complete
 table gives the slowest chunk, the largest chunk's peak and the whole process's peak RSS.
 
 A second child loads the map (``open_localizer``: its RSS after loading) and localizes
-three real queries and one uniform-noise image of the same size, each after a warm-up query,
-with the kernel's peak-RSS counter reset before each (``/proc/self/clear_refs``): per-query ms
-and the peak RSS above the RSS before the query.
+``--real-queries`` real queries (default 3, spread over the test split) and one
+uniform-noise image of the same size, each after a warm-up query, with the kernel's peak-RSS
+counter reset before each (``/proc/self/clear_refs``): per-query ms (the table's real figure
+is the median of the localized ones) and the peak RSS above the RSS before the query.
+``--queries-only`` reruns that child on the maps already built.
 
     python benchmarks/scale.py --work outputs/scale --json outputs/scale.json
     python benchmarks/scale.py --views 200 --pythonpath OLD_CHECKOUT/src   # an older tree
@@ -109,7 +111,7 @@ def reset_peak():
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
 
-map_dir, data = sys.argv[1:3]
+map_dir, data, num_real = sys.argv[1], sys.argv[2], int(sys.argv[3])
 from stdloc.data import load_dataset
 from stdloc.localize import open_localizer
 base = status("VmRSS")
@@ -120,14 +122,16 @@ loc.localize(queries[0].image_path, queries[0].camera)  # warm-up
 rows = []
 noise = np.random.default_rng(0).integers(0, 256, (queries[0].camera.height,
                                                    queries[0].camera.width, 3), dtype=np.uint8)
-for name, image, cam in [("real", q.image_path, q.camera) for q in queries[1:4]] + [
+step = max(1, (len(queries) - 1) // num_real)  # spread over the rooms of a building
+real = queries[1::step][:num_real]
+for name, image, cam in [("real", q.image_path, q.camera) for q in real] + [
         ("noise", noise, queries[0].camera)]:
     before = status("VmRSS")
     reset_peak()
     t0 = time.perf_counter()
     result = loc.localize(image, cam)
     ms = 1e3 * (time.perf_counter() - t0)
-    rows.append({"kind": name, "ms": ms, "success": result.success,
+    rows.append({"kind": name, "ms": ms, "success": result.success, "chunk": result.chunk,
                  "extra_peak_rss": status("VmHWM") - before})
 print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": rows,
                   "rss_after_queries": status("VmRSS")}))
@@ -181,23 +185,30 @@ def _drop_photos(map_dir: Path) -> None:
 
 def run_one(work: Path, num_views: int, pythonpath: str | None,
             photos_only: bool = False, rooms: tuple[int, int] = (1, 1),
-            chunks: list[str] | None = None) -> dict[str, Any]:
+            chunks: list[str] | None = None, num_real: int = 3,
+            queries_only: bool = False) -> dict[str, Any]:
     """Generate, map and query the room (or building) of ``num_views`` views; the
     measurements (``photos_only``: rebuild only the photos stage of the map already there;
-    ``chunks``: ``stdloc map``'s chunk flags, e.g. ``["--chunks", "auto"]``)."""
+    ``chunks``: ``stdloc map``'s chunk flags, e.g. ``["--chunks", "auto"]``; ``num_real``:
+    real queries, spread over the test split; ``queries_only``: the map already there, the
+    mapping row from ``previous``)."""
     data = _dataset(work, num_views, rooms)
     map_dir = work / (f"map_{data.name}" + ("_chunked" if chunks else ""))
-    if photos_only:
-        _drop_photos(map_dir)
+    if queries_only:
+        mapping = json.loads((map_dir / "mapping_row.json").read_text())
     else:
-        shutil.rmtree(map_dir, ignore_errors=True)
-    mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or [])],
-                     pythonpath)
+        if photos_only:
+            _drop_photos(map_dir)
+        else:
+            shutil.rmtree(map_dir, ignore_errors=True)
+        mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or [])],
+                         pythonpath)
     row: dict[str, Any] = {"views": num_views, "chunked": bool(chunks), "mapping": mapping}
     if "error" in mapping or mapping.get("code"):
         return row
+    (map_dir / "mapping_row.json").write_text(json.dumps(mapping))
     row["files"] = _files(map_dir)
-    row["query"] = _child(QUERY_CHILD, [str(map_dir), str(data)], pythonpath)
+    row["query"] = _child(QUERY_CHILD, [str(map_dir), str(data), str(num_real)], pythonpath)
     return row
 
 
@@ -206,8 +217,8 @@ def _mb(n: float | None) -> str:
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    head = ("views", "stage s (peak RSS MB, of it anonymous)", "map s", "files MB", "loaded RSS MB",
-            "real ms", "noise ms", "noise +peak MB")
+    head = ("views", "stage s (peak RSS MB, of it anonymous)", "map s", "files MB",
+            "loaded RSS MB", "real ms (median of the localized)", "noise ms", "noise +peak MB")
     print(" | ".join(head))
     for r in rows:
         m = r["mapping"]
@@ -230,11 +241,13 @@ def print_table(rows: list[dict[str, Any]]) -> None:
             print(f"{r['views']} | {stages} | {m['wall_s']:.0f} | {files} | query failed: "
                   f"{q['error']}")
             continue
-        real = sorted(x["ms"] for x in q["queries"] if x["kind"] == "real")
+        real = [x for x in q["queries"] if x["kind"] == "real"]
+        ok = sorted(x["ms"] for x in real if x["success"]) or [float("nan")]
         noise = next(x for x in q["queries"] if x["kind"] == "noise")
         print(f"{r['views']} | {stages} | {m['wall_s']:.0f} | {files} | "
-              f"{_mb(q['rss_after_load'])} | {real[len(real) // 2]:.0f} | {noise['ms']:.0f} | "
-              f"{_mb(noise['extra_peak_rss'])}")
+              f"{_mb(q['rss_after_load'])} ({_mb(q.get('rss_after_queries'))} after) | "
+              f"{ok[len(ok) // 2]:.0f} ({sum(x['success'] for x in real)} of {len(real)} "
+              f"localized) | {noise['ms']:.0f} | {_mb(noise['extra_peak_rss'])}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -249,6 +262,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="map a chunked map (stdloc map --chunks)")
     p.add_argument("--chunk-views", type=int, default=None,
                    help="views per chunk of --chunks auto")
+    p.add_argument("--real-queries", type=int, default=3,
+                   help="real queries localized (spread over the test split)")
+    p.add_argument("--queries-only", action="store_true",
+                   help="only the query child, on the maps already under --work")
     p.add_argument("--photos-only", action="store_true",
                    help="rebuild only the photos stage of the maps already under --work")
     p.add_argument("--pythonpath", default=None,
@@ -265,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.views:
         logging.info("views %d", n)
         rows.append(run_one(args.work, n, args.pythonpath, args.photos_only,
-                            tuple(args.rooms), chunks))
+                            tuple(args.rooms), chunks, args.real_queries, args.queries_only))
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=2))

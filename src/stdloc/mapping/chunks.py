@@ -211,24 +211,29 @@ def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConf
 
 def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
                   ) -> RoutingIndex:
-    """The routing index of a chunked map's built chunks (module docstring, step 3): the
-    photos are read one at a time from each chunk's memory-mapped ``photos.npz``."""
-    dbs = [load_photos(map_dir / c.dir / "photos.npz") for c in plan.chunks]
+    """The routing index of a chunked map's built chunks (module docstring, step 3): one
+    chunk's memory-mapped ``photos.npz`` open at a time, its photos read one by one."""
+
+    def chunks():
+        for c in plan.chunks:
+            yield load_photos(map_dir / c.dir / "photos.npz")  # closed when the next opens
 
     def photos():
-        for db in dbs:
+        for db in chunks():
             for f in range(len(db)):
                 yield db.retrieval_descriptors(f).numpy()
 
-    total = sum(len(db) for db in dbs)
-    sample = vocabulary_sample(photos(), total)
+    sizes, longest, matches = [], 0, []
+    for db in chunks():
+        sizes.append(len(db))
+        longest = max(longest, db.longest_edge)
+        matches.append(_photo_matches(db))
+    sample = vocabulary_sample(photos(), sum(sizes))
     vocabulary = train_vocabulary(sample, num_words, seed)
     index = build_global_index(photos(), vocabulary)
-    chunk = np.concatenate([np.full(len(db), i, np.int64) for i, db in enumerate(dbs)])
-    photo = np.concatenate([np.arange(len(db), dtype=np.int64) for db in dbs])
-    longest = max(db.longest_edge for db in dbs)
-    scale = float(np.median(np.concatenate([_photo_matches(db) for db in dbs])))
-    return RoutingIndex(index, chunk, photo, longest, scale)
+    chunk = np.concatenate([np.full(n, i, np.int64) for i, n in enumerate(sizes)])
+    photo = np.concatenate([np.arange(n, dtype=np.int64) for n in sizes])
+    return RoutingIndex(index, chunk, photo, longest, float(np.median(np.concatenate(matches))))
 
 
 def _photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
