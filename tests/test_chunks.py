@@ -265,3 +265,17 @@ def test_the_viewer_shows_every_chunk(chunked_map: Path) -> None:
     assert meta["scene"]["root"]  # the first chunk's map.json: the dataset to draw
     few, _, _ = map_content(chunked_map, max_splats=1000)
     assert len(few) == 1000  # the most opaque 500 of each chunk
+
+
+def test_concurrent_queries_give_the_sequential_poses(chunked_map: Path, building: Path) -> None:
+    """A service localizes on several threads: the chunk caches are shared safely."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    frames = load_dataset(building).split("test")[::4]
+    loc = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(max_loaded=1)))
+    with ThreadPoolExecutor(2) as pool:
+        together = list(pool.map(lambda f: loc.localize(f.image_path, f.camera), frames))
+    alone = [loc.localize(f.image_path, f.camera) for f in frames]
+    for a, b in zip(together, alone, strict=True):
+        assert a.success == b.success and a.chunk == b.chunk
+        assert a.w2c is None or np.allclose(a.w2c, b.w2c, atol=1e-6)

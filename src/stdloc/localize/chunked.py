@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import threading
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -94,6 +95,8 @@ class ChunkedLocalizer:
         self.preprocess = tuple(p for p in plan.preprocess if p in QUERY_PREPROCESSING)
         self._loaded: OrderedDict[int, Localizer] = OrderedDict()
         self._photo_dbs: dict[int, PhotoDatabase] = {}
+        #: guards the two caches: a service localizes on several threads at once
+        self._lock = threading.Lock()
         first = read_map_json(self.map_dir / plan.chunks[0].dir)
         #: the chunks' working resolution (all are built with the same settings)
         self.map_longest_edge = first["stages"]["gaussians"]["config"].get("longest_edge")
@@ -163,18 +166,20 @@ class ChunkedLocalizer:
         return [self.plan.chunks[i].name for i in self._loaded]
 
     def chunk(self, i: int) -> Localizer:
-        """Chunk ``i``'s localizer (loaded now if it is not in memory)."""
-        if i in self._loaded:
-            self._loaded.move_to_end(i)
-            return self._loaded[i]
-        entry = self.plan.chunks[i]
-        localizer = Localizer.from_map(self.map_dir / entry.dir, self.config,
-                                       device=self.device, extractor=self.extractor)
-        self._loaded[i] = localizer
-        while len(self._loaded) > self.config.routing.max_loaded:
-            dropped, _ = self._loaded.popitem(last=False)
-            logger.debug("chunk %s dropped from memory", self.plan.chunks[dropped].name)
-        return localizer
+        """Chunk ``i``'s localizer (loaded now if it is not in memory). A chunk dropped from
+        the cache stays alive for the queries still using it."""
+        with self._lock:
+            if i in self._loaded:
+                self._loaded.move_to_end(i)
+                return self._loaded[i]
+            entry = self.plan.chunks[i]
+            localizer = Localizer.from_map(self.map_dir / entry.dir, self.config,
+                                           device=self.device, extractor=self.extractor)
+            self._loaded[i] = localizer
+            while len(self._loaded) > self.config.routing.max_loaded:
+                dropped, _ = self._loaded.popitem(last=False)
+                logger.debug("chunk %s dropped from memory", self.plan.chunks[dropped].name)
+            return localizer
 
     def localizer_for(self, result: LocalizationResult) -> Localizer:
         """The chunk localizer that made ``result`` (the first chunk without a name)."""
@@ -208,10 +213,11 @@ class ChunkedLocalizer:
 
     def _photos(self, i: int) -> PhotoDatabase:
         """Chunk ``i``'s photos (memory-mapped; opened once)."""
-        if i not in self._photo_dbs:
-            self._photo_dbs[i] = load_photos(self.map_dir / self.plan.chunks[i].dir
-                                             / PHOTOS_NPZ)
-        return self._photo_dbs[i]
+        with self._lock:
+            if i not in self._photo_dbs:
+                self._photo_dbs[i] = load_photos(self.map_dir / self.plan.chunks[i].dir
+                                                 / PHOTOS_NPZ)
+            return self._photo_dbs[i]
 
     def _ranked(self, scores: np.ndarray) -> np.ndarray:
         """The chunks to try by score (module docstring, step 2). # [k']"""

@@ -59,7 +59,8 @@ from stdloc.progress import progress_bar
 from stdloc.retrieval import build_global_index, train_vocabulary, vocabulary_sample
 
 __all__ = ["ChunkConfig", "build_chunked_map", "build_from_settings", "build_routing",
-           "chunk_config_from_setting", "chunk_scene", "plan_chunks", "views_scene"]
+           "chunk_config_from_setting", "chunk_scene", "photo_matches", "plan_chunks",
+           "views_scene"]
 
 logger = logging.getLogger(__name__)
 
@@ -227,7 +228,7 @@ def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
     for db in chunks():
         sizes.append(len(db))
         longest = max(longest, db.longest_edge)
-        matches.append(_photo_matches(db))
+        matches.append(photo_matches(db))
     sample = vocabulary_sample(photos(), sum(sizes))
     vocabulary = train_vocabulary(sample, num_words, seed)
     index = build_global_index(photos(), vocabulary)
@@ -236,7 +237,7 @@ def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
     return RoutingIndex(index, chunk, photo, longest, float(np.median(np.concatenate(matches))))
 
 
-def _photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
+def photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
     """How many mutual matches a mapping photo has with its best other photo (its
     retrieval shortlist in its own chunk, as a query's is ranked), for up to ``sample``
     photos evenly spread: the scale a query's routing matches are compared with. # [S]"""
