@@ -51,6 +51,7 @@ from stdloc.localize.query import (
     as_image,
     check_camera,
     checked_prior,
+    preprocess_query,
 )
 from stdloc.localize.result import LocalizationResult
 from stdloc.localize.timing import TIMING_KEYS
@@ -232,11 +233,6 @@ class ChunkedLocalizer:
         dist = np.linalg.norm(self.plan.centers - centre, axis=1)
         return np.argsort(dist, kind="stable")[:self.config.routing.max_chunks]
 
-    def _preprocess(self, img: torch.Tensor) -> torch.Tensor:
-        for name in self.preprocess:
-            img = QUERY_PREPROCESSING[name](img)
-        return img
-
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
                  should_stop: StopCheck | None = None) -> LocalizationResult:
@@ -253,7 +249,7 @@ class ChunkedLocalizer:
             prior_w2c = checked_prior(prior_w2c, camera)
             order = self._by_prior(prior_w2c)
         else:
-            order, scores = self.route(self._preprocess(raw), camera)
+            order, scores = self.route(preprocess_query(raw, self.preprocess), camera)
             need = self.config.routing.min_match_ratio * self.routing.match_scale
             if scores.max(initial=0.0) < need:
                 return self._unrouted(scores, need, t0)

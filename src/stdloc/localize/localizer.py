@@ -68,6 +68,7 @@ from stdloc.localize.query import (
     check_camera,
     checked_prior,
     load_image,
+    preprocess_query,
 )
 from stdloc.localize.result import (
     LocalizationResult,
@@ -273,9 +274,7 @@ class Localizer:
 
     def _preprocess(self, img: torch.Tensor) -> torch.Tensor:
         """The map's image preprocessing applied to a query. # [H, W, 3] -> # [H, W, 3]"""
-        for name in self.preprocess:
-            img = QUERY_PREPROCESSING[name](img)
-        return img
+        return preprocess_query(img, self.preprocess)
 
     def _verify(self, desc: torch.Tensor, image: torch.Tensor, camera: Camera,
                 w2c: np.ndarray, textured: torch.Tensor | None) -> Verification:

@@ -16,6 +16,7 @@ from stdloc.cameras import Camera
 from stdloc.imageio import read_rgb
 
 __all__ = ["QUERY_PREPROCESSING", "LocalizationInputError", "as_image", "checked_prior",
+           "preprocess_query",
            "load_image"]
 
 
@@ -82,3 +83,11 @@ def _clahe(image: torch.Tensor) -> torch.Tensor:
 #: Preprocessing a map records (``map.json`` ``scene.preprocess``) that queries get too
 #: (masks are a mapping-only input).
 QUERY_PREPROCESSING = {"clahe": _clahe}
+
+
+def preprocess_query(image: torch.Tensor, names: tuple[str, ...]) -> torch.Tensor:
+    """``image`` # [H, W, 3] through the map's query preprocessing ``names`` (in order,
+    :data:`QUERY_PREPROCESSING`). # [H, W, 3]"""
+    for name in names:
+        image = QUERY_PREPROCESSING[name](image)
+    return image
