@@ -23,7 +23,7 @@ from stdloc.data.synthetic.trajectories import synthetic_cameras
 from stdloc.geometry import look_at
 
 BUILDING = SyntheticConfig(seed=1, width=80, height=60, num_train=40, num_test=6,
-                           num_points=800, rooms=(2, 2))
+                           num_points=200, rooms=(2, 2))
 
 
 def _digest(root: Path) -> str:
@@ -38,11 +38,15 @@ def test_building_files_are_deterministic_and_its_rooms_differ(tmp_path: Path) -
     a = generate(tmp_path / "a", BUILDING)
     assert main(["synth", str(tmp_path / "b"), "--rooms", "2x2", "--seed", "1", "--width",
                  "80", "--height", "60", "--num-train", "40", "--num-test", "6",
-                 "--num-points", "800"]) == 0
+                 "--num-points", "200"]) == 0
     assert _digest(a) == _digest(tmp_path / "b")
     scene = load_synthetic(a)
     assert scene.info["synthetic"]["config"]["rooms"] == [2, 2]
     assert len(scene.split("train")) == 40 and len(scene.split("test")) == 6
+    # num_points is per room: every room is sampled about as densely as the single room
+    assert len(scene.points) == BUILDING.total_points == 4 * 200
+    per_room = np.bincount(room_of(BUILDING, scene.points.xyz[:, :2]), minlength=4)
+    assert per_room.min() > 0.5 * BUILDING.num_points, per_room
     other = generate(tmp_path / "c", SyntheticConfig(**{**BUILDING.to_dict(), "seed": 2}))
     assert _digest(other) != _digest(a)
 

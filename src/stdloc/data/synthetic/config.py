@@ -31,7 +31,9 @@ class SyntheticConfig:
         box_size_range: range of a box's footprint side lengths (m).
         box_height_range: range of box heights (m); keep the top below the camera heights.
         max_cell_size: faces are split into texture cells of at most this side (m).
-        num_points: number of surface points in the COLMAP model (visible in a train view).
+        num_points: number of surface points per room in the COLMAP model (visible in a
+            train view); a building's model holds :attr:`total_points`, so each room of it is
+            as densely sampled as the single room.
         min_clearance: every camera centre keeps at least this distance to every surface (m).
         query_lighting_change: strength in ``[0, 1]`` of a deterministic global lighting change
             (darker, warmer) applied to query images; ``0`` (or ``False``) turns it off.
@@ -86,6 +88,11 @@ class SyntheticConfig:
     def num_rooms(self) -> int:
         """Rooms of the building (1: the single room)."""
         return self.rooms[0] * self.rooms[1]
+
+    @property
+    def total_points(self) -> int:
+        """Surface points in the COLMAP model: ``num_points`` per room."""
+        return self.num_points * self.num_rooms
 
     @property
     def focal(self) -> float:

@@ -79,8 +79,8 @@ def _write_dataset(tmp: Path, final: Path, config: SyntheticConfig) -> None:
         Image.fromarray(np.round(rgb * 255.0).astype(np.uint8)).save(img_path, compress_level=3)
         np.save(depth_path, depth.astype(np.float32))
         frames.append(Frame(name, final / "images" / name, cam, split, final / _depth_rel(name)))
-    logger.info("sampling %d surface points", config.num_points)
-    points = room.sample_points(config.num_points, train, rng)
+    logger.info("sampling %d surface points", config.total_points)
+    points = room.sample_points(config.total_points, train, rng)
     write_colmap(tmp / "sparse" / "0", frames, points)
     for split in ("train", "test"):
         names = [f.name for f in frames if f.split == split]

@@ -9,7 +9,7 @@ import numpy as np
 
 from stdloc.cameras import Camera
 from stdloc.data.frames import PointCloud
-from stdloc.data.synthetic.building import building_extent, room_centres, wall_boxes
+from stdloc.data.synthetic.building import building_extent, room_centres, room_of, wall_boxes
 from stdloc.data.synthetic.config import SyntheticConfig
 from stdloc.data.synthetic.textures import (
     TEXTURE_IMAGES,
@@ -367,21 +367,11 @@ class SyntheticRoom:
         return rgb, depth.reshape(H, W)
 
     def _boxes_in_view(self, camera: Camera) -> np.ndarray:
-        """Indices of the boxes that may meet the camera's view frustum: a box whose eight
-        corners all lie behind the camera or outside one side of the image is left out (no
-        ray through a pixel reaches it, so the render is the same). # [B'] int64"""
+        """Indices of the boxes that may meet the camera's view frustum (:func:`_in_frustum`:
+        no ray through a pixel reaches the others, so the render is the same). # [B'] int64"""
         if len(self.boxes) == 0:
             return np.zeros(0, dtype=np.int64)
-        corner = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])
-        pts = np.where(corner[None].astype(bool), self.boxes[:, 1:2], self.boxes[:, :1])
-        cam = pts @ camera.R.T + camera.t  # [B, 8, 3] camera frame
-        x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
-        outside = ((z <= 0).all(1)
-                   | (x * camera.fx < -camera.cx * z).all(1)
-                   | (x * camera.fx > (camera.width - camera.cx) * z).all(1)
-                   | (y * camera.fy < -camera.cy * z).all(1)
-                   | (y * camera.fy > (camera.height - camera.cy) * z).all(1))
-        return np.nonzero(~outside)[0]
+        return np.nonzero(_in_frustum(self.boxes, camera))[0]
 
     def sample_points(self, num: int, cameras: list[Camera],
                       rng: np.random.Generator) -> PointCloud:
@@ -421,26 +411,76 @@ class SyntheticRoom:
         return PointCloud(xyz, rgb.astype(np.float64))
 
     def _seen(self, points: np.ndarray, cameras: list[Camera]) -> np.ndarray:
-        """Whether each point [N, 3] is in the frustum of, and unoccluded from, some camera."""
+        """Whether each point [N, 3] is in the frustum of, and unoccluded from, some camera.
+
+        A building's points are taken room by room (:func:`room_of`), each room's with only
+        the cameras whose frustum meets the room, nearest first: the answer does not depend
+        on the order, and the nearest cameras see most points, so few are tested often."""
+        if self.config.num_rooms == 1 or not cameras:
+            return self._seen_by(points, cameras)
+        seen = np.zeros(len(points), dtype=bool)
+        rooms = room_of(self.config, points[:, :2])
+        half = np.append(np.asarray(self.config.room_size[:2]) / 2 + 0.01, 0.0)
+        mids = np.pad(room_centres(self.config), ((0, 0), (0, 1)))  # [R, 3] floor centres
+        boxes = np.stack([mids - half + [0, 0, self.lo[2] - 0.01],
+                          mids + half + [0, 0, self.hi[2] + 0.01]], axis=1)  # [R, 2, 3]
+        meets = np.stack([_in_frustum(boxes, c) for c in cameras])  # [V, R]
+        centres = np.array([c.center for c in cameras])  # [V, 3]
+        for r in np.unique(rooms):
+            idx = np.flatnonzero(rooms == r)
+            dist = np.linalg.norm(centres - boxes[r].mean(0), axis=1)
+            near = [i for i in np.argsort(dist, kind="stable") if meets[i, r]]
+            seen[idx] = self._seen_by(points[idx], [cameras[i] for i in near])
+        return seen
+
+    def _seen_by(self, points: np.ndarray, cameras: list[Camera]) -> np.ndarray:
+        """:meth:`_seen` by testing the cameras in turn: each camera tests only the points not
+        yet seen, the occlusion only for those in its frustum and only against the boxes
+        that meet the frustum (the segment from the camera to a point in its frustum lies in
+        the frustum). # [N] bool"""
         seen = np.zeros(len(points), dtype=bool)
         for cam in cameras:
             idx = np.flatnonzero(~seen)
             if len(idx) == 0:
                 break
-            p = points[idx]
-            uv, z = project_points(p, cam.K, cam.w2c)
+            uv, z = project_points(points[idx], cam.K, cam.w2c)
             ok = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (
                 uv[:, 1] < cam.height)
-            seg = cam.center - p  # segment p -> camera, parameter in (0, 1)
+            idx = idx[ok]
+            boxes = self._boxes_in_view(cam) if len(idx) else ()
+            centre = cam.center
+            if len(boxes):  # nearest boxes first: they hide the most
+                mid = self.boxes[boxes].mean(1)
+                boxes = boxes[np.argsort(np.linalg.norm(mid - centre, axis=1))]
             with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / seg
-                for lo, hi in self.boxes:
+                for b in boxes:
+                    p = points[idx]
+                    inv = 1.0 / (centre - p)  # segment p -> camera, parameter in (0, 1)
+                    lo, hi = self.boxes[b]
                     t1, t2 = (lo - p) * inv, (hi - p) * inv
                     t_near = np.minimum(t1, t2).max(1)
                     t_far = np.maximum(t1, t2).min(1)
-                    ok &= ~((t_near < t_far) & (t_far > 0) & (t_near < 1))
-            seen[idx[ok]] = True
+                    idx = idx[~((t_near < t_far) & (t_far > 0) & (t_near < 1))]
+                    if len(idx) == 0:
+                        break
+            seen[idx] = True
         return seen
+
+
+def _in_frustum(boxes: np.ndarray, camera: Camera) -> np.ndarray:
+    """Whether each box # [B, 2, 3] (min, max corners) may meet the camera's view frustum: a
+    box whose eight corners all lie behind the camera or outside one side of the image does
+    not. # [B] bool"""
+    corner = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)])
+    pts = np.where(corner[None].astype(bool), boxes[:, 1:2], boxes[:, :1])  # [B, 8, 3]
+    cam = pts @ camera.R.T + camera.t  # [B, 8, 3] camera frame
+    x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
+    outside = ((z <= 0).all(1)
+               | (x * camera.fx < -camera.cx * z).all(1)
+               | (x * camera.fx > (camera.width - camera.cx) * z).all(1)
+               | (y * camera.fy < -camera.cy * z).all(1)
+               | (y * camera.fy > (camera.height - camera.cy) * z).all(1))
+    return ~outside
 
 
 def _apply_lighting(rgb: np.ndarray, strength: float) -> np.ndarray:

@@ -128,4 +128,4 @@ def room_point_cloud(config: SyntheticConfig = SyntheticConfig()) -> PointCloud:
     rng = np.random.default_rng(config.seed)
     room = SyntheticRoom._from_rng(config, rng)
     train, _ = _trajectories(config, room, rng)
-    return room.sample_points(config.num_points, train, rng)
+    return room.sample_points(config.total_points, train, rng)
