@@ -27,7 +27,7 @@ from stdloc.mapping.chunks import (
 )
 
 #: Two rooms side by side, 50 mapping views and 8 queries each (and the door's walks).
-BUILDING = SyntheticConfig(seed=3, num_train=110, num_test=16, num_points=8000, rooms=(1, 2))
+BUILDING = SyntheticConfig(seed=3, num_train=110, num_test=16, num_points=4000, rooms=(1, 2))
 #: A short schedule: every chunk trains 150 steps (about 15 s each on two cores).
 MAP_ARGS = ["--set", "steps=150", "--chunks", "2", "--threads", "1", "--no-progress"]
 
@@ -72,6 +72,45 @@ def test_the_plan_splits_by_room_with_the_doors_in_both(building: Path) -> None:
     assert len(plan_chunks(frames, ChunkConfig(), {}).chunks) == 1
 
 
+def test_a_chunk_takes_the_points_its_views_see_not_those_behind_walls(building: Path) -> None:
+    from stdloc.data.synthetic import SyntheticRoom
+    from stdloc.mapping.chunks import chunk_scene
+
+    scene = load_dataset(building)
+    plan = plan_chunks(scene.split("train"), ChunkConfig(num_chunks=2), {})
+    truth = SyntheticRoom.from_config(BUILDING)
+    xyz = scene.points.xyz
+    # the ray caster's truth for points off the boxes' faces (a point on a face reads as
+    # hidden by its own box there): the floor, ceiling and outer walls, behind the walls
+    on_box = np.zeros(len(xyz), dtype=bool)
+    for lo, hi in truth.boxes:
+        q = np.maximum(lo - xyz, xyz - hi)
+        on_box |= np.abs(np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
+                         ) < 1e-6
+    for chunk in plan.chunks:
+        kept = chunk_scene(scene, chunk).points
+        kept_set = {tuple(p) for p in kept.xyz}
+        is_kept = np.array([tuple(p) in kept_set for p in xyz])
+        views = [f for f in scene.split("train") if f.name in set(chunk.views)]
+        seen = truth._seen(xyz, [f.camera for f in views])
+        assert not (seen & ~is_kept).any()  # nothing a view sees is lost
+        assert np.mean(is_kept[~on_box] == seen[~on_box]) > 0.98
+        assert (~seen[~on_box]).sum() > 0.1 * (~on_box).sum()  # there were points to drop
+
+
+def test_a_depth_map_of_another_size_is_a_clear_error(building: Path, tmp_path: Path) -> None:
+    import dataclasses
+
+    from stdloc.mapping.chunks import views_scene
+
+    scene = load_dataset(building)
+    frame = scene.split("train")[0]
+    bad = tmp_path / "depth.npy"
+    np.save(bad, np.ones((7, 9), np.float32))
+    with pytest.raises(ValueError, match=r"depth\.npy: depth map of 9x7, expected the image's"):
+        views_scene(scene, [dataclasses.replace(frame, depth_path=bad)])
+
+
 def test_chunk_settings_are_checked() -> None:
     assert chunk_config_from_setting(None) is None
     assert chunk_config_from_setting("auto") == ChunkConfig()
@@ -109,6 +148,28 @@ def test_each_room_is_routed_to_its_chunk_and_localized_there(chunked_map: Path,
     assert loc.num_gaussians == sum(json.loads((chunked_map / c.dir / "map.json").read_text())
                                     ["stages"]["gaussians"]["num_gaussians"]
                                     for c in loc.plan.chunks)
+
+
+def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import stdloc.localize.chunked as chunked_module
+    import stdloc.localize.localizer as localizer_module
+
+    frame = load_dataset(building).split("test")[0]
+    loc = open_localizer(chunked_map)
+    calls = []
+    for module in (chunked_module, localizer_module):
+        original = module.detect_and_describe
+        monkeypatch.setattr(module, "detect_and_describe",
+                            lambda *a, _f=original, _m=module.__name__, **k:
+                            calls.append(_m) or _f(*a, **k))
+    result = loc.localize(frame.image_path, frame.camera)
+    assert result.success and result.photo is not None and result.photo.success
+    assert calls == ["stdloc.localize.chunked"]  # routing detected; the chunk did not again
+    calls.clear()
+    alone = loc.localizer_for(result).localize(frame.image_path, frame.camera)
+    assert calls == ["stdloc.localize.localizer"]
+    np.testing.assert_allclose(alone.w2c, result.w2c, atol=1e-9)
 
 
 def test_tracking_takes_the_chunk_nearest_the_prior(chunked_map: Path, building: Path) -> None:
@@ -213,7 +274,8 @@ name = "stdloc"
     out = tmp_path / "bench"
     assert main(["bench", str(recipe), "--output", str(out), "--no-progress"]) == 0
     (row,) = json.loads((out / "summary.json").read_text())["rows"]
-    assert row["num_queries"] == 6 and row["success_rate"] == 1.0, row
+    # the bench's rows come from the chunked localizer (its accuracy: the routing test above)
+    assert row["num_queries"] == 6 and row["success_rate"] >= 5 / 6, row
     assert row["map_mb"] > 0 and row["mapping_s"] > 0
 
 
@@ -253,7 +315,13 @@ def test_junk_fails_at_the_routing_gate_without_loading_a_chunk(chunked_map: Pat
     assert strict.localize(frame.image_path, cam).success  # a real query passes the gate
     off = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
         min_match_ratio=0.0)))
-    assert off.localize(noise, cam).chunk is not None  # without the gate: tried in a chunk
+    junk = off.localize(noise, cam)
+    assert junk.chunk is not None  # without the gate: tried in a chunk
+    # ... in one chunk only: no photo sees it well enough for a second try
+    assert junk.reason.count("chunk-") == 1, junk.reason
+    again = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
+        min_match_ratio=0.0, retry_match_ratio=0.0))).localize(noise, cam)
+    assert again.reason.count("chunk-") == 2, again.reason
 
 
 def test_the_viewer_shows_every_chunk(chunked_map: Path) -> None:

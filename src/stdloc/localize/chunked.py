@@ -16,7 +16,9 @@ with the number of chunks. For one query:
    cost.
 2. **Localization** in the best chunk, then in the next ones (at most
    :attr:`RoutingConfig.max_chunks`, and only those scoring at least
-   :attr:`RoutingConfig.min_score_ratio` of the best), until a chunk verifies a pose. The
+   :attr:`RoutingConfig.min_score_ratio` of the best and
+   :attr:`RoutingConfig.retry_match_ratio` of the typical count), until a chunk verifies a
+   pose. The
    result names its chunk (:attr:`LocalizationResult.chunk`); on failure it is the first
    chunk's, with every tried chunk in its reason.
 
@@ -40,7 +42,7 @@ import torch
 from stdloc.cameras import Camera
 from stdloc.chunkmap import ROUTING_NPZ, ChunkPlan, is_chunked_map, load_routing, read_chunk_plan
 from stdloc.features import DenseExtractor, create_extractor
-from stdloc.features.keypoints import detect_and_describe
+from stdloc.features.keypoints import SparseFeatures, detect_and_describe
 from stdloc.localize.cancel import StopCheck
 from stdloc.localize.config import LocalizerConfig
 from stdloc.localize.localizer import Localizer
@@ -132,11 +134,13 @@ class ChunkedLocalizer:
 
     @property
     def dense_enabled(self) -> bool:
-        return self.config.dense is not None and self.config.dense.iterations > 0
+        """The dense stage runs (:attr:`LocalizerConfig.dense_enabled`)."""
+        return self.config.dense_enabled
 
     @property
     def can_track(self) -> bool:
-        return self.photos_enabled or self.dense_enabled
+        """Tracking mode is available (:meth:`LocalizerConfig.can_track`)."""
+        return self.config.can_track(self.photos_enabled)
 
     @property
     def num_chunks(self) -> int:
@@ -194,9 +198,11 @@ class ChunkedLocalizer:
 
     # -- routing -------------------------------------------------------------------------------
 
-    def route(self, image: torch.Tensor, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """The chunks to try for ``image`` # [H, W, 3] (preprocessed), best first, and every
-        chunk's score (module docstring, step 1). # [k'], [K]"""
+    def route(self, image: torch.Tensor, camera: Camera
+              ) -> tuple[np.ndarray, np.ndarray, SparseFeatures]:
+        """The chunks to try for ``image`` # [H, W, 3] (preprocessed), best first, every
+        chunk's score (module docstring, step 1) # [k'], [K], and the query's keypoints at
+        the photos' resolution, which the chunks' photo refinement reuses."""
         pcfg = self.config.photos or PhotoConfig()
         cam = camera.with_longest_edge(self.routing.longest_edge or max(camera.width,
                                                                         camera.height))
@@ -210,7 +216,7 @@ class ChunkedLocalizer:
             counts = match_counts(self._photos(int(c)), query.descriptors, photos,
                                   pcfg.min_similarity)
             scores[c] = counts.max()
-        return self._ranked(scores), scores
+        return self._ranked(scores), scores, query
 
     def _photos(self, i: int) -> PhotoDatabase:
         """Chunk ``i``'s photos (memory-mapped; opened once)."""
@@ -224,8 +230,9 @@ class ChunkedLocalizer:
         """The chunks to try by score (module docstring, step 2). # [k']"""
         rcfg = self.config.routing
         order = np.argsort(-scores, kind="stable")[:rcfg.max_chunks]
-        best = scores[order[0]]
-        return order[(scores[order] >= rcfg.min_score_ratio * best) | (order == order[0])]
+        later = ((scores[order] >= rcfg.min_score_ratio * scores[order[0]])
+                 & (scores[order] >= rcfg.retry_match_ratio * self.routing.match_scale))
+        return order[later | (order == order[0])]
 
     def _by_prior(self, prior: np.ndarray) -> np.ndarray:
         """The chunks nearest a tracking prior's camera centre, nearest first. # [k']"""
@@ -247,9 +254,9 @@ class ChunkedLocalizer:
                     "tracking mode (prior_w2c) needs the dense stage or the photo refinement; "
                     "both are disabled in LocalizerConfig")
             prior_w2c = checked_prior(prior_w2c, camera)
-            order = self._by_prior(prior_w2c)
+            order, query = self._by_prior(prior_w2c), None
         else:
-            order, scores = self.route(preprocess_query(raw, self.preprocess), camera)
+            order, scores, query = self.route(preprocess_query(raw, self.preprocess), camera)
             need = self.config.routing.min_match_ratio * self.routing.match_scale
             if scores.max(initial=0.0) < need:
                 return self._unrouted(scores, need, t0)
@@ -258,8 +265,11 @@ class ChunkedLocalizer:
         reasons = []
         for c in order:
             name = self.plan.chunks[int(c)].name
-            result = self.chunk(int(c)).localize(raw, camera, prior_w2c,
-                                                 should_stop=should_stop)
+            chunk = self.chunk(int(c))
+            same = chunk.photos is not None and chunk.photos.longest_edge == (
+                self.routing.longest_edge or max(camera.width, camera.height))
+            result = chunk.localize(raw, camera, prior_w2c, should_stop=should_stop,
+                                    photo_query=query if same else None)
             result = self._named(result, name, routing_ms, t0)
             if result.success:
                 return result

@@ -40,6 +40,13 @@ class RoutingConfig:
             textures are noise-like, real queries 0.53-0.67 and noise 0.16-0.32, so 0.1
             stops noise on real scenes only and never came near a real query
             (docs/tuning.md).
+        retry_match_ratio: a later chunk is tried only if its score also reaches this share
+            of ``match_scale``. A query that failed in its best chunk is tried again only where
+            a photo sees it well: on the maps measured real queries' best chunks kept
+            0.44-0.97 of the scale and their overlapping second chunks up to 0.92, while
+            uniform noise and other scenes' photos kept at most 0.32, so a junk image that
+            passes the gate (a synthetic room's noise-like textures) costs one chunk, not
+            ``max_chunks``.
     """
 
     shortlist: int = 20
@@ -47,13 +54,16 @@ class RoutingConfig:
     min_score_ratio: float = 0.5
     max_loaded: int = 3
     min_match_ratio: float = 0.1
+    retry_match_ratio: float = 0.4
 
     def __post_init__(self) -> None:
         check_values(self, {"shortlist": (self.shortlist >= 1, ">= 1"),
                             "max_chunks": (self.max_chunks >= 1, ">= 1"),
                             "min_score_ratio": (0 <= self.min_score_ratio <= 1, "in [0, 1]"),
                             "max_loaded": (self.max_loaded >= 1, ">= 1"),
-                            "min_match_ratio": (0 <= self.min_match_ratio <= 1, "in [0, 1]")})
+                            "min_match_ratio": (0 <= self.min_match_ratio <= 1, "in [0, 1]"),
+                            "retry_match_ratio": (0 <= self.retry_match_ratio <= 1,
+                                                  "in [0, 1]")})
 
 
 def photo_config_from_option(value: bool | Mapping[str, Any] | None) -> PhotoConfig | None:
@@ -178,3 +188,13 @@ class LocalizerConfig:
             raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "
                              f"{self.tracking_iterations}")
 
+
+    @property
+    def dense_enabled(self) -> bool:
+        """The dense stage runs (at least one iteration configured)."""
+        return self.dense is not None and self.dense.iterations > 0
+
+    def can_track(self, photos: bool) -> bool:
+        """Tracking mode (a pose prior) is available: the photo refinement (``photos``: it
+        runs on this map) or the dense stage can refine a prior."""
+        return photos or self.dense_enabled

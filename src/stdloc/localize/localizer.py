@@ -53,7 +53,7 @@ from stdloc.cameras import Camera
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, create_extractor
-from stdloc.features.keypoints import detect_and_describe
+from stdloc.features.keypoints import SparseFeatures, detect_and_describe
 from stdloc.gaussians import FeatureGaussians, encode_features
 from stdloc.geometry import look_at, scene_radius
 from stdloc.landmarks import Landmarks, load_landmarks
@@ -159,14 +159,14 @@ class Localizer:
 
     @property
     def dense_enabled(self) -> bool:
-        """The dense stage runs (at least one iteration configured)."""
-        return self.config.dense is not None and self.config.dense.iterations > 0
+        """The dense stage runs (:attr:`LocalizerConfig.dense_enabled`)."""
+        return self.config.dense_enabled
 
     @property
     def can_track(self) -> bool:
         """Tracking mode (a pose prior) is available: the photo refinement or the dense
         stage can refine a prior."""
-        return self.photos_enabled or self.dense_enabled
+        return self.config.can_track(self.photos_enabled)
 
     @property
     def num_gaussians(self) -> int:
@@ -343,29 +343,32 @@ class Localizer:
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
 
-    def _refine_with_photos(self, img: torch.Tensor, camera: Camera, w2c: np.ndarray | None,
-                            timing: dict[str, float]) -> PhotoResult | None:
+    def _refine_with_photos(self, q: QueryState, w2c: np.ndarray | None) -> PhotoResult | None:
         """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors);
         None when the map has no photos or the config disables it. Adds its time to
-        ``timing``."""
+        ``q.timing``."""
         pcfg = self.config.photos
         if pcfg is None or self.photos is None or not self.photos_enabled:
             return None
         if w2c is None and not pcfg.descriptor_retrieval:
             return None
         t0 = time.perf_counter()
-        cam = photo_camera(camera, self.photos)
-        query = detect_and_describe(self.extractor, resize_image(img, cam.width, cam.height),
-                                    pcfg.max_keypoints, pcfg.nms_radius)
-        photo = refine_with_photos(self.photos, query, cam, w2c, pcfg, self.camera_extent)
-        timing["photo_refinement"] = 1e3 * (time.perf_counter() - t0)
+        cam = photo_camera(q.camera, self.photos)
+        if q.photo_query is None:
+            q.photo_query = detect_and_describe(
+                self.extractor, resize_image(q.img, cam.width, cam.height), pcfg.max_keypoints,
+                pcfg.nms_radius)
+        photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
+                                   self.camera_extent)
+        q.timing["photo_refinement"] = 1e3 * (time.perf_counter() - t0)
         if not photo.success:
             logger.debug("photo refinement: %s", photo.reason)
         return photo
 
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
-                 should_stop: StopCheck | None = None) -> LocalizationResult:
+                 should_stop: StopCheck | None = None,
+                 photo_query: SparseFeatures | None = None) -> LocalizationResult:
         """Estimate the pose of one query image (module docstring).
 
         Args:
@@ -375,6 +378,10 @@ class Localizer:
                 photo refinement or the dense stage starts there. # [4, 4]
             should_stop: asked between stages whether to give up (a service's timeout,
                 :mod:`stdloc.localize.cancel`).
+            photo_query: the preprocessed query's keypoints at the photos' resolution
+                (:func:`~stdloc.localize.photos.photo_camera`), detected with
+                ``config.photos``' ``max_keypoints`` and ``nms_radius``, when the caller has
+                them already (a chunked map's routing); detected here otherwise.
 
         Raises:
             LocalizationInputError: the image is not RGB or its size differs from the
@@ -394,6 +401,7 @@ class Localizer:
                        else "the map has no photos"))
             prior_w2c = checked_prior(prior_w2c, camera)
         q = self._features(img, camera, prior_w2c, should_stop, t_start)
+        q.photo_query = photo_query
         start = q.prior if q.tracking else self._initial_pose(q)
         if start is None and (q.photo is None or not q.photo.success):
             assert q.sparse is not None
@@ -401,7 +409,7 @@ class Localizer:
             return q.result(False, f"sparse stage: {q.sparse.pose.reason}{why}", None)
         if start is not None:
             check_stop(should_stop, "the photo refinement")
-            q.photo = self._refine_with_photos(img, camera, start, q.timing)
+            q.photo = self._refine_with_photos(q, start)
             if self.dense_enabled and (not photo_succeeded(q.photo) or self.config.dense_always):
                 self._run_dense(q, start)
         return self._verified(q, start)
@@ -435,7 +443,7 @@ class Localizer:
         if q.sparse.success:
             return q.sparse.pose.w2c
         check_stop(q.should_stop, "the photo refinement")
-        q.photo = self._refine_with_photos(q.img, q.camera, None, q.timing)
+        q.photo = self._refine_with_photos(q, None)
         return None
 
     def _run_dense(self, q: QueryState, start: np.ndarray) -> None:

@@ -49,7 +49,7 @@ from stdloc.cameras import Camera
 from stdloc.configs import ConfigDict, check_values
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import triangulate_observations
-from stdloc.localize.matching import mutual_nearest_neighbours
+from stdloc.localize.matching import batched_mutual_nearest_neighbours, mutual_nearest_neighbours
 from stdloc.localize.pnp import (
     PoseEstimate,
     RansacConfig,
@@ -200,17 +200,28 @@ def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
 
 
 def match_counts(db: PhotoDatabase, descriptors: torch.Tensor, photos: np.ndarray,
-                 min_similarity: float) -> np.ndarray:
+                 min_similarity: float, batch: int = 32) -> np.ndarray:
     """The mutual nearest neighbours of the query's strongest descriptors # [N, D] (strongest
     first) and each of ``photos``' # [k], the first :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS`
     of both, with similarity above ``min_similarity``: how surely a photo sees the query.
-    # [k] int64"""
+    Scored ``batch`` photos at a time in one batched product. # [k] int64"""
     q = descriptors[:RETRIEVAL_KEYPOINTS]  # [R, D]
     counts = np.zeros(len(photos), dtype=np.int64)
-    for i, f in enumerate(photos):
-        desc = db.retrieval_descriptors(int(f))
-        if len(desc) and len(q):
-            counts[i] = len(mutual_nearest_neighbours(q @ desc.T, min_similarity)[0])
+    if len(q) == 0:
+        return counts
+    for lo in range(0, len(photos), batch):
+        descs = [db.retrieval_descriptors(int(f)) for f in photos[lo:lo + batch]]
+        width = max(len(d) for d in descs)
+        if width == 0:
+            continue
+        stack = torch.zeros((len(descs), width, q.shape[1]), dtype=q.dtype)  # [b, R', D]
+        for i, d in enumerate(descs):
+            stack[i, :len(d)] = d
+        scores = torch.matmul(q, stack.transpose(1, 2))  # [b, R, R']
+        for i, d in enumerate(descs):
+            scores[i, :, len(d):] = -torch.inf  # padding never matches
+        found, _, _ = batched_mutual_nearest_neighbours(scores, min_similarity)
+        counts[lo:lo + len(descs)] = torch.bincount(found, minlength=len(descs)).numpy()
     return counts
 
 

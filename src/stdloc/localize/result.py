@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
+from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import rotmat_to_quat
 from stdloc.localize.cancel import StopCheck
 from stdloc.localize.dense import DenseResult
@@ -127,6 +128,9 @@ class QueryState:
     sparse: SparseResult | None = None
     dense: DenseResult | None = None
     photo: PhotoResult | None = None
+    #: the query's keypoints at the photos' resolution (detected by the photo refinement, or
+    #: given by a chunked map's routing, which detected them already)
+    photo_query: SparseFeatures | None = None
 
     @property
     def tracking(self) -> bool:

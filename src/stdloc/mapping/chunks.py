@@ -151,25 +151,54 @@ def plan_chunks(frames: list[Frame], config: ChunkConfig, settings: Mapping[str,
     return ChunkPlan(tuple(chunks), config.to_dict(), dict(settings), tuple(preprocess))
 
 
-def _points_seen(points: PointCloud, frames: list[Frame], batch: int = 200_000) -> PointCloud:
-    """The points in front of and inside the image of at least one of ``frames``."""
-    seen = np.zeros(len(points.xyz), dtype=bool)
-    for lo in range(0, len(points.xyz), batch):
-        xyz = points.xyz[lo:lo + batch]  # [B, 3]
-        hit = np.zeros(len(xyz), dtype=bool)
-        for f in frames:
-            cam = f.camera
-            pc = xyz @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [B, 3]
-            z = pc[:, 2]
-            front = z > 1e-6
-            uv = pc[front, :2] / z[front, None] @ np.asarray(cam.K)[:2, :2].T + np.asarray(
-                cam.K)[:2, 2]
-            inside = ((uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-                      & (uv[:, 1] < cam.height))
-            idx = np.nonzero(front)[0][inside]
-            hit[idx] = True
-        seen[lo:lo + batch] = hit
-    return PointCloud(points.xyz[seen], points.rgb[seen])
+#: A point is hidden from a view with a depth map when it lies more than this share beyond the
+#: largest depth of its 3x3 pixel neighbourhood.
+DEPTH_TOLERANCE = 0.05
+
+
+def _depth_limit(frame: Frame) -> np.ndarray | None:
+    """The farthest camera z a point may have at each pixel and still be seen by ``frame``:
+    its depth map's 3x3 maximum, widened by :data:`DEPTH_TOLERANCE`, with ``inf`` where the
+    depth is missing (0 or not finite). None without a depth map. # [H, W] float32"""
+    if frame.depth_path is None:
+        return None
+    depth = np.load(frame.depth_path).astype(np.float32)
+    if depth.shape != (frame.camera.height, frame.camera.width):
+        raise ValueError(f"{frame.depth_path}: depth map of {depth.shape[1]}x{depth.shape[0]}, "
+                         f"expected the image's {frame.camera.width}x{frame.camera.height}")
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf)
+    padded = np.pad(depth, 1, mode="edge")
+    h, w = depth.shape
+    local = np.max([padded[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=0)
+    return local * (1.0 + DEPTH_TOLERANCE)
+
+
+def _points_seen(points: PointCloud, frames: list[Frame]) -> PointCloud:
+    """The points at least one of ``frames`` sees: in front of the camera, inside its image
+    and, for a frame with a depth map, not behind the surface its depth map shows there.
+
+    Without the depth test a chunk would take every point its views' frusta reach through the
+    walls, which in a building is most of the building. Each frame tests only the points no
+    earlier frame has seen."""
+    xyz = points.xyz  # [N, 3]
+    seen = np.zeros(len(xyz), dtype=bool)
+    for f in frames:
+        idx = np.flatnonzero(~seen)
+        cam = f.camera
+        pc = xyz[idx] @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [M, 3]
+        z = pc[:, 2]
+        front = z > 1e-6
+        idx, pc, z = idx[front], pc[front], z[front]
+        K = np.asarray(cam.K)
+        u = np.floor(pc[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+        v = np.floor(pc[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        idx, u, v, z = idx[inside], u[inside], v[inside], z[inside]
+        limit = _depth_limit(f)
+        if limit is not None:
+            idx = idx[z <= limit[v, u]]
+        seen[idx] = True
+    return PointCloud(xyz[seen], points.rgb[seen])
 
 
 def chunk_scene(scene: Scene, chunk: ChunkEntry) -> Scene:
