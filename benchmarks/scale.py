@@ -16,10 +16,12 @@ windows are then one per chunk (closed when the chunk's photos stage is complete
 table gives the slowest chunk, the largest chunk's peak and the whole process's peak RSS.
 
 A second child loads the map (``open_localizer``: its RSS after loading) and localizes
-``--real-queries`` real queries (default 3, spread over the test split) and one
-uniform-noise image of the same size, each after a warm-up query, with the kernel's peak-RSS
-counter reset before each (``/proc/self/clear_refs``): per-query ms (the table's real figure
-is the median of the localized ones) and the peak RSS above the RSS before the query.
+``--real-queries`` real queries (default 10, spread over the test split), each twice in a
+row (first use, when a chunked map may load the query's chunk, then "again" with it in
+memory), and one uniform-noise image of the same size, after a warm-up query, with the
+kernel's peak-RSS counter reset before each (``/proc/self/clear_refs``): per-query ms (the
+table's real figures are the medians of the localized ones) and the peak RSS above the RSS
+before the query.
 ``--queries-only`` reruns that child on the maps already built.
 
     python benchmarks/scale.py --work outputs/scale --json outputs/scale.json
@@ -124,15 +126,16 @@ noise = np.random.default_rng(0).integers(0, 256, (queries[0].camera.height,
                                                    queries[0].camera.width, 3), dtype=np.uint8)
 step = max(1, (len(queries) - 1) // num_real)  # spread over the rooms of a building
 real = queries[1::step][:num_real]
-for name, image, cam in [("real", q.image_path, q.camera) for q in real] + [
-        ("noise", noise, queries[0].camera)]:
+# each real query twice in a row: first use (its chunk may load), then in memory ("again")
+for name, image, cam in [(k, q.image_path, q.camera) for q in real for k in ("real", "again")
+                         ] + [("noise", noise, queries[0].camera)]:
     before = status("VmRSS")
     reset_peak()
     t0 = time.perf_counter()
     result = loc.localize(image, cam)
     ms = 1e3 * (time.perf_counter() - t0)
     rows.append({"kind": name, "ms": ms, "success": result.success, "chunk": result.chunk,
-                 "extra_peak_rss": status("VmHWM") - before})
+                 "reason": result.reason[:200], "extra_peak_rss": status("VmHWM") - before})
 print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": rows,
                   "rss_after_queries": status("VmRSS")}))
 """
@@ -185,7 +188,7 @@ def _drop_photos(map_dir: Path) -> None:
 
 def run_one(work: Path, num_views: int, pythonpath: str | None,
             photos_only: bool = False, rooms: tuple[int, int] = (1, 1),
-            chunks: list[str] | None = None, num_real: int = 3,
+            chunks: list[str] | None = None, num_real: int = 10,
             queries_only: bool = False) -> dict[str, Any]:
     """Generate, map and query the room (or building) of ``num_views`` views; the
     measurements (``photos_only``: rebuild only the photos stage of the map already there;
@@ -218,7 +221,8 @@ def _mb(n: float | None) -> str:
 
 def print_table(rows: list[dict[str, Any]]) -> None:
     head = ("views", "stage s (peak RSS MB, of it anonymous)", "map s", "files MB",
-            "loaded RSS MB", "real ms (median of the localized)", "noise ms", "noise +peak MB")
+            "loaded RSS MB", "real ms, first use (median of the localized)",
+            "real ms, again", "noise ms", "noise +peak MB")
     print(" | ".join(head))
     for r in rows:
         m = r["mapping"]
@@ -242,12 +246,18 @@ def print_table(rows: list[dict[str, Any]]) -> None:
                   f"{q['error']}")
             continue
         real = [x for x in q["queries"] if x["kind"] == "real"]
-        ok = sorted(x["ms"] for x in real if x["success"]) or [float("nan")]
         noise = next(x for x in q["queries"] if x["kind"] == "noise")
         print(f"{r['views']} | {stages} | {m['wall_s']:.0f} | {files} | "
               f"{_mb(q['rss_after_load'])} ({_mb(q.get('rss_after_queries'))} after) | "
-              f"{ok[len(ok) // 2]:.0f} ({sum(x['success'] for x in real)} of {len(real)} "
-              f"localized) | {noise['ms']:.0f} | {_mb(noise['extra_peak_rss'])}")
+              f"{_median_ok(q, 'real'):.0f} ({sum(x['success'] for x in real)} of {len(real)} "
+              f"localized) | {_median_ok(q, 'again'):.0f} | {noise['ms']:.0f} | "
+              f"{_mb(noise['extra_peak_rss'])}")
+
+
+def _median_ok(q: dict[str, Any], kind: str) -> float:
+    """The median ms of the localized queries of ``kind`` (nan if none)."""
+    ok = sorted(x["ms"] for x in q["queries"] if x["kind"] == kind and x["success"])
+    return ok[len(ok) // 2] if ok else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="map a chunked map (stdloc map --chunks)")
     p.add_argument("--chunk-views", type=int, default=None,
                    help="views per chunk of --chunks auto")
-    p.add_argument("--real-queries", type=int, default=3,
+    p.add_argument("--real-queries", type=int, default=10,
                    help="real queries localized (spread over the test split)")
     p.add_argument("--queries-only", action="store_true",
                    help="only the query child, on the maps already under --work")
