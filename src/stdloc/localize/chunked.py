@@ -18,9 +18,10 @@ with the number of chunks. For one query:
    :attr:`RoutingConfig.max_chunks`, and only those scoring at least
    :attr:`RoutingConfig.min_score_ratio` of the best and
    :attr:`RoutingConfig.retry_match_ratio` of the typical count), until a chunk verifies a
-   pose. The
-   result names its chunk (:attr:`LocalizationResult.chunk`); on failure it is the first
-   chunk's, with every tried chunk in its reason.
+   pose. The routing's keypoints at the photos' resolution are handed to the chunk's photo
+   refinement, which does not detect them again. The result names its chunk
+   (:attr:`LocalizationResult.chunk`); on failure it is the first chunk's, with every tried
+   chunk in its reason.
 
 :func:`open_localizer` opens either kind of map; ``stdloc localize``, ``evaluate``, ``serve``
 and ``bench`` go through it.
