@@ -16,8 +16,7 @@ from stdloc.cameras import Camera
 from stdloc.imageio import read_rgb
 
 __all__ = ["QUERY_PREPROCESSING", "LocalizationInputError", "as_image", "checked_prior",
-           "preprocess_query",
-           "load_image"]
+           "load_image", "preprocess_query"]
 
 
 class LocalizationInputError(ValueError):
