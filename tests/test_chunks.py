@@ -154,6 +154,7 @@ def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Pat
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     import stdloc.localize.chunked as chunked_module
     import stdloc.localize.localizer as localizer_module
+    from stdloc.localize.query import as_image
 
     frame = load_dataset(building).split("test")[0]
     loc = open_localizer(chunked_map)
@@ -166,10 +167,42 @@ def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Pat
     result = loc.localize(frame.image_path, frame.camera)
     assert result.success and result.photo is not None and result.photo.success
     assert calls == ["stdloc.localize.chunked"]  # routing detected; the chunk did not again
+    routing = loc.route(as_image(frame.image_path), frame.camera)
     calls.clear()
-    alone = loc.localizer_for(result).localize(frame.image_path, frame.camera)
+    best = int(routing.order[0])
+    alone = loc.chunk(best).localize(frame.image_path, frame.camera,
+                                     routed_photos=routing.photos[best])
     assert calls == ["stdloc.localize.localizer"]
     np.testing.assert_allclose(alone.w2c, result.w2c, atol=1e-9)
+
+
+def test_a_chunk_starts_from_the_routed_photos(chunked_map: Path, building: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """RoutingConfig.photos_first: the routed photos, then the photos nearest their pose,
+    verified before any sparse stage; each photo is matched once per query."""
+    from stdloc.photodb import PhotoDatabase
+
+    reads = []
+    original = PhotoDatabase.photo
+    monkeypatch.setattr(PhotoDatabase, "photo", lambda self, f: reads.append(f) or original(
+        self, f))
+    frames = load_dataset(building).split("test")[:6]
+    first = open_localizer(chunked_map)
+    from_photos = 0
+    for frame in frames:
+        reads.clear()
+        result = first.localize(frame.image_path, frame.camera)
+        assert len(reads) == len(set(reads)) > 0  # a later pass reused the matches
+        if result.success and result.sparse is None:  # the routed photos' pose, verified
+            from_photos += 1
+            assert result.timing_ms["sparse_pnp"] == 0.0
+            assert result.photo is not None and result.photo.retrieval == "pose"
+            assert pose_errors(result.w2c, frame.camera.w2c)[1] < 0.01
+    assert from_photos >= 4
+    sparse_first = open_localizer(chunked_map, LocalizerConfig(
+        routing=RoutingConfig(photos_first=False)))
+    result = sparse_first.localize(frames[0].image_path, frames[0].camera)
+    assert result.success and result.sparse is not None
 
 
 def test_tracking_takes_the_chunk_nearest_the_prior(chunked_map: Path, building: Path) -> None:
@@ -317,11 +350,15 @@ def test_junk_fails_at_the_routing_gate_without_loading_a_chunk(chunked_map: Pat
         min_match_ratio=0.0)))
     junk = off.localize(noise, cam)
     assert junk.chunk is not None  # without the gate: tried in a chunk
-    # ... in one chunk only: no photo sees it well enough for a second try
+    # ... in one chunk only: no photo sees it well enough for a second try, nor for the
+    # chunk's stages after its routed photos failed
     assert junk.reason.count("chunk-") == 1, junk.reason
+    assert "the routing's matches are too few for the other stages" in junk.reason
+    assert junk.sparse is None and junk.dense is None
     again = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
         min_match_ratio=0.0, retry_match_ratio=0.0))).localize(noise, cam)
     assert again.reason.count("chunk-") == 2, again.reason
+    assert again.sparse is not None  # every stage ran
 
 
 def test_the_viewer_shows_every_chunk(chunked_map: Path) -> None:

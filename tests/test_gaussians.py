@@ -50,10 +50,12 @@ def assert_bitwise_equal(a: FeatureGaussians, b: FeatureGaussians) -> None:
         assert torch.equal(x.view(torch.int32), y.view(torch.int32)), name
 
 
-def write_raw_ply(path: Path, columns: dict[str, np.ndarray], text: bool = False) -> Path:
-    """A PLY with one float32 ``vertex`` property per column, in the given order."""
+def write_raw_ply(path: Path, columns: dict[str, np.ndarray], text: bool = False,
+                  types: dict[str, str] | None = None) -> Path:
+    """A PLY with one ``vertex`` property per column, in the given order: float32 unless
+    ``types`` names another numpy type for it."""
     n = len(next(iter(columns.values()))) if columns else 0
-    records = np.empty(n, dtype=[(name, "<f4") for name in columns])
+    records = np.empty(n, dtype=[(name, (types or {}).get(name, "<f4")) for name in columns])
     for name, values in columns.items():
         records[name] = values
     plyfile.PlyData([plyfile.PlyElement.describe(records, "vertex")], text=text).write(str(path))
@@ -326,6 +328,18 @@ def test_load_without_normals_shuffled_order_and_ascii(tmp_path: Path) -> None:
     ascii_g = load_ply(write_raw_ply(tmp_path / "a.ply", shuffled, text=True))
     for name in FeatureGaussians.field_names():
         torch.testing.assert_close(getattr(ascii_g, name), getattr(g, name))
+
+
+def test_a_ply_with_other_property_types_reads_like_float32(tmp_path: Path) -> None:
+    """The one-matrix read of an all-float32 vertex and the per-column read of a mixed one
+    (a double and an int property beside the float32 ones) give the same Gaussians."""
+    g = random_gaussians(6, 1, 3)
+    vertex = plyfile.PlyData.read(str(save_ply(g, tmp_path / "m.ply")))["vertex"].data
+    mixed = {name: vertex[name] for name in vertex.dtype.names}
+    mixed["flags"] = np.arange(6)
+    path = write_raw_ply(tmp_path / "mixed.ply", mixed, types={"x": "<f8", "flags": "<i4"})
+    assert plyfile.PlyData.read(str(path))["vertex"].data.dtype["x"] == np.float64
+    assert_bitwise_equal(g, load_ply(path))
 
 
 def test_load_dtype_and_device(tmp_path: Path, device: torch.device) -> None:

@@ -89,6 +89,18 @@ def test_batched_mnn_equals_loop_and_handles_empty() -> None:
         assert all(t.shape == (0,) and t.dtype == torch.long for t in out)
 
 
+def test_mnn_matches_a_tied_column_once_to_its_first_row() -> None:
+    scores = torch.tensor([[[0.5, 0.9, 0.1],
+                            [0.2, 0.9, 0.3],  # ties row 0 for column 1: row 0 keeps it
+                            [0.4, 0.1, 0.8]],
+                           [[0.7, 0.7, 0.0],  # ties columns 0 and 1: its first, column 0
+                            [0.7, 0.1, 0.2],  # ties row 0 for column 0: row 0 keeps it
+                            [0.0, 0.2, 0.6]]])
+    batch, ia, ib = batched_mutual_nearest_neighbours(scores)
+    assert list(zip(batch.tolist(), ia.tolist(), ib.tolist(), strict=True)) == [
+        (0, 0, 1), (0, 2, 2), (1, 0, 0), (1, 2, 2)]
+
+
 def test_dual_softmax_mnn_recovers_permutation() -> None:
     a = F.normalize(torch.randn(200, 32, generator=_gen(4)), dim=-1)
     perm = torch.randperm(200, generator=_gen(5))

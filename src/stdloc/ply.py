@@ -184,8 +184,19 @@ def _check_properties(path: Path, vertex: plyfile.PlyElement) -> tuple[list[str]
 
 
 def _columns(vertex: plyfile.PlyElement, names: Sequence[str]) -> np.ndarray:
-    """The named vertex properties as a float32 matrix (a copy). # [N, len(names)]"""
+    """The named vertex properties as a float32 matrix (a copy). # [N, len(names)]
+
+    A vertex of float32 properties only (every PLY :func:`write_ply` writes) is read as one
+    matrix in a single pass over the file's pages; the column-by-column copy makes one pass
+    per property, 2x slower on a chunk of 100,000 Gaussians."""
     data = vertex.data
+    fields = data.dtype.fields or {}
+    little_f4 = np.dtype("<f4")
+    if (data.dtype.names and all(fields[n][0] == little_f4 for n in data.dtype.names)
+            and data.dtype.itemsize == 4 * len(data.dtype.names) and data.flags.c_contiguous):
+        matrix = data.view(np.float32).reshape(len(data), len(data.dtype.names))  # [N, P]
+        order = {n: i for i, n in enumerate(data.dtype.names)}
+        return matrix[:, [order[n] for n in names]]  # fancy indexing copies
     out = np.empty((vertex.count, len(names)), dtype=np.float32)
     for j, name in enumerate(names):
         out[:, j] = data[name]

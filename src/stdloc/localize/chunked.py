@@ -19,7 +19,12 @@ with the number of chunks. For one query:
    :attr:`RoutingConfig.min_score_ratio` of the best and
    :attr:`RoutingConfig.retry_match_ratio` of the typical count), until a chunk verifies a
    pose. The routing's keypoints at the photos' resolution are handed to the chunk's photo
-   refinement, which does not detect them again. The result names its chunk
+   refinement, which does not detect them again, and so is its ranking of the chunk's
+   photos (:attr:`RoutingConfig.photos_first`): the chunk refines from those photos, then
+   from the photos nearest that pose, and runs its sparse stage only if verification does not
+   accept the result, and only where the chunk's score reaches
+   :attr:`RoutingConfig.retry_match_ratio` of the typical count (a junk image that passes
+   the gate then costs the routing and one photo refinement). The result names its chunk
    (:attr:`LocalizationResult.chunk`); on failure it is the first chunk's, with every tried
    chunk in its reason.
 
@@ -35,6 +40,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -199,11 +205,11 @@ class ChunkedLocalizer:
 
     # -- routing -------------------------------------------------------------------------------
 
-    def route(self, image: torch.Tensor, camera: Camera
-              ) -> tuple[np.ndarray, np.ndarray, SparseFeatures]:
-        """The chunks to try for ``image`` # [H, W, 3] (preprocessed), best first, every
-        chunk's score (module docstring, step 1) # [k'], [K], and the query's keypoints at
-        the photos' resolution, which the chunks' photo refinement reuses."""
+    def route(self, image: torch.Tensor, camera: Camera) -> Routing:
+        """The chunks to try for ``image`` # [H, W, 3] (preprocessed), best first, with
+        every chunk's score and its shortlisted photos ranked (module docstring, step 1),
+        and the query's keypoints at the photos' resolution, which the chunks' photo
+        refinement reuses."""
         pcfg = self.config.photos or PhotoConfig()
         cam = camera.with_longest_edge(self.routing.longest_edge or max(camera.width,
                                                                         camera.height))
@@ -212,12 +218,14 @@ class ChunkedLocalizer:
         entries, _ = self.routing.index.search(query.descriptors.numpy(),
                                                self.config.routing.shortlist)
         scores = np.zeros(self.num_chunks, dtype=np.float64)
+        photos: dict[int, np.ndarray] = {}
         for c in np.unique(self.routing.chunk[entries]):
-            photos = self.routing.photo[entries[self.routing.chunk[entries] == c]]
-            counts = match_counts(self._photos(int(c)), query.descriptors, photos,
+            shortlisted = self.routing.photo[entries[self.routing.chunk[entries] == c]]
+            counts = match_counts(self._photos(int(c)), query.descriptors, shortlisted,
                                   pcfg.min_similarity)
             scores[c] = counts.max()
-        return self._ranked(scores), scores, query
+            photos[int(c)] = shortlisted[np.argsort(-counts, kind="stable")]
+        return Routing(self._ranked(scores), scores, photos, query)
 
     def _photos(self, i: int) -> PhotoDatabase:
         """Chunk ``i``'s photos (memory-mapped; opened once)."""
@@ -227,12 +235,17 @@ class ChunkedLocalizer:
                                                  / PHOTOS_NPZ)
             return self._photo_dbs[i]
 
+    def _sees_well(self, score: float | np.ndarray) -> bool | np.ndarray:
+        """A chunk's photos see the query well: its score reaches
+        :attr:`RoutingConfig.retry_match_ratio` of the photos' typical count."""
+        return score >= self.config.routing.retry_match_ratio * self.routing.match_scale
+
     def _ranked(self, scores: np.ndarray) -> np.ndarray:
         """The chunks to try by score (module docstring, step 2). # [k']"""
         rcfg = self.config.routing
         order = np.argsort(-scores, kind="stable")[:rcfg.max_chunks]
         later = ((scores[order] >= rcfg.min_score_ratio * scores[order[0]])
-                 & (scores[order] >= rcfg.retry_match_ratio * self.routing.match_scale))
+                 & self._sees_well(scores[order]))
         return order[later | (order == order[0])]
 
     def _by_prior(self, prior: np.ndarray) -> np.ndarray:
@@ -255,22 +268,29 @@ class ChunkedLocalizer:
                     "tracking mode (prior_w2c) needs the dense stage or the photo refinement; "
                     "both are disabled in LocalizerConfig")
             prior_w2c = checked_prior(prior_w2c, camera)
-            order, query = self._by_prior(prior_w2c), None
+            order, routed = self._by_prior(prior_w2c), None
         else:
-            order, scores, query = self.route(preprocess_query(raw, self.preprocess), camera)
+            routed = self.route(preprocess_query(raw, self.preprocess), camera)
+            order = routed.order
             need = self.config.routing.min_match_ratio * self.routing.match_scale
-            if scores.max(initial=0.0) < need:
-                return self._unrouted(scores, need, t0)
+            if routed.scores.max(initial=0.0) < need:
+                return self._unrouted(routed.scores, need, t0)
         routing_ms = 1e3 * (time.perf_counter() - t0)
         first: LocalizationResult | None = None
         reasons = []
         for c in order:
             name = self.plan.chunks[int(c)].name
             chunk = self.chunk(int(c))
-            same = chunk.photos is not None and chunk.photos.longest_edge == (
-                self.routing.longest_edge or max(camera.width, camera.height))
+            same = routed is not None and chunk.photos is not None and (
+                chunk.photos.longest_edge == (self.routing.longest_edge
+                                              or max(camera.width, camera.height)))
+            first_photos = (routed.photos.get(int(c)) if same and self.config.routing.photos_first
+                            else None)
             result = chunk.localize(raw, camera, prior_w2c, should_stop=should_stop,
-                                    photo_query=query if same else None)
+                                    photo_query=routed.query if same else None,
+                                    routed_photos=first_photos,
+                                    routed_fallback=routed is None or self._sees_well(
+                                        routed.scores[c]))
             result = self._named(result, name, routing_ms, t0)
             if result.success:
                 return result
@@ -297,6 +317,24 @@ class ChunkedLocalizer:
         timing["routing"] = routing_ms
         timing["total"] = 1e3 * (time.perf_counter() - t0)
         return dataclasses.replace(result, chunk=name, timing_ms=timing)
+
+
+@dataclass(frozen=True, eq=False)
+class Routing:
+    """Where :meth:`ChunkedLocalizer.route` sends a query.
+
+    Attributes:
+        order: the chunks to try, best first. # [k']
+        scores: every chunk's score, its best shortlisted photo's mutual matches. # [K]
+        photos: a shortlisted chunk -> its shortlisted photos (indices into its photos),
+            most matches first. # [p]
+        query: the query's keypoints at the photos' resolution.
+    """
+
+    order: np.ndarray
+    scores: np.ndarray
+    photos: dict[int, np.ndarray]
+    query: SparseFeatures
 
 
 def _chunk_counts(chunk_dir: Path) -> tuple[int, int]:

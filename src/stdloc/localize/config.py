@@ -46,7 +46,17 @@ class RoutingConfig:
             0.44-0.97 of the scale and their overlapping second chunks up to 0.92, while
             uniform noise and other scenes' photos kept at most 0.32, so a junk image that
             passes the gate (a synthetic room's noise-like textures) costs one chunk, not
-            ``max_chunks``.
+            ``max_chunks``. With ``photos_first``, a chunk whose routed photos give no
+            verified pose runs its other stages only if its score reaches this share too:
+            on the synthetic buildings measured (16-40 queries each at 160 px, 30 each at
+            1,000 and 2,000 views) no query below it was localized by those stages, and
+            uniform noise scored 0.16-0.36.
+        photos_first: a chunk starts with the photo refinement from the routing's own
+            ranking of its photos (the shortlisted photos of that chunk, most mutual matches
+            first), verified; its sparse stage runs only when that fails. The routing has
+            ranked those photos as retrieval by descriptors would, so the chunk neither runs
+            its sparse stage for a pose to choose photos by nor ranks them again. False: the
+            sparse stage first, as on an ordinary map (docs/tuning.md measures both).
     """
 
     shortlist: int = 20
@@ -55,6 +65,7 @@ class RoutingConfig:
     max_loaded: int = 3
     min_match_ratio: float = 0.1
     retry_match_ratio: float = 0.4
+    photos_first: bool = True
 
     def __post_init__(self) -> None:
         check_values(self, {"shortlist": (self.shortlist >= 1, ">= 1"),

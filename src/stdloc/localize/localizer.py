@@ -8,7 +8,10 @@ Pipeline for one query (paper Sec. 3.4, and the photo refinement):
 2. **Initial pose.** The sparse stage (:mod:`stdloc.localize.sparse`): scene-specific
    detector (or the extractor's keypoints), landmark matching, PnP-RANSAC. When it fails, the
    photo refinement may still find the pose from the photos retrieved by descriptors. In
-   tracking mode the caller's prior is the initial pose.
+   tracking mode the caller's prior is the initial pose. On a chunk of a chunked map the
+   routing has ranked the chunk's photos already (``routed_photos``): the photo refinement
+   runs from them first, then from the photos nearest that pose, and a verified pose ends
+   the query before the sparse stage (which runs only when it fails).
 3. **Refinement.** The photo refinement (:mod:`stdloc.localize.photos`; when the map has its
    ``photos`` stage and ``LocalizerConfig.photos`` is set, the default): the query's keypoints
    matched with the mapping photos nearest the initial pose, lifted to 3D by the photos'
@@ -343,10 +346,11 @@ class Localizer:
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
 
-    def _refine_with_photos(self, q: QueryState, w2c: np.ndarray | None) -> PhotoResult | None:
-        """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors);
-        None when the map has no photos or the config disables it. Adds its time to
-        ``q.timing``."""
+    def _refine_with_photos(self, q: QueryState, w2c: np.ndarray | None, *,
+                            retrieved: np.ndarray | None = None) -> PhotoResult | None:
+        """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors,
+        or ``retrieved``, the routing's); None when the map has no photos or the config
+        disables it. Adds its time to ``q.timing``."""
         pcfg = self.config.photos
         if pcfg is None or self.photos is None or not self.photos_enabled:
             return None
@@ -359,16 +363,49 @@ class Localizer:
                 self.extractor, resize_image(q.img, cam.width, cam.height), pcfg.max_keypoints,
                 pcfg.nms_radius)
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
-                                   self.camera_extent)
-        q.timing["photo_refinement"] = 1e3 * (time.perf_counter() - t0)
+                                   self.camera_extent, retrieved=retrieved,
+                                   memo=q.photo_matches)
+        q.timing["photo_refinement"] += 1e3 * (time.perf_counter() - t0)
         if not photo.success:
             logger.debug("photo refinement: %s", photo.reason)
         return photo
 
+    def _from_routed_photos(self, q: QueryState, photos: np.ndarray
+                            ) -> LocalizationResult | None:
+        """Step 0 on a chunk of a chunked map: the photo refinement from the routing's
+        photos # [k], then once more from the photos nearest that pose (chosen by pose, as
+        from a sparse pose), verified. The result when verification accepts it; None
+        otherwise (the usual stages follow, with the chunk's own retrieval by descriptors,
+        which searches deeper than the routing's shortlist; ``q.photo`` holds the failure
+        until they replace it)."""
+        check_stop(q.should_stop, "the photo refinement")
+        routed = q.photo = self._refine_with_photos(q, None, retrieved=photos)
+        if not photo_succeeded(routed):
+            return None
+        assert routed is not None and routed.w2c is not None
+        by_pose = self._refine_with_photos(q, routed.w2c)
+        if photo_succeeded(by_pose):
+            q.photo = by_pose
+        assert q.photo is not None and q.photo.w2c is not None
+        if not self.config.verify.enabled:
+            return q.result(True, "", q.photo.w2c)
+        check_stop(q.should_stop, "verification")
+        verification = self._verify(q.desc, q.img_s, q.cam_s, q.photo.w2c, q.textured)
+        q.timing["verification"] += verification.ms
+        if verification.accepted:
+            return q.result(True, "", q.photo.w2c, verification)
+        logger.debug("routed photo pose rejected: %s", verification.reason)
+        q.photo = dataclasses.replace(q.photo, success=False, w2c=None,
+                                      reason=f"verification: photo pose from the routed photos "
+                                             f"rejected ({verification.reason})")
+        return None
+
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
                  should_stop: StopCheck | None = None,
-                 photo_query: SparseFeatures | None = None) -> LocalizationResult:
+                 photo_query: SparseFeatures | None = None,
+                 routed_photos: np.ndarray | None = None,
+                 routed_fallback: bool = True) -> LocalizationResult:
         """Estimate the pose of one query image (module docstring).
 
         Args:
@@ -382,6 +419,15 @@ class Localizer:
                 (:func:`~stdloc.localize.photos.photo_camera`), detected with
                 ``config.photos``' ``max_keypoints`` and ``nms_radius``, when the caller has
                 them already (a chunked map's routing); detected here otherwise.
+            routed_photos: this map's photos that the caller ranked by their matches with
+                ``photo_query``, best first (a chunked map's routing,
+                :attr:`~stdloc.localize.config.RoutingConfig.photos_first`): the photo
+                refinement starts from them, before the sparse stage, which runs only if that
+                pose fails or is rejected. # [k]
+            routed_fallback: with ``routed_photos``, whether the usual stages run when
+                those photos give no verified pose (False: the query fails there; a chunked
+                map passes False where the chunk's photos match the query weakly,
+                :attr:`~stdloc.localize.config.RoutingConfig.retry_match_ratio`).
 
         Raises:
             LocalizationInputError: the image is not RGB or its size differs from the
@@ -402,6 +448,14 @@ class Localizer:
             prior_w2c = checked_prior(prior_w2c, camera)
         q = self._features(img, camera, prior_w2c, should_stop, t_start)
         q.photo_query = photo_query
+        if routed_photos is not None and not q.tracking and self.photos_enabled:
+            routed = self._from_routed_photos(q, routed_photos)
+            if routed is not None:
+                return routed
+            if not routed_fallback:
+                why = q.photo.reason if q.photo is not None else "no photo refinement"
+                return q.result(False, f"photo refinement from the routed photos: {why}; the "
+                                "routing's matches are too few for the other stages", None)
         start = q.prior if q.tracking else self._initial_pose(q)
         if start is None and (q.photo is None or not q.photo.success):
             assert q.sparse is not None
@@ -443,7 +497,7 @@ class Localizer:
         if q.sparse.success:
             return q.sparse.pose.w2c
         check_stop(q.should_stop, "the photo refinement")
-        q.photo = self._refine_with_photos(q, None)
+        q.photo = self._refine_with_photos(q, None) or q.photo
         return None
 
     def _run_dense(self, q: QueryState, start: np.ndarray) -> None:
@@ -486,7 +540,7 @@ class Localizer:
         verification = None
         if tried:
             verification = dataclasses.replace(tried[-1][1], ms=sum(v.ms for _, v in tried))
-            q.timing["verification"] = verification.ms
+            q.timing["verification"] += verification.ms
         if photo_succeeded(q.photo) and (chosen is None or chosen[0] != "photo"):
             q.photo = dataclasses.replace(q.photo, success=False, w2c=None,
                                           reason="verification: photo pose rejected")

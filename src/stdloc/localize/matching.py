@@ -109,13 +109,31 @@ def batched_mutual_nearest_neighbours(
     empty = _no_matches(scores, "scores")
     if empty is not None:
         return empty
-    N = scores.shape[1]
     best_val, best_b = scores.max(2)  # [B, N]
-    best_a = scores.max(1).indices  # [B, M] (max(1) is much faster than argmax(1) on CPU)
-    mutual = torch.gather(best_a, 1, best_b) == torch.arange(N, device=scores.device)  # [B, N]
+    # Row i is column j's best when its best score equals the column's maximum. The values
+    # alone (amax) reduce over the rows ~15x faster on the CPU than max(1) with its indices.
+    col_best = scores.amax(1)  # [B, M]
+    mutual = best_val == torch.gather(col_best, 1, best_b)  # [B, N]
     keep = mutual & (best_val > (0.0 if threshold is None else threshold))
     batch, idx_a = torch.nonzero(keep, as_tuple=True)
-    return batch, idx_a, best_b[batch, idx_a]
+    idx_b = best_b[batch, idx_a]
+    return _first_row_per_column(batch, idx_a, idx_b, scores.shape[2])
+
+
+def _first_row_per_column(batch: torch.Tensor, idx_a: torch.Tensor, idx_b: torch.Tensor,
+                          num_cols: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Matches # [K] sorted by batch then row, with only the first row of a column that
+    several rows tie for (equal maxima): each column is matched at most once, to its first
+    best row, as an argmax over the rows would choose."""
+    key = batch * num_cols + idx_b  # [K]
+    if len(torch.unique(key)) == len(key):
+        return batch, idx_a, idx_b
+    order = torch.argsort(key, stable=True)  # rows ascending within a column
+    sorted_key = key[order]
+    first = torch.ones_like(sorted_key, dtype=torch.bool)
+    first[1:] = sorted_key[1:] != sorted_key[:-1]
+    keep = torch.sort(order[first]).values  # back to batch-then-row order
+    return batch[keep], idx_a[keep], idx_b[keep]
 
 
 def _no_matches(x: torch.Tensor, name: str

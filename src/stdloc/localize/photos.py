@@ -58,8 +58,9 @@ from stdloc.localize.pnp import (
 )
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
-__all__ = ["PHOTO_RANSAC", "PhotoConfig", "PhotoResult", "keypoints_rule", "match_counts",
-           "photo_camera", "refine_with_photos", "retrieve_photos", "similarity_rule"]
+__all__ = ["PHOTO_RANSAC", "MatchMemo", "PhotoConfig", "PhotoResult", "keypoints_rule",
+           "match_counts", "photo_camera", "refine_with_photos", "retrieve_photos",
+           "similarity_rule"]
 
 #: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
 #: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
@@ -154,7 +155,8 @@ class PhotoResult:
         reason: why not ("" on success).
         w2c: the refined pose, None unless ``success``. # [4, 4]
         photos: names of the photos matched.
-        retrieval: how they were chosen: ``"pose"`` or ``"descriptors"``.
+        retrieval: how they were chosen: ``"pose"``, ``"descriptors"`` or ``"routing"``
+            (ranked by a chunked map's routing).
         num_matches: query-photo matches over all photos.
         num_points: triangulated 2D-3D correspondences.
         pose: the PnP estimate (None if it was not run).
@@ -225,8 +227,30 @@ def match_counts(db: PhotoDatabase, descriptors: torch.Tensor, photos: np.ndarra
     return counts
 
 
+#: A query's matches with photos it met already: photo -> (query rows, photo keypoints)
+#: # [K] int64 each (:func:`refine_with_photos`' ``memo``).
+MatchMemo = dict[int, tuple[np.ndarray, np.ndarray]]
+
+
+def _photo_matches(query: SparseFeatures, db: PhotoDatabase, f: int, min_similarity: float,
+                   memo: MatchMemo | None) -> tuple[np.ndarray, np.ndarray]:
+    """The query's mutual nearest neighbours with photo ``f``: query rows and the photo's
+    keypoints (local indices) # [K] each; from ``memo`` when it holds them."""
+    if memo is not None and f in memo:
+        return memo[f]
+    _, desc = db.photo(f)
+    if len(desc) == 0:
+        found = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    else:
+        qi, pi = mutual_nearest_neighbours(query.descriptors @ desc.T, min_similarity)
+        found = (qi.numpy(), pi.numpy())
+    if memo is not None:
+        memo[f] = found
+    return found
+
+
 def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
-                  min_similarity: float
+                  min_similarity: float, memo: MatchMemo | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """Each matched query keypoint's matches in the photos.
 
@@ -238,11 +262,8 @@ def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
     n, p = len(query), len(photos)
     keypoint = np.full((n, p), -1, dtype=np.int64)
     for slot, f in enumerate(photos):
-        _, desc = db.photo(int(f))
-        if len(desc) == 0:
-            continue
-        qi, pi = mutual_nearest_neighbours(query.descriptors @ desc.T, min_similarity)
-        keypoint[qi.numpy(), slot] = pi.numpy() + db.offsets[f]
+        qi, pi = _photo_matches(query, db, int(f), min_similarity, memo)
+        keypoint[qi, slot] = pi + db.offsets[f]
     valid = keypoint >= 0
     matched = valid.any(axis=1)
     keypoint, valid = keypoint[matched], valid[matched]
@@ -251,7 +272,8 @@ def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
 
 
 def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
-                     config: PhotoConfig) -> tuple[np.ndarray, np.ndarray, int]:
+                     config: PhotoConfig, memo: MatchMemo | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, int]:
     """The query's 2D-3D correspondences through the photos: a query keypoint matched in
     ``min_views`` photos is triangulated from them; one that is not (or whose triangulation
     fails its check) but is matched with a tracked photo keypoint takes that track's point
@@ -261,7 +283,7 @@ def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarra
         ``(points2d # [C, 2], points3d # [C, 3], num_matches)``.
     """
     rows, keypoint, xy, valid, num_matches = _observations(query, db, photos,
-                                                           config.min_similarity)
+                                                           config.min_similarity, memo)
     linked = np.nonzero(valid.sum(axis=1) >= config.min_views)[0]
     done = np.zeros(len(rows), dtype=bool)
     p2, p3 = [np.zeros((0, 2))], [np.zeros((0, 3))]
@@ -283,7 +305,8 @@ def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarra
 
 def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
                        w2c: np.ndarray | None, config: PhotoConfig,
-                       extent: float) -> PhotoResult:
+                       extent: float, *, retrieved: np.ndarray | None = None,
+                       memo: MatchMemo | None = None) -> PhotoResult:
     """Refine ``w2c`` # [4, 4] with the mapping photos nearest it, and retry from the photos
     retrieved by descriptors when that fails (module docstring).
 
@@ -294,16 +317,25 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
         w2c: the starting pose, or None (retrieval by descriptors only).
         config: the stage's settings.
         extent: the map's camera extent (the scale of the retrieval's distances).
+        retrieved: photos already ranked by descriptors, best first (a chunked map's
+            routing ranks them as :func:`retrieve_photos` would): the retry takes the first
+            ``num_photos`` of them instead of searching again. # [k]
+        memo: the query's matches with the photos met so far, filled here: another pass of
+            the same query (a retry, a later stage) reuses those it meets again.
     """
     t0 = time.perf_counter()
     result = None
     if w2c is not None:
         photos = db.nearest(np.asarray(w2c, dtype=np.float64), config.num_photos, extent)
-        result = _refine_from(db, query, camera, photos, config, "pose")
+        result = _refine_from(db, query, camera, photos, config, "pose", memo)
     if config.descriptor_retrieval and (result is None or not result.success):
-        photos = retrieve_photos(db, query, config.num_photos, config.min_similarity,
-                                 config.retrieval_shortlist)
-        retry = _refine_from(db, query, camera, photos, config, "descriptors")
+        if retrieved is None:
+            photos = retrieve_photos(db, query, config.num_photos, config.min_similarity,
+                                     config.retrieval_shortlist)
+            how = "descriptors"
+        else:
+            photos, how = np.asarray(retrieved)[:config.num_photos], "routing"
+        retry = _refine_from(db, query, camera, photos, config, how, memo)
         if result is None or retry.success:
             result = retry
     if result is None:
@@ -313,7 +345,8 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
 
 
 def _refine_from(db: PhotoDatabase, query: SparseFeatures, camera: Camera, photos: np.ndarray,
-                 config: PhotoConfig, retrieval: str) -> PhotoResult:
+                 config: PhotoConfig, retrieval: str, memo: MatchMemo | None = None
+                 ) -> PhotoResult:
     """Match, triangulate and solve the PnP with the photos ``photos`` # [P] (``ms`` 0: the
     caller times the whole stage)."""
     names = [db.names[int(f)] for f in photos]
@@ -324,7 +357,7 @@ def _refine_from(db: PhotoDatabase, query: SparseFeatures, camera: Camera, photo
         return PhotoResult(ok, reason, pose.w2c if ok and pose is not None else None, names,
                            matches, points, pose, 0.0, retrieval)
 
-    p2, p3, num_matches = _correspondences(query, db, photos, config)
+    p2, p3, num_matches = _correspondences(query, db, photos, config, memo)
     pose = estimate_absolute_pose(p2, p3, camera, config.ransac)
     if not pose.success:
         return done(f"PnP: {pose.reason}", pose, num_matches, len(p2))

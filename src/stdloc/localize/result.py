@@ -4,7 +4,7 @@ state of one query through the stages that makes it (:class:`QueryState`)."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -15,7 +15,7 @@ from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import rotmat_to_quat
 from stdloc.localize.cancel import StopCheck
 from stdloc.localize.dense import DenseResult
-from stdloc.localize.photos import PhotoResult
+from stdloc.localize.photos import MatchMemo, PhotoResult
 from stdloc.localize.sparse import SparseResult
 from stdloc.localize.verify import Verification
 
@@ -31,14 +31,16 @@ class LocalizationResult:
             the sparse stage's, the first of them that verification accepted.
         reason: why not ("" on success).
         w2c: final world-to-camera pose, None on failure. # [4, 4]
-        sparse: the sparse stage.
+        sparse: the sparse stage (None in tracking mode, and on a chunk of a chunked map
+            whose routed photos gave a verified pose before it ran,
+            :attr:`~stdloc.localize.config.RoutingConfig.photos_first`).
         dense: the dense stage (None if disabled or not run).
         timing_ms: :data:`TIMING_KEYS` -> milliseconds.
         verification: the check of the final pose (None if no stage gave a pose or
             verification is disabled).
-        mode: ``"full"`` (from the sparse stage, or from the photos retrieved by descriptors
-            when it fails) or ``"tracking"`` (the photo refinement or the dense stage from a
-            prior; ``sparse`` is None).
+        mode: ``"full"`` (from the sparse stage, from the photos retrieved by descriptors
+            when it fails, or from a chunked map's routed photos) or ``"tracking"`` (the
+            photo refinement or the dense stage from a prior; ``sparse`` is None).
         photo: the photo refinement (None if the map has no photos or it is disabled).
         chunk: the chunk of a chunked map (:mod:`stdloc.chunkmap`) the pose was found in
             (on failure: the first chunk tried); None on an ordinary map.
@@ -64,7 +66,7 @@ class LocalizationResult:
 
     @property
     def sparse_w2c(self) -> np.ndarray | None:
-        """The sparse stage's pose (None in tracking mode or if it failed)."""
+        """The sparse stage's pose (None if it did not run or failed)."""
         return None if self.sparse is None else self.sparse.pose.w2c
 
     @property
@@ -131,6 +133,8 @@ class QueryState:
     #: the query's keypoints at the photos' resolution (detected by the photo refinement, or
     #: given by a chunked map's routing, which detected them already)
     photo_query: SparseFeatures | None = None
+    #: the query's matches with the photos its photo refinements met (reused by a later one)
+    photo_matches: MatchMemo = field(default_factory=dict)
 
     @property
     def tracking(self) -> bool:

@@ -95,7 +95,7 @@ def query_figures(localizer: Localizer, frame: Frame, result: LocalizationResult
     full = load_image(frame.image_path) if image is None else image
     image, cam, scale = _display(frame, to_numpy(full))
     sp = result.sparse
-    if sp is None:  # tracking mode: no sparse stage to draw
+    if sp is None:  # tracking mode, or a chunk's routed photos: no sparse stage to draw
         return []
     sparse_w = frame.camera.with_longest_edge(
         localizer.config.sparse_longest_edge or localizer.map_longest_edge
