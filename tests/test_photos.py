@@ -285,6 +285,34 @@ def test_photos_stage_can_be_disabled_and_rebuilt(small_map: Path, small_room: P
     assert again["sha256"] == record["sha256"]  # deterministic: the same file again
 
 
+def test_the_photos_stage_takes_its_own_extractor(small_map: Path, small_room: Path,
+                                                  queries, tmp_path: Path) -> None:
+    """PhotoStageConfig.extractor: the photos (and the query's keypoints of the photo
+    refinement) from alike-n, the Gaussians and the dense stage still from the map's."""
+    from stdloc.data import load_dataset
+    from stdloc.localize import Localizer
+    from stdloc.mapdir import load_map
+    from stdloc.mapping.pipeline import build_map, map_config_from_table
+
+    copy = tmp_path / "map"
+    shutil.copytree(small_map, copy)
+    build_map(load_dataset(small_room), copy,
+              map_config_from_table({"photos": {"extractor": "alike-n", "track_photos": 2}}),
+              stages=("photos",), progress=False)
+    loaded = load_map(copy, load_gaussians=False)
+    assert loaded.stage("photos")["extractor"] == {"name": "alike-n", "dim": 128}
+    assert (loaded.photo_extractor_name, loaded.extractor_name) == ("alike-n", "alike-t")
+    loc = Localizer.from_map(copy)
+    assert loc.photo_extractor.name == "alike-n" and loc.extractor.name == "alike-t"
+    assert loc.photos is not None and loc.photos.descriptors.shape[1] == 128
+    frame = queries[0]
+    result = loc.localize(frame.image_path, frame.camera)
+    assert result.success and result.photo is not None and result.photo.success
+    assert pose_errors(result.w2c, frame.camera.w2c)[1] < 0.01
+    with pytest.raises(ValueError, match="extractor"):
+        map_config_from_table({"photos": {"extractor": "alike-x"}})
+
+
 @pytest.mark.parametrize("size", [(96, 128), (75, 101)])
 def test_alike_sparse_path_matches_the_dense_network(size: tuple[int, int]) -> None:
     """ALIKE's sparse path (score map per level, descriptors only at the points) gives the

@@ -64,7 +64,7 @@ from stdloc.localize.query import (
 )
 from stdloc.localize.result import LocalizationResult
 from stdloc.localize.timing import TIMING_KEYS
-from stdloc.mapdir import read_map_json
+from stdloc.mapdir import LoadedMap, read_map_json
 from stdloc.photodb import PHOTOS_NPZ, PhotoDatabase, load_photos
 from stdloc.tensor_ops import resize_image
 
@@ -95,11 +95,14 @@ class ChunkedLocalizer:
     """
 
     def __init__(self, map_dir: Path, plan: ChunkPlan, routing, extractor: DenseExtractor,
-                 config: LocalizerConfig, device: torch.device | str = "cpu") -> None:
+                 config: LocalizerConfig, device: torch.device | str = "cpu",
+                 photo_extractor: DenseExtractor | None = None) -> None:
         self.map_dir = Path(map_dir)
         self.plan = plan
         self.routing = routing
         self.extractor = extractor
+        #: the photos' keypoint extractor (routing, the chunks' photo refinement)
+        self.photo_extractor = photo_extractor or extractor
         self.config = config
         self.device = torch.device(device)
         self.preprocess = tuple(p for p in plan.preprocess if p in QUERY_PREPROCESSING)
@@ -126,11 +129,14 @@ class ChunkedLocalizer:
         map_dir = Path(map_dir)
         plan = read_chunk_plan(map_dir)
         routing = load_routing(map_dir / ROUTING_NPZ, len(plan.chunks))
-        meta = read_map_json(map_dir / plan.chunks[0].dir)
-        extractor = create_extractor(meta["feature_extractor"]["name"], device=device)
+        first = LoadedMap(map_dir / plan.chunks[0].dir,
+                          read_map_json(map_dir / plan.chunks[0].dir), None)
+        extractor = create_extractor(first.extractor_name, device=device)
+        photo_extractor = (extractor if first.photo_extractor_name == extractor.name
+                           else create_extractor(first.photo_extractor_name, device=device))
         logger.info("chunked map %s: %d chunks, %d routed photos", map_dir, len(plan.chunks),
                     len(routing.chunk))
-        return cls(map_dir, plan, routing, extractor, config, device)
+        return cls(map_dir, plan, routing, extractor, config, device, photo_extractor)
 
     # -- what callers read of a localizer ------------------------------------------------------
 
@@ -186,7 +192,8 @@ class ChunkedLocalizer:
                 return self._loaded[i]
             entry = self.plan.chunks[i]
             localizer = Localizer.from_map(self.map_dir / entry.dir, self.config,
-                                           device=self.device, extractor=self.extractor)
+                                           device=self.device, extractor=self.extractor,
+                                           photo_extractor=self.photo_extractor)
             self._loaded[i] = localizer
             while len(self._loaded) > self.config.routing.max_loaded:
                 dropped, _ = self._loaded.popitem(last=False)
@@ -213,7 +220,8 @@ class ChunkedLocalizer:
         pcfg = self.config.photos or PhotoConfig()
         cam = camera.with_longest_edge(self.routing.longest_edge or max(camera.width,
                                                                         camera.height))
-        query = detect_and_describe(self.extractor, resize_image(image, cam.width, cam.height),
+        query = detect_and_describe(self.photo_extractor,
+                                    resize_image(image, cam.width, cam.height),
                                     pcfg.max_keypoints, pcfg.nms_radius)
         entries, _ = self.routing.index.search(query.descriptors.numpy(),
                                                self.config.routing.shortlist)

@@ -108,7 +108,8 @@ class Localizer:
                  *, device: torch.device | str = "cpu",
                  preprocess: tuple[str, ...] = (), photos: PhotoDatabase | None = None,
                  camera_extent: float = 1.0,
-                 feature_decoder: torch.Tensor | None = None) -> None:
+                 feature_decoder: torch.Tensor | None = None,
+                 photo_extractor: DenseExtractor | None = None) -> None:
         unknown = sorted(set(preprocess) - set(QUERY_PREPROCESSING))
         if unknown:
             raise ValueError(f"unknown query preprocessing {unknown}; known: "
@@ -131,6 +132,9 @@ class Localizer:
         self._landmark_features = landmarks.features_tensor(self.device)
         #: the mapping photos' features for the photo refinement (None: the map has none)
         self.photos = photos
+        #: the extractor of the photos' keypoints and the query's for the photo refinement
+        #: (``PhotoStageConfig.extractor``; the map's own by default)
+        self.photo_extractor = photo_extractor or extractor
         #: the mapping cameras' extent (the photo retrieval's distance scale)
         self.camera_extent = camera_extent
 
@@ -196,12 +200,14 @@ class Localizer:
     def from_map(cls, map_dir: str | os.PathLike[str],
                  config: LocalizerConfig = LocalizerConfig(), *,
                  device: torch.device | str = "cpu",
-                 extractor: DenseExtractor | None = None) -> Localizer:
+                 extractor: DenseExtractor | None = None,
+                 photo_extractor: DenseExtractor | None = None) -> Localizer:
         """Load a complete map directory and its feature extractor. The detector and the
         photos are optional: without a detector the sparse stage takes the extractor's
         keypoints (``SparseConfig.keypoints="auto"``), without photos there is no photo
         refinement. ``extractor``: the map's feature extractor, already made (the chunks of
-        a chunked map share one); None: made here.
+        a chunked map share one); None: made here. ``photo_extractor``: the same for the
+        photos stage's extractor, where it is another (``PhotoStageConfig.extractor``).
 
         Raises:
             MapFormatError: the map misses its Gaussians or landmarks, a file, or the detector
@@ -232,7 +238,13 @@ class Localizer:
                         map_dir, ", ".join(preprocess))
         photos = None
         if config.photos is not None and loaded.stage("photos") is not None:
-            photos = load_photos(map_dir / loaded.stage("photos")["file"], loaded.feature_dim)
+            name = loaded.photo_extractor_name
+            if name == extractor.name:
+                photo_extractor = extractor
+            elif photo_extractor is None or photo_extractor.name != name:
+                photo_extractor = create_extractor(name, device=device)
+            photos = load_photos(map_dir / loaded.stage("photos")["file"],
+                                 loaded.photo_feature_dim)
         elif config.photos is not None:
             logger.info("%s: the map has no photos stage, so queries run the paper's "
                         "sparse-to-dense pipeline alone (`stdloc map` adds the stage)", map_dir)
@@ -240,7 +252,8 @@ class Localizer:
         decoder = loaded.stage("gaussians").get("feature_decoder")
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
                    device=device, preprocess=preprocess, photos=photos, camera_extent=extent,
-                   feature_decoder=None if decoder is None else torch.tensor(decoder))
+                   feature_decoder=None if decoder is None else torch.tensor(decoder),
+                   photo_extractor=photo_extractor if photos is not None else None)
 
     def warm_up(self) -> float:
         """Run every stage once, on a view rendered from the map itself, so that the first
@@ -360,7 +373,8 @@ class Localizer:
         cam = photo_camera(q.camera, self.photos)
         if q.photo_query is None:
             q.photo_query = detect_and_describe(
-                self.extractor, resize_image(q.img, cam.width, cam.height), pcfg.max_keypoints,
+                self.photo_extractor, resize_image(q.img, cam.width, cam.height),
+                pcfg.max_keypoints,
                 pcfg.nms_radius)
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,

@@ -41,6 +41,7 @@ from stdloc.data.frames import Frame
 from stdloc.data.preprocess import load_mask
 from stdloc.features.base import DenseExtractor
 from stdloc.features.keypoints import detect_and_describe
+from stdloc.features.registry import available_extractors
 from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
 from stdloc.localize.matching import mutual_nearest_neighbours
@@ -85,6 +86,10 @@ class PhotoStageConfig(ConfigDict):
             final poses worse on 6 of temple-ring's 9 queries (median 0.333 against 0.279
             mm) and 12 of the demo room's 20 (docs/tuning.md), although such components hold
             8-20 % of the tracked keypoints.
+        extractor: the photos' keypoint extractor, for the photos and the query's keypoints
+            of the photo refinement (and a chunked map's routing), e.g. ``"alike-n"``; None:
+            the map's own (the Gaussians' feature extractor). The Gaussians, landmarks and
+            the dense stage keep the map's.
     """
 
     enabled: bool = True
@@ -98,9 +103,13 @@ class PhotoStageConfig(ConfigDict):
     min_track_angle_deg: float = 1.5
     retrieval_words: int = DEFAULT_RETRIEVAL_WORDS
     split_tracks: bool = False
+    extractor: str | None = None
 
     def __post_init__(self) -> None:
+        known = available_extractors()
         check_values(self, {
+            "extractor": (self.extractor is None or self.extractor in known,
+                          f"None or one of {', '.join(known)}"),
             "longest_edge": (self.longest_edge >= 16, ">= 16"),
             "upsample_below": (self.upsample_below >= 0, ">= 0"),
             "max_keypoints": keypoints_rule(self.max_keypoints),

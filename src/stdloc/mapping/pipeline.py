@@ -321,10 +321,12 @@ def _photos_stage(scene: Scene, map_dir: Path, config: PhotoStageConfig, progres
     if _stage_done(loaded, "photos", config):
         logger.info("%s: photos already built with this config", map_dir)
         return
-    extractor = create_extractor(loaded.extractor_name, device=device)
+    extractor = create_extractor(config.extractor or loaded.extractor_name, device=device)
     extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
     path = map_dir / PHOTOS_NPZ
     _, metrics = build_photos(scene.split("train"), extractor, config, path, progress, extent)
     update_stage(map_dir, "photos", {"status": STAGE_COMPLETE, "file": PHOTOS_NPZ,
                                      "sha256": file_sha256(path), "config": cfg,
+                                     "extractor": {"name": extractor.name,
+                                                   "dim": int(extractor.descriptor_dim)},
                                      "metrics": metrics, "finished_at": _now()})
