@@ -149,12 +149,13 @@ def test_tracks_give_every_shared_keypoint_its_point() -> None:
     assert np.isnan(none).all() and metrics["num_tracks"] == 0
 
 
-@pytest.mark.parametrize("use_tracks", [True, False])
-def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: bool) -> None:
+@pytest.mark.parametrize(("use_tracks", "hybrid"), [(True, False), (False, False), (True, True)])
+def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: bool,
+                                                                    hybrid: bool) -> None:
     """Noisy keypoints (0.5 px), descriptors that differ between views, 20 % of the query's
     matches wrong, and a query farther from the scene than every photo: from a rough pose
     and from none (retrieval by descriptors), the pose is found and the wrong matches are
-    outliers."""
+    outliers; with the photos' 2D-2D matches in the final refinement too (hybrid)."""
     rng = np.random.default_rng(7)
     points, desc, cameras = _scene()
     db = _database(points, desc, cameras, rng=rng, pixel_sigma=0.5, desc_sigma=0.05)
@@ -163,7 +164,7 @@ def test_refinement_recovers_the_pose_from_a_rough_one_or_from_none(use_tracks: 
     truth = _camera(np.array([0.4, -6.0, 1.6]))  # the photos are 4 from the centre, this 6
     query = _query(points, desc, truth, rng=rng, pixel_sigma=0.5, desc_sigma=0.05,
                    outliers=0.2)
-    config = PhotoConfig(num_photos=4, use_tracks=use_tracks)
+    config = PhotoConfig(num_photos=4, use_tracks=use_tracks, hybrid_refinement=hybrid)
     rough = perturb_pose(truth.w2c, 0.2, 5.0, np.random.default_rng(1))
     for start in (rough, None):
         result = refine_with_photos(db, query, truth, start, config, extent=4.0)

@@ -16,6 +16,7 @@ from stdloc.localize.pnp import (
     PoseEstimate,
     RansacConfig,
     estimate_absolute_pose,
+    refine_with_posed_views,
 )
 
 SCENE_SCALE = 4.0  # metres: points span about this much
@@ -210,3 +211,46 @@ def test_subsampled_ransac_all_outliers_fail() -> None:
                                  dataclasses.replace(DENSE_RANSAC, max_sample_points=300,
                                                      max_reproj_error=0.5, min_inliers=50))
     assert not est.success and est.w2c is None
+
+
+def _posed_views(xyz: np.ndarray, cam: Camera, centres: list[list[float]]
+                 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """Views of known pose at ``centres`` looking at the scene: their w2c # [V, 4, 4] and
+    their projections of the visible ``xyz`` beside the query's indices of them."""
+    w2cs, projected = [], []
+    for c in centres:
+        w2c = look_at(np.array(c), np.array([0.2, 0.5, 1.0]))
+        uv, z = project_points(xyz, cam.K, w2c)
+        seen = (z > 0) & (uv >= 0).all(1) & (uv < [cam.width, cam.height]).all(1)
+        w2cs.append(w2c)
+        projected.append((uv[seen], np.nonzero(seen)[0]))
+    return np.stack(w2cs), projected
+
+
+def test_posed_views_correct_a_pose_from_biased_points() -> None:
+    """Points triangulated with an error give a PnP pose off by that error; the query's exact
+    2D-2D matches with two views of known pose pull it back (refine_with_posed_views)."""
+    cam, w2c, uv, xyz = _scene(300)
+    rng = np.random.default_rng(1)
+    biased = xyz + np.array([0.01, -0.01, 0.005]) + rng.normal(0, 0.002, xyz.shape)
+    config = RansacConfig(max_reproj_error=3.0, min_iterations=100, max_iterations=10000)
+    pnp = estimate_absolute_pose(uv, biased, cam, config)
+    assert pnp.success
+    view_w2c, projected = _posed_views(xyz, cam, [[0.6, -3.2, 1.4], [1.4, -2.8, 1.6]])
+    views = [(view_uv, uv[rows]) for view_uv, rows in projected]
+    assert all(len(v[0]) > 100 for v in views)
+    refined = refine_with_posed_views(pnp, uv, biased, cam, views, view_w2c, [cam, cam], config,
+                                      max_epipolar_error=1.0)
+    assert refined.success and refined.info["hybrid"]["iterations"] >= 0
+    rot0, trans0 = pose_errors(pnp.w2c, w2c)
+    rot1, trans1 = pose_errors(refined.w2c, w2c)
+    assert trans0 > 5e-3
+    assert trans1 < 0.9 * trans0 and rot1 < rot0  # 15.1 -> 12.3 mm here: both kinds weigh
+
+
+def test_posed_views_leave_a_failed_pose_alone() -> None:
+    cam, _, uv, xyz = _scene(10)
+    failed = PoseEstimate.failure("too few", len(uv))
+    out = refine_with_posed_views(failed, uv, xyz, cam, [], np.zeros((0, 4, 4)), [],
+                                  SPARSE_RANSAC, max_epipolar_error=1.0)
+    assert out is failed

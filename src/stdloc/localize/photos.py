@@ -54,6 +54,7 @@ from stdloc.localize.pnp import (
     PoseEstimate,
     RansacConfig,
     estimate_absolute_pose,
+    refine_with_posed_views,
     with_nested_ransac,
 )
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
@@ -111,6 +112,13 @@ class PhotoConfig(ConfigDict):
             refine it, and a sparse failure still gets the photos retrieved by descriptors.
             A query that matches nothing (noise, another place) ran the full budget: 1.5 s
             of the demo room's 2 s noise query.
+        hybrid_refinement: refine the PnP's pose with the query's matches with the photos
+            too (Sampson errors to each photo of known pose, beside the 2D-3D reprojection
+            errors: :func:`stdloc.localize.pnp.refine_with_posed_views`), so every matched
+            observation counts, not only the points triangulated from them. Off by default
+            (docs/tuning.md, the ablation of issue 35 item 2).
+        max_epipolar_error_px: that refinement's 2D-2D inlier threshold (Sampson error, in
+            pixels at the photos' resolution).
     """
 
     num_photos: int = 5
@@ -125,6 +133,8 @@ class PhotoConfig(ConfigDict):
     descriptor_retrieval: bool = True
     retrieval_shortlist: int = 20
     sparse_max_iterations: int | None = 10_000
+    hybrid_refinement: bool = False
+    max_epipolar_error_px: float = 1.0
 
     def __post_init__(self) -> None:
         budget = self.sparse_max_iterations
@@ -138,6 +148,7 @@ class PhotoConfig(ConfigDict):
             "max_triangulation_error_px": (self.max_triangulation_error_px > 0, "> 0"),
             "min_inlier_ratio": (0.0 <= self.min_inlier_ratio <= 1.0, "in [0, 1]"),
             "retrieval_shortlist": (self.retrieval_shortlist >= 1, ">= 1"),
+            "max_epipolar_error_px": (self.max_epipolar_error_px > 0, "> 0"),
             "sparse_max_iterations": (budget is None or budget >= 1, ">= 1 or None")})
 
     @classmethod
@@ -271,8 +282,13 @@ def _observations(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
     return np.nonzero(matched)[0], keypoint, xy, valid, int(valid.sum())
 
 
+#: A query's matches in its photos (:func:`_observations`): ``(rows # [Q], keypoint # [Q, P],
+#: xy # [Q, P, 2], valid # [Q, P], num_matches)``.
+Observations = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]
+
+
 def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarray,
-                     config: PhotoConfig, memo: MatchMemo | None = None
+                     config: PhotoConfig, observations: Observations
                      ) -> tuple[np.ndarray, np.ndarray, int]:
     """The query's 2D-3D correspondences through the photos: a query keypoint matched in
     ``min_views`` photos is triangulated from them; one that is not (or whose triangulation
@@ -282,8 +298,7 @@ def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarra
     Returns:
         ``(points2d # [C, 2], points3d # [C, 3], num_matches)``.
     """
-    rows, keypoint, xy, valid, num_matches = _observations(query, db, photos,
-                                                           config.min_similarity, memo)
+    rows, keypoint, xy, valid, num_matches = observations
     linked = np.nonzero(valid.sum(axis=1) >= config.min_views)[0]
     done = np.zeros(len(rows), dtype=bool)
     p2, p3 = [np.zeros((0, 2))], [np.zeros((0, 3))]
@@ -357,16 +372,34 @@ def _refine_from(db: PhotoDatabase, query: SparseFeatures, camera: Camera, photo
         return PhotoResult(ok, reason, pose.w2c if ok and pose is not None else None, names,
                            matches, points, pose, 0.0, retrieval)
 
-    p2, p3, num_matches = _correspondences(query, db, photos, config, memo)
+    observations = _observations(query, db, photos, config.min_similarity, memo)
+    p2, p3, num_matches = _correspondences(query, db, photos, config, observations)
     pose = estimate_absolute_pose(p2, p3, camera, config.ransac)
     if not pose.success:
         return done(f"PnP: {pose.reason}", pose, num_matches, len(p2))
+    if config.hybrid_refinement:
+        pose = _with_photo_matches(pose, p2, p3, query, db, camera, photos, observations,
+                                   config)
     ratio = pose.num_inliers / max(len(p2), 1)
     if ratio < config.min_inlier_ratio:
         return done(f"inlier ratio {ratio:.2f} < {config.min_inlier_ratio} ({pose.num_inliers} "
                     f"of {len(p2)}): the photos retrieved do not see this view", pose,
                     num_matches, len(p2))
     return done("", pose, num_matches, len(p2))
+
+
+def _with_photo_matches(pose: PoseEstimate, p2: np.ndarray, p3: np.ndarray,
+                        query: SparseFeatures, db: PhotoDatabase, camera: Camera,
+                        photos: np.ndarray, observations: Observations, config: PhotoConfig
+                        ) -> PoseEstimate:
+    """``pose`` refined with the query's matches with each photo as well
+    (:attr:`PhotoConfig.hybrid_refinement`)."""
+    rows, _, xy, valid, _ = observations
+    query_xy = query.xy[rows]  # [Q, 2]
+    views = [(xy[valid[:, s], s], query_xy[valid[:, s]]) for s in range(len(photos))]
+    return refine_with_posed_views(pose, p2, p3, camera, views, db.w2c[photos],
+                                   [db.camera(int(f)) for f in photos], config.ransac,
+                                   config.max_epipolar_error_px)
 
 
 def photo_camera(camera: Camera, db: PhotoDatabase) -> Camera:

@@ -14,7 +14,7 @@ reason; no identity or prior pose is ever passed off as an answer.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +26,7 @@ from stdloc.configs import check_keys
 from stdloc.geometry import project_points
 
 __all__ = ["DENSE_RANSAC", "SPARSE_RANSAC", "PoseEstimate", "RansacConfig",
-           "estimate_absolute_pose"]
+           "estimate_absolute_pose", "refine_with_posed_views"]
 
 logger = logging.getLogger(__name__)
 
@@ -187,15 +187,9 @@ def estimate_absolute_pose(
         return PoseEstimate.failure(
             f"too few correspondences ({m} < min_inliers={config.min_inliers})", n)
 
-    cam = {"model": "PINHOLE", "width": camera.width, "height": camera.height,
-           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
-    ransac_opt = {"max_reproj_error": float(config.max_reproj_error),
-                  "success_prob": float(config.success_prob),
-                  "min_iterations": int(config.min_iterations),
-                  "max_iterations": int(config.max_iterations),
-                  "seed": int(config.seed)}
-    bundle_opt = {"max_iterations": int(config.refine_iterations),
-                  "loss_type": "CAUCHY", "loss_scale": 0.5 * float(config.max_reproj_error)}
+    cam = _poselib_camera(camera)
+    ransac_opt = _ransac_options(config)
+    bundle_opt = _bundle_options(config)
     p2, p3 = np.ascontiguousarray(p2[finite]), np.ascontiguousarray(p3[finite])
     sample = _sample(m, config)
     if sample is None:
@@ -224,6 +218,92 @@ def estimate_absolute_pose(
                             "PoseLib returned a non-finite or non-rigid pose", iterations, info)
     logger.debug("PnP: %d/%d inliers after %d iterations", num_inliers, m, iterations)
     return PoseEstimate(w2c, inliers, num_inliers, True, "", iterations, info)
+
+
+def _poselib_camera(camera: Camera) -> dict[str, Any]:
+    """``camera``'s intrinsics as a PoseLib ``PINHOLE`` camera."""
+    return {"model": "PINHOLE", "width": camera.width, "height": camera.height,
+            "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+
+
+def _ransac_options(config: RansacConfig) -> dict[str, Any]:
+    """PoseLib's RANSAC options of ``config``."""
+    return {"max_reproj_error": float(config.max_reproj_error),
+            "success_prob": float(config.success_prob),
+            "min_iterations": int(config.min_iterations),
+            "max_iterations": int(config.max_iterations),
+            "seed": int(config.seed)}
+
+
+def _bundle_options(config: RansacConfig) -> dict[str, Any]:
+    """PoseLib's refinement options of ``config`` (Cauchy loss, scale half the threshold)."""
+    return {"max_iterations": int(config.refine_iterations),
+            "loss_type": "CAUCHY", "loss_scale": 0.5 * float(config.max_reproj_error)}
+
+
+def _poselib_pose(w2c: np.ndarray) -> poselib.CameraPose:
+    """A [4, 4] world-to-camera matrix as a PoseLib pose."""
+    pose = poselib.CameraPose()
+    pose.R = np.ascontiguousarray(w2c[:3, :3], dtype=np.float64)
+    pose.t = np.ascontiguousarray(w2c[:3, 3], dtype=np.float64)
+    return pose
+
+
+def refine_with_posed_views(estimate: PoseEstimate, points2d: np.ndarray, points3d: np.ndarray,
+                            camera: Camera, views: Sequence[tuple[np.ndarray, np.ndarray]],
+                            view_w2c: np.ndarray, view_cameras: Sequence[Camera],
+                            config: RansacConfig, max_epipolar_error: float,
+                            iterations: int = 10) -> PoseEstimate:
+    """Refine a PnP ``estimate`` with the query's 2D-2D matches to images of known pose too.
+
+    PoseLib's hybrid estimator (``poselib.estimate_hybrid_pose``) scores a pose by the 2D-3D
+    reprojection errors and, for every posed view, the Sampson errors of its matches with
+    the query, and refines it on the inliers of both (a pose that agrees with every matched
+    observation, not only with the points triangulated from them). It starts from
+    ``estimate``'s pose, the first model it scores; ``iterations`` RANSAC samples more may
+    replace it only by scoring better.
+
+    Args:
+        estimate: a successful :func:`estimate_absolute_pose` on ``points2d, points3d``.
+        points2d: the query's points. # [N, 2]
+        points3d: their world points. # [N, 3]
+        camera: the query's intrinsics at the resolution of ``points2d``.
+        views: per posed view, ``(view_xy # [M, 2], query_xy # [M, 2])``: its matched
+            keypoints and the query's, in pixels of ``view_cameras[i]`` and ``camera``.
+        view_w2c: the views' world-to-camera poses. # [V, 4, 4]
+        view_cameras: the views' intrinsics.
+        config: the PnP's settings (its reprojection threshold and refinement iterations).
+        max_epipolar_error: the 2D-2D inlier threshold (Sampson error, pixels).
+        iterations: RANSAC iterations after the starting pose.
+
+    Returns:
+        ``estimate`` with the refined pose (its 2D-3D inliers under that pose), or
+        ``estimate`` itself where it failed or PoseLib returned a non-finite pose.
+    """
+    if not estimate.success:
+        return estimate
+    matches = []
+    for i, (view_xy, query_xy) in enumerate(views):
+        m = poselib.PairwiseMatches()
+        m.cam_id1, m.cam_id2 = i, 0
+        m.x1 = np.ascontiguousarray(view_xy, dtype=np.float64)
+        m.x2 = np.ascontiguousarray(query_xy, dtype=np.float64)
+        matches.append(m)
+    ransac_opt = dict(_ransac_options(config), min_iterations=0, max_iterations=int(iterations),
+                      max_epipolar_error=float(max_epipolar_error))
+    p2, p3 = _as_points(points2d, 2, "points2d"), _as_points(points3d, 3, "points3d")
+    pose, info = poselib.estimate_hybrid_pose(
+        np.ascontiguousarray(p2), np.ascontiguousarray(p3), matches, _poselib_camera(camera),
+        [_poselib_pose(w) for w in view_w2c], [_poselib_camera(c) for c in view_cameras],
+        ransac_opt, _bundle_options(config), initial_pose=_poselib_pose(estimate.w2c))
+    w2c = np.eye(4)
+    w2c[:3, :4] = np.asarray(pose.Rt, dtype=np.float64)
+    R = w2c[:3, :3]
+    if not np.isfinite(w2c).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        return estimate
+    inliers = _inliers(p2, p3, pose, camera.K, float(config.max_reproj_error))
+    return PoseEstimate(w2c, inliers, int(inliers.sum()), True, "", estimate.iterations,
+                        dict(estimate.info, hybrid=info))
 
 
 def _sample(m: int, config: RansacConfig) -> np.ndarray | None:
