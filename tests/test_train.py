@@ -972,3 +972,18 @@ def test_cpu_real_preset_widens_only_the_densification() -> None:
     maps = get_map_preset("cpu-real")
     assert maps.detector == get_map_preset("cpu-quick").detector
     assert get_map_preset("cpu-real", longest_edge=320).gaussians.longest_edge == 320
+
+
+def test_cpu_fast_preset_is_cpu_quick_in_a_quarter_of_the_steps() -> None:
+    """cpu-fast: cpu-quick's schedule scaled to 250 steps (the variant measured on the
+    cross-validated real scenes, docs/tuning.md), everything else cpu-quick's."""
+    from stdloc.mapping.pipeline import get_map_preset
+
+    quick, fast = get_preset("cpu-quick").to_dict(), get_preset("cpu-fast").to_dict()
+    schedule = {"steps", "coarse_until", "densify_from", "densify_until", "densify_interval"}
+    assert {k for k in quick if quick[k] != fast[k]} == schedule
+    assert {k: fast[k] for k in sorted(schedule)} == {
+        "coarse_until": 162, "densify_from": 25, "densify_interval": 25, "densify_until": 88,
+        "steps": 250}
+    assert fast["densify_until"] < fast["coarse_until"] < fast["steps"]
+    assert get_map_preset("cpu-fast").detector == get_map_preset("cpu-quick").detector

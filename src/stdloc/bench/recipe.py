@@ -186,7 +186,7 @@ def _map_table(r: _Reader, key: str) -> dict[str, Any]:
     table = r.get(key, dict, "a table of mapping settings", default={})
     m = _Reader(r.file, f"{r.where}.{key}", table)
     m.check_keys(MAP_TABLE_KEYS)
-    m.get("preset", str, "a preset name (cpu-quick, cpu-real, paper)")
+    m.get("preset", str, "a preset name (cpu-quick, cpu-real, cpu-fast, paper)")
     m.get("longest_edge", int, "a positive integer")
     m.get("init", str, "auto, dataset, triangulate or random")
     bg = m.get("background", list, "[r, g, b] in [0, 1]")

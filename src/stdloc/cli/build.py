@@ -81,7 +81,8 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    default="all", help="run the stages up to this one (default: all)")
     p.add_argument("--preset", default="cpu-quick",
                    help="named mapping settings: cpu-quick (default; the demo room), cpu-real "
-                        "(longer densification for real scenes), paper (GPU)")
+                        "(longer densification for real scenes), cpu-fast (cpu-quick in 250 "
+                        "steps, for the photo refinement), paper (GPU)")
     p.add_argument("--longest-edge", type=int, default=None,
                    help="working resolution: longest image side in pixels (K rescaled)")
     p.add_argument("--init", choices=["auto", "dataset", "triangulate", "random"],

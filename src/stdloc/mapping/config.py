@@ -15,6 +15,8 @@ Presets (:data:`PRESETS`):
   views at 160x120) in a minute on 2 CPU cores, with a resolution schedule; see the comments
   in :data:`PRESETS`.
 * ``"cpu-real"``: ``cpu-quick`` with a longer densification window.
+* ``"cpu-fast"``: ``cpu-quick``'s schedule in 250 steps, for maps whose final poses come from
+  the photo refinement.
 """
 
 from __future__ import annotations
@@ -377,6 +379,17 @@ _CPU_QUICK = GaussianTrainConfig(
 # the photo refinement and the resolution schedule (which it inherits: steps 1-649 coarse).
 _CPU_REAL = dataclasses.replace(_CPU_QUICK, steps=1500, densify_until=900)
 
+# cpu-fast: cpu-quick's schedule scaled to 250 steps (a quarter: 162 coarse, densified at
+# steps 25, 50 and 75). The final pose comes from the photos, so the map only serves the
+# sparse stage, the choice of photos, verification and the dense fallback. On the real
+# scenes cross-validated at 320 px (docs/tuning.md, "A map only as sharp as the localizer
+# needs"), against cpu-quick on the same 72 queries: herz-jesus-p25 6.01 against 5.98 mm,
+# 20 of 25 queries identical; temple-ring 0.382 against 0.323 mm, 14 / 13 wins / losses,
+# bootstrap interval of the ratio [0.91, 1.51]; maps 2.5-3.3x faster (92 / 51 s against
+# 230 / 168 s a map, 2 cores).
+_CPU_FAST = dataclasses.replace(_CPU_QUICK, steps=250, coarse_until=162, densify_from=25,
+                                densify_until=88, densify_interval=25)
+
 _PRESETS: dict[str, GaussianTrainConfig] = {
     # The paper: 3DGS schedules (30k steps, densify 500..15k every 100, opacity reset every
     # 3k, SH degree +1 every 1k), feature lr 1e-3, native resolution. The paper uses
@@ -385,6 +398,7 @@ _PRESETS: dict[str, GaussianTrainConfig] = {
     "paper": GaussianTrainConfig(steps=30_000, longest_edge=None, extractor="alike-n"),
     "cpu-quick": _CPU_QUICK,
     "cpu-real": _CPU_REAL,
+    "cpu-fast": _CPU_FAST,
 }
 
 #: Named presets (read-only); derive variants with :func:`get_preset` overrides.

@@ -104,6 +104,8 @@ def _presets() -> dict[str, MapConfig]:
         "cpu-quick": MapConfig(get_preset("cpu-quick"), LandmarkConfig(), cpu_detector),
         # CPU, real scenes: the same, Gaussians densified over a longer window
         "cpu-real": MapConfig(get_preset("cpu-real"), LandmarkConfig(), cpu_detector),
+        # CPU, a quarter of the steps: the photos give the final pose
+        "cpu-fast": MapConfig(get_preset("cpu-fast"), LandmarkConfig(), cpu_detector),
     }
 
 
