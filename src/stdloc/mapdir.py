@@ -280,18 +280,21 @@ class LoadedMap:
     def extractor_name(self) -> str:
         return str(self.meta["feature_extractor"]["name"])
 
+    def _photo_extractor_record(self) -> dict[str, Any]:
+        """``stages.photos.extractor`` (empty: a record from before the field, or no photos
+        stage)."""
+        return (self.stage("photos") or {}).get("extractor") or {}
+
     @property
     def photo_extractor_name(self) -> str:
-        """The extractor of the photos stage's keypoints (``stages.photos.extractor``; a
-        record from before the field, or no photos stage: the map's own)."""
-        record = (self.stage("photos") or {}).get("extractor") or {}
-        return str(record.get("name") or self.extractor_name)
+        """The extractor of the photos stage's keypoints (the map's own where the record
+        names none)."""
+        return str(self._photo_extractor_record().get("name") or self.extractor_name)
 
     @property
     def photo_feature_dim(self) -> int:
         """The photos' descriptor dimension (:attr:`photo_extractor_name`'s)."""
-        record = (self.stage("photos") or {}).get("extractor") or {}
-        return int(record.get("dim") or self.feature_dim)
+        return int(self._photo_extractor_record().get("dim") or self.feature_dim)
 
     def stage(self, name: str) -> dict[str, Any] | None:
         """The record of stage ``name``, or None if that stage has not run."""

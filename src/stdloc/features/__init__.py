@@ -28,6 +28,7 @@ from stdloc.features.registry import (
     ExtractorSpec,
     available_extractors,
     create_extractor,
+    extractor_named,
 )
 from stdloc.features.superpoint import SuperPoint
 from stdloc.features.weights import (
@@ -59,6 +60,7 @@ __all__ = [
     "cell_logits_to_scores",
     "check_image",
     "create_extractor",
+    "extractor_named",
     "default_cache_dir",
     "download_weights",
     "resolve_weights",

@@ -20,7 +20,8 @@ import torch
 
 from stdloc.features.base import DenseExtractor
 
-__all__ = ["EXTRACTORS", "ExtractorSpec", "available_extractors", "create_extractor"]
+__all__ = ["EXTRACTORS", "ExtractorSpec", "available_extractors", "create_extractor",
+           "extractor_named"]
 
 logger = logging.getLogger(__name__)
 
@@ -151,3 +152,14 @@ def create_extractor(
         pretrained or weights is not None,
     )
     return model
+
+
+def extractor_named(name: str, *made: DenseExtractor | None,
+                    device: torch.device | str | None = None) -> DenseExtractor:
+    """The first of the extractors ``made`` (None entries skipped) whose name is ``name``, so
+    that maps and stages sharing an extractor share one network; else a new one from
+    :func:`create_extractor` (pretrained, on ``device``)."""
+    for extractor in made:
+        if extractor is not None and extractor.name == name:
+            return extractor
+    return create_extractor(name, device=device)

@@ -48,7 +48,7 @@ import torch
 
 from stdloc.cameras import Camera
 from stdloc.chunkmap import ROUTING_NPZ, ChunkPlan, is_chunked_map, load_routing, read_chunk_plan
-from stdloc.features import DenseExtractor, create_extractor
+from stdloc.features import DenseExtractor, create_extractor, extractor_named
 from stdloc.features.keypoints import SparseFeatures, detect_and_describe
 from stdloc.localize.cancel import StopCheck
 from stdloc.localize.config import LocalizerConfig
@@ -132,8 +132,7 @@ class ChunkedLocalizer:
         first = LoadedMap(map_dir / plan.chunks[0].dir,
                           read_map_json(map_dir / plan.chunks[0].dir), None)
         extractor = create_extractor(first.extractor_name, device=device)
-        photo_extractor = (extractor if first.photo_extractor_name == extractor.name
-                           else create_extractor(first.photo_extractor_name, device=device))
+        photo_extractor = extractor_named(first.photo_extractor_name, extractor, device=device)
         logger.info("chunked map %s: %d chunks, %d routed photos", map_dir, len(plan.chunks),
                     len(routing.chunk))
         return cls(map_dir, plan, routing, extractor, config, device, photo_extractor)

@@ -55,7 +55,7 @@ import torch
 from stdloc.cameras import Camera
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
-from stdloc.features import DenseExtractor, create_extractor
+from stdloc.features import DenseExtractor, extractor_named
 from stdloc.features.keypoints import SparseFeatures, detect_and_describe
 from stdloc.gaussians import FeatureGaussians, encode_features
 from stdloc.geometry import look_at, scene_radius
@@ -228,8 +228,7 @@ class Localizer:
         detector = None
         if loaded.stage("detector") is not None:
             detector = load_detector(map_dir / loaded.stage("detector")["file"], device)
-        if extractor is None or extractor.name != loaded.extractor_name:
-            extractor = create_extractor(loaded.extractor_name, device=device)
+        extractor = extractor_named(loaded.extractor_name, extractor, device=device)
         longest = loaded.stage("gaussians")["config"].get("longest_edge")
         recorded = loaded.meta.get("scene", {}).get("preprocess", [])
         preprocess = tuple(p for p in recorded if p in QUERY_PREPROCESSING)
@@ -238,11 +237,8 @@ class Localizer:
                         map_dir, ", ".join(preprocess))
         photos = None
         if config.photos is not None and loaded.stage("photos") is not None:
-            name = loaded.photo_extractor_name
-            if name == extractor.name:
-                photo_extractor = extractor
-            elif photo_extractor is None or photo_extractor.name != name:
-                photo_extractor = create_extractor(name, device=device)
+            photo_extractor = extractor_named(loaded.photo_extractor_name, extractor,
+                                              photo_extractor, device=device)
             photos = load_photos(map_dir / loaded.stage("photos")["file"],
                                  loaded.photo_feature_dim)
         elif config.photos is not None:
@@ -374,8 +370,7 @@ class Localizer:
         if q.photo_query is None:
             q.photo_query = detect_and_describe(
                 self.photo_extractor, resize_image(q.img, cam.width, cam.height),
-                pcfg.max_keypoints,
-                pcfg.nms_radius)
+                pcfg.max_keypoints, pcfg.nms_radius)
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,
                                    memo=q.photo_matches)

@@ -210,10 +210,8 @@ def estimate_absolute_pose(
         return PoseEstimate(None, inliers, num_inliers, False,
                             f"too few inliers ({num_inliers} < {config.min_inliers} of {m})",
                             iterations, info)
-    w2c = np.eye(4)
-    w2c[:3, :4] = np.asarray(pose.Rt, dtype=np.float64)
-    R = w2c[:3, :3]
-    if not np.isfinite(w2c).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+    w2c = _rigid_w2c(pose)
+    if w2c is None:
         return PoseEstimate(None, inliers, num_inliers, False,
                             "PoseLib returned a non-finite or non-rigid pose", iterations, info)
     logger.debug("PnP: %d/%d inliers after %d iterations", num_inliers, m, iterations)
@@ -239,6 +237,17 @@ def _bundle_options(config: RansacConfig) -> dict[str, Any]:
     """PoseLib's refinement options of ``config`` (Cauchy loss, scale half the threshold)."""
     return {"max_iterations": int(config.refine_iterations),
             "loss_type": "CAUCHY", "loss_scale": 0.5 * float(config.max_reproj_error)}
+
+
+def _rigid_w2c(pose: poselib.CameraPose) -> np.ndarray | None:
+    """A PoseLib pose as a [4, 4] world-to-camera matrix; None where it is not finite or
+    its rotation not orthonormal."""
+    w2c = np.eye(4)
+    w2c[:3, :4] = np.asarray(pose.Rt, dtype=np.float64)
+    R = w2c[:3, :3]
+    if not np.isfinite(w2c).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        return None
+    return w2c
 
 
 def _poselib_pose(w2c: np.ndarray) -> poselib.CameraPose:
@@ -296,10 +305,8 @@ def refine_with_posed_views(estimate: PoseEstimate, points2d: np.ndarray, points
         np.ascontiguousarray(p2), np.ascontiguousarray(p3), matches, _poselib_camera(camera),
         [_poselib_pose(w) for w in view_w2c], [_poselib_camera(c) for c in view_cameras],
         ransac_opt, _bundle_options(config), initial_pose=_poselib_pose(estimate.w2c))
-    w2c = np.eye(4)
-    w2c[:3, :4] = np.asarray(pose.Rt, dtype=np.float64)
-    R = w2c[:3, :3]
-    if not np.isfinite(w2c).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+    w2c = _rigid_w2c(pose)
+    if w2c is None:
         return estimate
     inliers = _inliers(p2, p3, pose, camera.K, float(config.max_reproj_error))
     return PoseEstimate(w2c, inliers, int(inliers.sum()), True, "", estimate.iterations,
