@@ -14,9 +14,12 @@ calibrated on (docs/tuning.md).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from stdloc.data.formats import load_dataset
 from stdloc.evaluate import write_json
@@ -37,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-verify", action="store_true",
                    help="accept every PnP pose (the paper's rule), for comparison")
+    p.add_argument("--query-turns", type=int, nargs="*", default=None, metavar="K",
+                   help="LocalizerConfig.query_turns (quarter turns; none given: no turns; "
+                        "default: the config's default)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -57,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         config = LocalizerConfig(verify=VerifyConfig(enabled=not args.no_verify))
         if args.no_verify:  # still compute the statistics, accept everything
             config = LocalizerConfig(verify=VerifyConfig(min_margin=-2.0, min_coverage=0.0))
+        if args.query_turns is not None:
+            config = dataclasses.replace(config, query_turns=tuple(args.query_turns))
         loc = Localizer.from_map(map_dir, config)
         rep = rejection_report(loc, negs, queries[0].camera, queries, progress=True)
         results[str(map_dir)] = rep
@@ -65,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
               f"(max margin {n['max_margin']}), by kind {n['by_kind']}; "
               f"queries accepted {q['accepted']}/{q['num']} (min margin {q['min_margin']})")
         print("  accepted negatives:", n["accepted_labels"][:10])
+        for role in ("negative", "positive"):
+            ms = [r["ms"] for r in rep["rows"] if r["role"] == role]
+            print(f"  {role}s: median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
     if args.json is not None:
         write_json(args.json, results)
     return 0

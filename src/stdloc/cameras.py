@@ -140,6 +140,19 @@ class Camera:
         """The same intrinsics with another world-to-camera pose ``w2c`` [4, 4]."""
         return Camera(self.K, w2c, self.width, self.height)
 
+    def turned(self, k: int) -> Camera:
+        """The camera of its image turned ``k`` quarter turns counter-clockwise
+        (``np.rot90``'s sense, :func:`stdloc.features.keypoints.turn_image`): the same
+        centre, rolled about its optical axis, with the intrinsics and size of the turned
+        image."""
+        cam = self
+        for _ in range(k % 4):  # (u, v) -> (v, width - u); camera axes (x, y, z) -> (y, -x, z)
+            roll = np.eye(4)
+            roll[:3, :3] = [[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+            cam = Camera.from_params(cam.fy, cam.fx, cam.cy, cam.width - cam.cx, cam.height,
+                                     cam.width, roll @ cam.w2c)
+        return cam
+
     def check_image_size(self, width: int, height: int, what: str = "image") -> None:
         """Raise ``ValueError`` unless ``(width, height)`` is the resolution K belongs to."""
         if (width, height) != (self.width, self.height):

@@ -123,6 +123,7 @@ def _row(frame: Frame, result: LocalizationResult) -> dict[str, Any]:
                            "verification_margin": ver.margin if ver is not None else math.nan,
                            "verification_coverage": (ver.coverage if ver is not None
                                                      else math.nan),
+                           "verification_turns": ver.turns if ver is not None else 0,
                            "sparse_rotation_error_deg": rs, "sparse_translation_error": ts,
                            "sparse_inliers": sp.pose.num_inliers if sp is not None else 0,
                            "sparse_matches": int(len(sp.match_landmarks)) if sp is not None
@@ -157,7 +158,7 @@ def _failed_row(frame: Frame, reason: str) -> dict[str, Any]:
     """The row of a query that could not be processed at all (e.g. an unreadable image)."""
     row: dict[str, Any] = {"name": frame.name, "success": False, "reason": reason,
                            "confidence": 0.0, "verification_margin": math.nan,
-                           "verification_coverage": math.nan,
+                           "verification_coverage": math.nan, "verification_turns": 0,
                            "sparse_rotation_error_deg": math.inf,
                            "sparse_translation_error": math.inf, "sparse_inliers": 0,
                            "sparse_matches": 0}

@@ -144,7 +144,9 @@ def rejection_report(localizer: Any, negatives: Sequence[NegativeImage], camera:
                      "reason": r.reason, "confidence": r.confidence,
                      "margin": None if v is None else v.margin,
                      "coverage": None if v is None else v.coverage,
-                     "sparse_inliers": r.sparse.pose.num_inliers if r.sparse else 0})
+                     "sparse_inliers": r.sparse.pose.num_inliers if r.sparse else 0,
+                     "turns": None if v is None else v.turns,
+                     "ms": r.timing_ms.get("total", 0.0)})
 
     def margins(role: str) -> list[float]:
         return [r["margin"] for r in rows if r["role"] == role and r["margin"] is not None

@@ -120,6 +120,11 @@ def add_localizer_args(p: argparse.ArgumentParser) -> None:
                    help="sparse keypoints: the scene-specific detector (scene), the "
                         "extractor's own (extractor), or auto (default: the detector when "
                         "the map has one)")
+    p.add_argument("--query-turns", type=int, nargs="*", default=None, metavar="K",
+                   choices=(1, 2, 3),
+                   help="quarter turns at which a query that the upright features do not "
+                        "localize is described too, for queries rolled against the map "
+                        "(default: 2, upside down; '1 2 3' for any roll; none given: off)")
 
 
 def photo_options(items: list[str], enabled: bool = True) -> bool | dict[str, Any]:
@@ -153,7 +158,8 @@ def localizer_config(args: argparse.Namespace):
         "photos": photo_options(args.photo_set, not args.no_photos),
         "iterations": args.iterations,
         "fine_longest_edge": args.fine_longest_edge,
-        "sparse_longest_edge": args.sparse_longest_edge, "keypoints": args.keypoints})
+        "sparse_longest_edge": args.sparse_longest_edge, "keypoints": args.keypoints,
+        "query_turns": None if args.query_turns is None else tuple(args.query_turns)})
 
 
 def add_ray_args(p: argparse.ArgumentParser) -> None:

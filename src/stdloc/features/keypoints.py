@@ -23,7 +23,8 @@ import torch.nn.functional as F
 from stdloc.detector import nms_topk
 from stdloc.features.base import DenseExtractor
 
-__all__ = ["SparseFeatures", "detect_and_describe", "subpixel_offsets"]
+__all__ = ["SparseFeatures", "describe_turned", "detect_and_describe", "subpixel_offsets",
+           "turn_image", "turn_points"]
 
 #: Temperature of the 3x3 soft-argmax on the score map (ALIKE's scores lie in [0, 1]).
 SOFTARGMAX_TEMPERATURE = 0.02
@@ -98,3 +99,39 @@ def detect_and_describe(extractor: DenseExtractor, image: torch.Tensor, max_keyp
     descriptors = describe(xy)
     return SparseFeatures(xy.cpu().numpy().astype(np.float64), descriptors.cpu(),
                           kp.scores.cpu().numpy().astype(np.float32))
+
+
+def turn_image(image: torch.Tensor, k: int) -> torch.Tensor:
+    """``image`` # [H, W, C] turned ``k`` quarter turns counter-clockwise (``np.rot90``'s
+    sense). # [H, W, C] or [W, H, C]"""
+    return torch.rot90(image, k % 4, dims=(0, 1))
+
+
+def turn_points(xy: np.ndarray, k: int, width: int, height: int) -> np.ndarray:
+    """Continuous pixel positions # [K, 2] in an image of ``width`` x ``height``, moved to
+    where :func:`turn_image` by ``k`` puts them. # [K, 2]"""
+    out = np.asarray(xy, dtype=np.float64).copy()
+    w, h = width, height
+    for _ in range(k % 4):  # one counter-clockwise quarter turn: (x, y) -> (y, w - x)
+        out = np.stack([out[:, 1], w - out[:, 0]], axis=1)
+        w, h = h, w
+    return out
+
+
+@torch.no_grad()
+def describe_turned(extractor: DenseExtractor, image: torch.Tensor, xy: np.ndarray,
+                    turns: tuple[int, ...]) -> dict[int, torch.Tensor]:
+    """The descriptors of the keypoints ``xy`` # [K, 2] of ``image`` # [H, W, 3] with the image
+    turned by each of ``turns`` quarter turns counter-clockwise: the keypoints stay those
+    found upright, described as a photo rolled by that much against the image would see them
+    (the local features are not rotation invariant). ``{k: # [K, D] float32}``"""
+    device = next(extractor.parameters()).device
+    height, width = image.shape[:2]
+    out: dict[int, torch.Tensor] = {}
+    for k in turns:
+        turned = turn_image(image, k)
+        _, describe = extractor.sparse_maps(turned.permute(2, 0, 1)[None].to(device))
+        moved = torch.as_tensor(turn_points(xy, k, width, height), dtype=torch.float32,
+                                device=device)
+        out[k] = describe(moved).cpu()
+    return out

@@ -139,6 +139,18 @@ class LocalizerConfig:
             rendered them (default). False: they render the ``D``-dim decoded features the
             map stores. No effect on other maps.
         routing: how a chunked map routes a query to its chunks (:class:`RoutingConfig`).
+        query_turns: quarter turns (counter-clockwise, each 1, 2 or 3) at which the query is
+            described as well, for a query rolled in its image plane against the mapping
+            photos and the map (the local features are not rotation invariant): where the
+            upright query gives no photo pose, the photo refinement retries from the photos
+            retrieved by descriptors, each photo matched with the query's upright or turned
+            keypoint descriptors, whichever matches it most; and verification, when a pose
+            fails with the upright features, compares the map with the turned query's
+            features turned back (:attr:`~stdloc.localize.verify.Verification.turns`).
+            A query the upright path localizes is unchanged. Default ``(2,)``: the views
+            upside down against their neighbours (temple-ring's gantry rolls the camera by
+            180 degrees between its two halves; docs/tuning.md); ``(1, 2, 3)`` for any roll,
+            ``()`` for none (a failing query then costs no more extraction).
     """
 
     sparse_longest_edge: int | None = None
@@ -152,11 +164,12 @@ class LocalizerConfig:
     dense_always: bool = False
     low_dim_features: bool = True
     routing: RoutingConfig = field(default_factory=RoutingConfig)
+    query_turns: tuple[int, ...] = (2,)
 
     #: The keys :meth:`from_options` takes (the CLI's localizer flags; recipes' tables).
     OPTIONS = ("dense", "iterations", "fine_longest_edge", "sparse_longest_edge",
                "upsample_fine", "max_fine_factor", "tracking_iterations", "photos",
-               "dense_always", "keypoints", "low_dim_features")
+               "dense_always", "keypoints", "low_dim_features", "query_turns")
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any] | None = None) -> LocalizerConfig:
@@ -198,6 +211,12 @@ class LocalizerConfig:
         if self.tracking_iterations is not None and self.tracking_iterations < 1:
             raise ValueError(f"LocalizerConfig.tracking_iterations must be >= 1 or None, got "
                              f"{self.tracking_iterations}")
+        turns = tuple(self.query_turns)
+        if (any(isinstance(k, bool) or k not in (1, 2, 3) for k in turns)
+                or len(set(turns)) != len(turns)):
+            raise ValueError(f"LocalizerConfig.query_turns must hold distinct quarter turns "
+                             f"among 1, 2 and 3, got {self.query_turns!r}")
+        object.__setattr__(self, "query_turns", turns)
 
 
     @property

@@ -24,6 +24,15 @@ Pipeline for one query (paper Sec. 3.4, and the photo refinement):
    pose, the dense pose, the sparse pose (a later stage may walk away from a good earlier
    pose). The first accepted one is the answer.
 
+**A query rolled against the map** (``LocalizerConfig.query_turns``, default a half turn):
+the local features are not rotation invariant, so a query upside down against its nearest
+photos (temple-ring's gantry rolls its camera by 180 degrees between the ring's two halves)
+matches neither them nor the map's features. Where the upright query gives no photo pose, the
+photo refinement retries with the query's keypoints described in the image turned by each
+of ``query_turns`` (from the photos those descriptors retrieve); and a candidate the upright
+features do not verify is compared with the turned query's features too. A query that the
+upright path localizes is unchanged; a failing one costs one more extraction per turn.
+
 The camera given with an image must describe that image: its width and height must equal the
 image's (a mismatch is an error, not a silent rescale; the official code's silent failure
 when they differed gave kilometre errors). Input mistakes raise
@@ -56,7 +65,12 @@ from stdloc.cameras import Camera
 from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, extractor_named
-from stdloc.features.keypoints import SparseFeatures, detect_and_describe
+from stdloc.features.keypoints import (
+    SparseFeatures,
+    describe_turned,
+    detect_and_describe,
+    turn_image,
+)
 from stdloc.gaussians import FeatureGaussians, encode_features
 from stdloc.geometry import look_at, scene_radius
 from stdloc.landmarks import Landmarks, load_landmarks
@@ -288,12 +302,24 @@ class Localizer:
         """The map's image preprocessing applied to a query. # [H, W, 3] -> # [H, W, 3]"""
         return preprocess_query(img, self.preprocess)
 
-    def _verify(self, desc: torch.Tensor, image: torch.Tensor, camera: Camera,
-                w2c: np.ndarray, textured: torch.Tensor | None) -> Verification:
-        """:func:`verify_pose` of ``w2c`` with this map and config (``textured``: the query's
-        texture mask, computed once per query)."""
-        return verify_pose(self.gaussians, desc, self.extractor.stride, image, camera, w2c,
-                           self.config.verify, textured, self.feature_decoder)
+    def _verify(self, q: QueryState, w2c: np.ndarray) -> Verification:
+        """:func:`verify_pose` of ``w2c`` against the query at the sparse working resolution,
+        with its turned features where the upright ones fall short (``query_turns``)."""
+        turned = (lambda: self._turned_desc(q)) if self.config.query_turns else None
+        return verify_pose(self.gaussians, q.desc, self.extractor.stride, q.img_s, q.cam_s,
+                           w2c, self.config.verify, q.textured, self.feature_decoder, turned)
+
+    def _turned_desc(self, q: QueryState) -> list[tuple[int, torch.Tensor]]:
+        """The query's dense features # [D, hd, wd] with the image turned by each of
+        ``query_turns`` and turned back, computed once (timed as feature extraction)."""
+        if q.turned_desc is None:
+            t0 = time.perf_counter()
+            q.turned_desc = [(k, torch.rot90(self._extract(turn_image(q.img_s, k))[0], -k,
+                                             dims=(1, 2)))
+                             for k in self.config.query_turns]
+            synchronize(self.device)
+            q.timing["feature_extraction"] += 1e3 * (time.perf_counter() - t0)
+        return q.turned_desc
 
     @torch.no_grad()
     def _extract(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -359,7 +385,8 @@ class Localizer:
                             retrieved: np.ndarray | None = None) -> PhotoResult | None:
         """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors,
         or ``retrieved``, the routing's); None when the map has no photos or the config
-        disables it. Adds its time to ``q.timing``."""
+        disables it. Where it fails (and the photos were not the routing's), the query's
+        turned descriptors are tried (``query_turns``). Adds its time to ``q.timing``."""
         pcfg = self.config.photos
         if pcfg is None or self.photos is None or not self.photos_enabled:
             return None
@@ -374,10 +401,33 @@ class Localizer:
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,
                                    memo=q.photo_matches)
+        if (not photo.success and self.config.query_turns and pcfg.descriptor_retrieval
+                and retrieved is None):  # the routing ranked the photos by upright matches
+            photo = self._turned_photos(q, cam) or photo
         q.timing["photo_refinement"] += 1e3 * (time.perf_counter() - t0)
         if not photo.success:
             logger.debug("photo refinement: %s", photo.reason)
         return photo
+
+    def _turned_photos(self, q: QueryState, cam: Camera) -> PhotoResult | None:
+        """The photo refinement from the photos retrieved by descriptors with the query
+        described turned by each of ``query_turns`` in turn (its keypoints unchanged): the
+        first that succeeds, or None. Each turn's matches are memoised for the query."""
+        assert q.photo_query is not None and self.photos is not None
+        pcfg = self.config.photos
+        assert pcfg is not None
+        if q.turned_photo_queries is None:
+            image = resize_image(q.img, cam.width, cam.height)
+            turned = describe_turned(self.photo_extractor, image, q.photo_query.xy,
+                                     self.config.query_turns)
+            q.turned_photo_queries = {k: (dataclasses.replace(q.photo_query, descriptors=d), {})
+                                      for k, d in turned.items()}
+        for k, (query, memo) in q.turned_photo_queries.items():
+            photo = refine_with_photos(self.photos, query, cam, None, pcfg, self.camera_extent,
+                                       memo=memo)
+            if photo.success:
+                return dataclasses.replace(photo, retrieval=f"descriptors, turned {k}")
+        return None
 
     def _from_routed_photos(self, q: QueryState, photos: np.ndarray
                             ) -> LocalizationResult | None:
@@ -399,7 +449,7 @@ class Localizer:
         if not self.config.verify.enabled:
             return q.result(True, "", q.photo.w2c)
         check_stop(q.should_stop, "verification")
-        verification = self._verify(q.desc, q.img_s, q.cam_s, q.photo.w2c, q.textured)
+        verification = self._verify(q, q.photo.w2c)
         q.timing["verification"] += verification.ms
         if verification.accepted:
             return q.result(True, "", q.photo.w2c, verification)
@@ -541,7 +591,7 @@ class Localizer:
             if not self.config.verify.enabled:
                 chosen = (name, pose)
                 break
-            tried.append((name, self._verify(q.desc, q.img_s, q.cam_s, pose, q.textured)))
+            tried.append((name, self._verify(q, pose)))
             if tried[-1][1].accepted:
                 chosen = (name, pose)
                 break

@@ -166,8 +166,10 @@ class PhotoResult:
         reason: why not ("" on success).
         w2c: the refined pose, None unless ``success``. # [4, 4]
         photos: names of the photos matched.
-        retrieval: how they were chosen: ``"pose"``, ``"descriptors"`` or ``"routing"``
-            (ranked by a chunked map's routing).
+        retrieval: how they were chosen: ``"pose"``, ``"descriptors"``, ``"routing"``
+            (ranked by a chunked map's routing) or ``"descriptors, turned k"`` (the
+            localizer's retry with the query described turned by ``k`` quarter turns,
+            :attr:`~stdloc.localize.config.LocalizerConfig.query_turns`).
         num_matches: query-photo matches over all photos.
         num_points: triangulated 2D-3D correspondences.
         pose: the PnP estimate (None if it was not run).

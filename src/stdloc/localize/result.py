@@ -135,6 +135,12 @@ class QueryState:
     photo_query: SparseFeatures | None = None
     #: the query's matches with the photos its photo refinements met (reused by a later one)
     photo_matches: MatchMemo = field(default_factory=dict)
+    #: ``photo_query`` described turned by each of ``LocalizerConfig.query_turns``, with its
+    #: matches with the photos met so far: ``{k: (features, memo)}``; made when first needed
+    turned_photo_queries: dict[int, tuple[SparseFeatures, MatchMemo]] | None = None
+    #: the query's dense features with the image turned by ``k`` quarter turns and turned
+    #: back, for verification; computed when first needed ``[(k, # [D, hd, wd])]``
+    turned_desc: list[tuple[int, torch.Tensor]] | None = None
 
     @property
     def tracking(self) -> bool:

@@ -26,7 +26,11 @@ sparse working resolution) and compares them with the query descriptors there:
   are evidence pixels.
 
 The pose is accepted when the evidence covers at least ``min_coverage`` of the textured
-query and ``margin >= min_margin``. ``confidence`` is ``margin`` mapped through a logistic
+query and ``margin >= min_margin``. A query rolled against the map's views has features that
+disagree with the map at its true pose (the features are not rotation invariant): given
+``turned``, a pose the upright features do not pass is compared with the features of the
+query turned by a quarter turn or more and turned back, and the best margin counts
+(``Verification.turns``; the localizer's ``LocalizerConfig.query_turns``). ``confidence`` is ``margin`` mapped through a logistic
 calibrated on true and chance poses of several scenes (``confidence_center``,
 ``confidence_scale``; see docs/tuning.md): about 0.5 at the acceptance threshold, near 1 for
 true poses.
@@ -37,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,6 +104,10 @@ class Verification:
         confidence: in [0, 1], logistic in ``margin``.
         num_evidence: number of evidence pixels (at the descriptor resolution).
         ms: time spent.
+        turns: the quarter turns of the query whose features these figures are of: 0 for
+            the upright query; ``k`` when only the query turned by ``k`` (its features
+            turned back) agreed with the map (:attr:`LocalizerConfig.query_turns
+            <stdloc.localize.config.LocalizerConfig.query_turns>`).
     """
 
     accepted: bool
@@ -110,6 +119,7 @@ class Verification:
     confidence: float
     num_evidence: int
     ms: float
+    turns: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (:func:`stdloc.jsonio.jsonable`: non-finite values as None)."""
@@ -152,7 +162,9 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
                 image: torch.Tensor, camera: Camera, w2c: np.ndarray,
                 config: VerifyConfig = VerifyConfig(),
                 textured: torch.Tensor | None = None,
-                feature_decoder: torch.Tensor | None = None) -> Verification:
+                feature_decoder: torch.Tensor | None = None,
+                turned: Callable[[], Sequence[tuple[int, torch.Tensor]]] | None = None
+                ) -> Verification:
     """Check a pose against the whole query (module docstring).
 
     Args:
@@ -167,6 +179,10 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
             (else computed here from ``image``). # [h, w] bool
         feature_decoder: the decoder of a low-dimensional map (:func:`stdloc.render.render`).
             # [D, d]
+        turned: called only when the upright ``descriptors`` fall short of the margin: the
+            query's descriptors with the image turned by ``k`` quarter turns and turned back
+            into the query's frame, ``[(k, # [D, h, w])]``; the best margin of all counts
+            (the map is rendered once).
 
     Returns:
         The :class:`Verification`.
@@ -188,12 +204,12 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
     n_tex, n_ev = int(textured.sum()), int(evidence.sum())
 
     def result(accepted: bool, reason: str, agreement: float = math.nan,
-               chance: float = math.nan) -> Verification:
+               chance: float = math.nan, turns: int = 0) -> Verification:
         margin = agreement - chance
         conf = _confidence(margin, config) if accepted or math.isfinite(margin) else 0.0
         return Verification(accepted, reason, agreement, chance, margin,
                             n_ev / max(n_tex, 1), conf, n_ev,
-                            1e3 * (time.perf_counter() - t0))
+                            1e3 * (time.perf_counter() - t0), turns)
 
     if n_tex == 0:
         return result(False, "the query has no texture to verify a pose against")
@@ -202,16 +218,32 @@ def verify_pose(gaussians: FeatureGaussians, descriptors: torch.Tensor, stride: 
         return result(False, f"at the estimated pose the map covers {100 * coverage:.0f} % of "
                              f"the query's textured pixels (need "
                              f"{100 * config.min_coverage:.0f} %)")
-    q = descriptors.permute(1, 2, 0)[evidence].float()  # [E, D]
-    r = feats[evidence].float().to(q.device)  # [E, D]
-    agreement = float((q * r).sum(-1).mean())
-    gen = torch.Generator().manual_seed(config.seed)
-    perm = torch.randperm(n_ev, generator=gen).to(q.device)
-    chance = float((q * r[perm]).sum(-1).mean())
+    r = feats[evidence].float()  # [E, D]
+    perm = torch.randperm(n_ev, generator=torch.Generator().manual_seed(config.seed))
+    best = (0, *_agreement(descriptors, evidence, r, perm))
+    if best[1] - best[2] < config.min_margin and turned is not None:
+        for k, desc in turned():
+            if tuple(desc.shape[1:]) != (h, w):  # a stride that does not divide the size
+                desc = F.normalize(F.interpolate(desc[None].float(), size=(h, w),
+                                                 mode="bilinear", align_corners=False)[0], dim=0)
+            candidate = (k, *_agreement(desc, evidence, r, perm))
+            if candidate[1] - candidate[2] > best[1] - best[2]:
+                best = candidate
+    turns, agreement, chance = best
     margin = agreement - chance
     if margin < config.min_margin:
         return result(False, f"the map rendered at the estimated pose does not match the "
                              f"query (feature agreement {agreement:.2f}, chance {chance:.2f}: "
                              f"margin {margin:.2f} < {config.min_margin:.2f})",
-                      agreement, chance)
-    return result(True, "", agreement, chance)
+                      agreement, chance, turns)
+    return result(True, "", agreement, chance, turns)
+
+
+def _agreement(descriptors: torch.Tensor, evidence: torch.Tensor, rendered: torch.Tensor,
+               perm: torch.Tensor) -> tuple[float, float]:
+    """``(agreement, chance)``: the mean cosine of the query's ``descriptors`` # [D, h, w]
+    and the ``rendered`` features # [E, D] over the ``evidence`` pixels # [h, w], and with
+    the rendered pixels permuted by ``perm`` # [E]."""
+    q = descriptors.permute(1, 2, 0)[evidence.to(descriptors.device)].float()  # [E, D]
+    r = rendered.to(q.device)
+    return float((q * r).sum(-1).mean()), float((q * r[perm.to(q.device)]).sum(-1).mean())
