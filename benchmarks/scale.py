@@ -2,8 +2,8 @@
 
 For each view count (default 200, 1,000 and 2,000) the synthetic room is generated at 320x240
 with 10 queries (under ``--work``, reused) and mapped in a fresh child process with
-``stdloc map DATA MAP --longest-edge 320 --set steps=100 --set coarse_until=0 --set
-densify_until=50`` (a short Gaussian training, so the run stays short while every view is
+``stdloc map DATA MAP --preset cpu-quick --longest-edge 320 --set steps=100 --set
+coarse_until=0 --set densify_until=50`` (a short Gaussian training, so the run stays short while every view is
 loaded, extracted, scored and described). A thread in the child samples its resident memory
 every 20 ms and closes a stage's window when the stage's record appears in ``map.json``, so
 each stage gets its own wall time and peak RSS (the Gaussian stage's includes the feature
@@ -140,8 +140,9 @@ print(json.dumps({"rss_before_load": base, "rss_after_load": loaded, "queries": 
                   "rss_after_queries": status("VmRSS")}))
 """
 
-MAP_ARGS = ["--longest-edge", "320", "--set", "steps=100", "--set", "coarse_until=0",
-            "--set", "densify_until=50", "--no-progress"]
+#: cpu-quick cut to 100 steps, as every scale table in docs/tuning.md was measured
+MAP_ARGS = ["--preset", "cpu-quick", "--longest-edge", "320", "--set", "steps=100", "--set",
+            "coarse_until=0", "--set", "densify_until=50", "--no-progress"]
 
 
 def _dataset(work: Path, num_views: int, rooms: tuple[int, int] = (1, 1)) -> Path:

@@ -29,7 +29,10 @@ from stdloc.mapping.chunks import (
 #: Two rooms side by side, 50 mapping views and 8 queries each (and the door's walks).
 BUILDING = SyntheticConfig(seed=3, num_train=110, num_test=16, num_points=4000, rooms=(1, 2))
 #: A short schedule: every chunk trains 150 steps (about 15 s each on two cores).
-MAP_ARGS = ["--set", "steps=150", "--chunks", "2", "--threads", "1", "--no-progress"]
+#: the chunked maps' settings: cpu-quick's schedule cut to 150 steps (the thresholds below
+#: were measured on it)
+MAP_ARGS = ["--preset", "cpu-quick", "--set", "steps=150", "--chunks", "2", "--threads", "1",
+            "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -257,8 +260,8 @@ def test_an_interrupted_build_resumes_and_another_plan_is_refused(
     assert main(["map", str(building), str(out), *MAP_ARGS]) == 0
     assert _digests(out) == _digests(chunked_map)  # chunk-000 reused, chunk-001 rebuilt
     assert isinstance(open_localizer(out), ChunkedLocalizer)
-    assert main(["map", str(building), str(out), "--set", "steps=150", "--chunks", "3",
-                 "--no-progress"]) == 2
+    assert main(["map", str(building), str(out), "--preset", "cpu-quick", "--set", "steps=150",
+                 "--chunks", "3", "--no-progress"]) == 2
     assert "holds another plan" in caplog.text and "--force" in caplog.text
     with pytest.raises(MapFormatError, match="chunked map"):
         from stdloc.mapdir import read_map_json

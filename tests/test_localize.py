@@ -319,7 +319,9 @@ def test_demo_reuses_the_built_room_and_map(small_room: Path, small_map: Path,
     shutil.copytree(small_room, out / "data")
     shutil.copytree(small_map, out / "map")
     ply_mtime = (out / "map" / "gaussians.ply").stat().st_mtime_ns
-    summary = run_demo(DemoConfig(output=out, progress=False))
+    # the suite's map is cpu-quick's (the demo's default is cpu-fast: another preset's map
+    # would be refused, not silently reused)
+    summary = run_demo(DemoConfig(output=out, preset="cpu-quick", progress=False))
     assert (out / "map" / "gaussians.ply").stat().st_mtime_ns == ply_mtime  # not rebuilt
     assert not (out / "map" / "detector.pt").exists()
     assert "detector" not in json.loads((out / "map" / "map.json").read_text())["stages"]

@@ -232,6 +232,7 @@ def test_cli_map_settings_from_set_and_config(tiny_synthetic_dataset: Path, tmp_
     build = meta["build"]
     assert build["settings"]["gaussians"] == {"steps": 15, "checkpoint_every": 0}
     assert build["settings"]["longest_edge"] == 72 and build["seconds"] > 0
+    assert build["settings"]["preset"] == "cpu-fast"  # the default, recorded
     assert build["total_seconds"] >= build["seconds"]
     for bad, message in [(["--set", "stepz=3"], "--set stepz: no such mapping setting"),
                          (["--set", "detector.stepz=3"], "unknown detector setting keys"),

@@ -6,8 +6,8 @@ Stages, each writing under ``OUTPUT/`` and skipped on a rerun when its artefact 
 1. ``data/``: the synthetic room (60 mapping views, 20 queries at 160x120, GT depth).
 2. a render check: Gaussians initialised on the SfM points, rendered with the chosen backend
    and compared with the pure-torch reference.
-3. ``map/``: the three mapping stages (:func:`stdloc.mapping.pipeline.build_map`, preset
-   ``cpu-quick``).
+3. ``map/``: the three mapping stages (:func:`stdloc.mapping.pipeline.build_map`, the
+   default preset, ``cpu-fast``).
 4. ``evaluation/``: every query localized (:mod:`stdloc.evaluate`): the sparse stage, the
    photo refinement, the dense stage where the refinement failed.
 5. ``report/``: ``report.html`` and its PNGs
@@ -43,6 +43,7 @@ from stdloc.localize import DENSE_INDOOR, Localizer, LocalizerConfig
 from stdloc.localize.localizer import load_image
 from stdloc.mapdir import load_map
 from stdloc.mapping.losses import psnr
+from stdloc.mapping.config import DEFAULT_PRESET
 from stdloc.mapping.pipeline import build_map
 from stdloc.progress import progress_bar
 from stdloc.render import render
@@ -78,7 +79,7 @@ class DemoConfig:
     force: bool = False
     backend: str = "auto"
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
-    preset: str = "cpu-quick"
+    preset: str = DEFAULT_PRESET
     dense_iterations: int = 1
     fine_longest_edge: int = 320
     seed: int = 0

@@ -18,7 +18,7 @@ A recipe (``stdloc bench RECIPE.toml``; examples in the repository's ``recipes/`
     #                          # those its queries (stdloc.bench.folds; split is then unused)
     # map_dir = "maps/temple"  # a map built before (used as it is, instead of [scenes.map])
     [scenes.map]               # mapping (stdloc map): a preset and overrides
-    preset = "cpu-quick"
+    preset = "cpu-fast"        # the default (stdloc.mapping.config.DEFAULT_PRESET)
     longest_edge = 320
     # init = "triangulate", background = [0, 0, 0]
     # gaussians = {steps = 500}, landmarks = {...}, detector = {steps = 100}

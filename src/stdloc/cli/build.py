@@ -79,10 +79,11 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     p.add_argument("map_dir", type=Path)
     p.add_argument("--stage", choices=["gaussians", "landmarks", "detector", "photos", "all"],
                    default="all", help="run the stages up to this one (default: all)")
-    p.add_argument("--preset", default="cpu-quick",
-                   help="named mapping settings: cpu-quick (default; the demo room), cpu-real "
-                        "(longer densification for real scenes), cpu-fast (cpu-quick in 250 "
-                        "steps, for the photo refinement), paper (GPU)")
+    p.add_argument("--preset", default=None,
+                   help="named mapping settings: cpu-fast (default: 250 steps, as accurate "
+                        "as cpu-quick with the photo refinement, docs/tuning.md), cpu-quick "
+                        "(1,000 steps, a sharper map for the dense stage, --no-photos), "
+                        "cpu-real (cpu-quick densified longer), paper (30k steps, GPU)")
     p.add_argument("--longest-edge", type=int, default=None,
                    help="working resolution: longest image side in pixels (K rescaled)")
     p.add_argument("--init", choices=["auto", "dataset", "triangulate", "random"],
@@ -140,10 +141,10 @@ def map_settings(args: argparse.Namespace) -> dict[str, Any]:
         ValueError: a ``--set`` without ``=``, an unreadable ``--config``, or a key that no
             stage has (checked by :func:`~stdloc.mapping.pipeline.map_config_from_table`).
     """
-    from stdloc.mapping.config import GaussianTrainConfig
+    from stdloc.mapping.config import DEFAULT_PRESET, GaussianTrainConfig
     from stdloc.mapping.pipeline import MAP_TABLE_KEYS
 
-    table: dict[str, Any] = {"preset": args.preset}
+    table: dict[str, Any] = {"preset": args.preset or DEFAULT_PRESET}
     if args.config is not None:
         try:
             loaded = tomllib.loads(args.config.read_text())
@@ -216,7 +217,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="build the embedded synthetic scene and run the pipeline",
         description="Generate the embedded synthetic room (60 mapping views, 20 queries at "
-                    "160x120), check the renderer, build its map with the cpu-quick preset "
+                    "160x120), check the renderer, build its map with the cpu-fast preset "
                     "(Gaussians, landmarks, photos), localize every query (sparse stage, photo "
                     "refinement, dense stage where the refinement fails) and write a table, "
                     "summary.json and an HTML report with pictures under --output. Finished "

@@ -16,7 +16,7 @@ Presets (:data:`PRESETS`):
   in :data:`PRESETS`.
 * ``"cpu-real"``: ``cpu-quick`` with a longer densification window.
 * ``"cpu-fast"``: ``cpu-quick``'s schedule in 250 steps, for maps whose final poses come from
-  the photo refinement.
+  the photo refinement (:data:`DEFAULT_PRESET`).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from typing import Any
 from stdloc.configs import check_keys
 
 __all__ = [
+    "DEFAULT_PRESET",
     "PRESETS",
     "RUNTIME_FIELDS",
     "GaussianTrainConfig",
@@ -403,6 +404,14 @@ _PRESETS: dict[str, GaussianTrainConfig] = {
 
 #: Named presets (read-only); derive variants with :func:`get_preset` overrides.
 PRESETS: Mapping[str, GaussianTrainConfig] = MappingProxyType(_PRESETS)
+
+#: The preset ``stdloc map``, ``stdloc demo``, a recipe and ``build_map`` use unless told:
+#: ``cpu-fast``. The final poses come from the photo refinement, and on the cross-validated
+#: real scenes, the object and the demo room its 250-step maps gave the final accuracy of
+#: ``cpu-quick``'s 1,000 steps in a third to a half of the mapping time (docs/tuning.md, "A
+#: map only as sharp as the localizer needs"). ``cpu-quick`` keeps a sharper map for the
+#: dense stage alone (``--no-photos``).
+DEFAULT_PRESET = "cpu-fast"
 
 
 def available_presets() -> tuple[str, ...]:

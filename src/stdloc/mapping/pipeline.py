@@ -57,7 +57,7 @@ from stdloc.mapdir import (
     save_map_json,
     update_stage,
 )
-from stdloc.mapping.config import GaussianTrainConfig, get_preset
+from stdloc.mapping.config import DEFAULT_PRESET, GaussianTrainConfig, get_preset
 from stdloc.mapping.photos import PhotoStageConfig, build_photos
 from stdloc.mapping.sample_landmarks import LandmarkConfig, build_landmarks
 from stdloc.mapping.strategy import DensificationStrategy
@@ -129,7 +129,7 @@ _STAGE_CONFIGS = {"gaussians": GaussianTrainConfig, "landmarks": LandmarkConfig,
 
 def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
     """The :class:`MapConfig` of a mapping-settings table (:data:`MAP_TABLE_KEYS`): the
-    preset (default ``cpu-quick``) with the table's overrides; every key is checked.
+    preset (default :data:`~stdloc.mapping.config.DEFAULT_PRESET`, ``cpu-fast``) with the table's overrides; every key is checked.
 
     Raises:
         ValueError: an unknown key (the message names it and lists the valid ones), or a
@@ -149,7 +149,7 @@ def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
         if key in table:
             g[key] = table[key]
     g = toml_tuples(g)
-    preset = get_map_preset(table.get("preset", "cpu-quick"))
+    preset = get_map_preset(table.get("preset", DEFAULT_PRESET))
     stages = {"gaussians": g, **{stage: toml_tuples(table.get(stage, {}))
                                  for stage in ("landmarks", "detector", "photos")}}
     for stage, overrides in stages.items():
@@ -191,7 +191,8 @@ def clear_map(map_dir: str | os.PathLike[str]) -> None:
         shutil.rmtree(map_dir / name, ignore_errors=True)
 
 
-def build_map(scene: Scene, map_dir: str | os.PathLike[str], config: MapConfig | str = "cpu-quick",
+def build_map(scene: Scene, map_dir: str | os.PathLike[str],
+              config: MapConfig | str = DEFAULT_PRESET,
               *, stages: tuple[str, ...] = STAGES, progress: bool = True,
               device: torch.device | str = "cpu", force: bool = False,
               strategy: DensificationStrategy | None = None,

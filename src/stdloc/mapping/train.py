@@ -84,7 +84,7 @@ from stdloc.mapping.checkpoint import (
     save_checkpoint,
     scene_key,
 )
-from stdloc.mapping.config import GaussianTrainConfig, get_preset, learning_rates
+from stdloc.mapping.config import DEFAULT_PRESET, GaussianTrainConfig, get_preset, learning_rates
 from stdloc.mapping.decoder import FeatureDecoder
 from stdloc.mapping.densify import TrainableGaussians
 from stdloc.mapping.gaussians_record import existing_result, scene_fingerprint, write_map
@@ -426,7 +426,7 @@ def train_gaussians(
 def train_gaussians_from_dir(
     data_dir: str | os.PathLike[str],
     map_dir: str | os.PathLike[str],
-    config: GaussianTrainConfig | str = "cpu-quick",
+    config: GaussianTrainConfig | str = DEFAULT_PRESET,
     *,
     longest_edge: int | None = None,
     progress: bool = True,
