@@ -1,14 +1,15 @@
 """Mapping and localization cost as the number of mapping views grows (Linux: reads /proc).
 
-For each view count (default 200, 1,000 and 2,000) the synthetic room is generated at 320x240
-with 10 queries (under ``--work``, reused) and mapped in a fresh child process with
+For each view count (default 200, 1,000 and 2,000) the synthetic room is generated at
+320x240 with 10 queries (under ``--work``, reused) and mapped in a fresh child process with
 ``stdloc map DATA MAP --preset cpu-quick --longest-edge 320 --set steps=100 --set
-coarse_until=0 --set densify_until=50`` (a short Gaussian training, so the run stays short while every view is
-loaded, extracted, scored and described). A thread in the child samples its resident memory
-every 20 ms and closes a stage's window when the stage's record appears in ``map.json``, so
-each stage gets its own wall time and peak RSS (the Gaussian stage's includes the feature
-targets it computes first). RSS counts the pages of memory-mapped files that were read (the
-photos stage's scratch files, ``photos.npz``), which the kernel drops under memory pressure;
+coarse_until=0 --set densify_until=50`` (a short Gaussian training, so the run stays short
+while every view is loaded, extracted, scored and described). A thread in the child samples
+its resident memory every 20 ms and closes a stage's window when the stage's record appears
+in ``map.json``, so each stage gets its own wall time and peak RSS (the Gaussian stage's
+includes the feature targets it computes first). RSS counts the pages of memory-mapped files
+that were read (the photos stage's scratch files, ``photos.npz``), which the kernel drops
+under memory pressure;
 the anonymous part (``RssAnon``) is what the process itself holds.
 
 With ``--chunks auto|N`` the map is a chunked map (``stdloc map --chunks``): the child's

@@ -42,8 +42,8 @@ from stdloc.jsonio import jsonable
 from stdloc.localize import DENSE_INDOOR, Localizer, LocalizerConfig
 from stdloc.localize.localizer import load_image
 from stdloc.mapdir import load_map
-from stdloc.mapping.losses import psnr
 from stdloc.mapping.config import DEFAULT_PRESET
+from stdloc.mapping.losses import psnr
 from stdloc.mapping.pipeline import build_map
 from stdloc.progress import progress_bar
 from stdloc.render import render

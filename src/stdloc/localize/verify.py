@@ -30,10 +30,10 @@ query and ``margin >= min_margin``. A query rolled against the map's views has f
 disagree with the map at its true pose (the features are not rotation invariant): given
 ``turned``, a pose the upright features do not pass is compared with the features of the
 query turned by a quarter turn or more and turned back, and the best margin counts
-(``Verification.turns``; the localizer's ``LocalizerConfig.query_turns``). ``confidence`` is ``margin`` mapped through a logistic
-calibrated on true and chance poses of several scenes (``confidence_center``,
-``confidence_scale``; see docs/tuning.md): about 0.5 at the acceptance threshold, near 1 for
-true poses.
+(``Verification.turns``; the localizer's ``LocalizerConfig.query_turns``). ``confidence``
+is ``margin`` mapped through a logistic calibrated on true and chance poses of several scenes
+(``confidence_center``, ``confidence_scale``; see docs/tuning.md): about 0.5 at the
+acceptance threshold, near 1 for true poses.
 """
 
 from __future__ import annotations

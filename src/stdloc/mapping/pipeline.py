@@ -129,7 +129,8 @@ _STAGE_CONFIGS = {"gaussians": GaussianTrainConfig, "landmarks": LandmarkConfig,
 
 def map_config_from_table(table: Mapping[str, Any]) -> MapConfig:
     """The :class:`MapConfig` of a mapping-settings table (:data:`MAP_TABLE_KEYS`): the
-    preset (default :data:`~stdloc.mapping.config.DEFAULT_PRESET`, ``cpu-fast``) with the table's overrides; every key is checked.
+    preset (default :data:`~stdloc.mapping.config.DEFAULT_PRESET`, ``cpu-fast``) with the
+    table's overrides; every key is checked.
 
     Raises:
         ValueError: an unknown key (the message names it and lists the valid ones), or a
