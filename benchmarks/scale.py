@@ -9,8 +9,7 @@ its resident memory every 20 ms and closes a stage's window when the stage's rec
 in ``map.json``, so each stage gets its own wall time and peak RSS (the Gaussian stage's
 includes the feature targets it computes first). RSS counts the pages of memory-mapped files
 that were read (the photos stage's scratch files, ``photos.npz``), which the kernel drops
-under memory pressure;
-the anonymous part (``RssAnon``) is what the process itself holds.
+under memory pressure; the anonymous part (``RssAnon``) is what the process itself holds.
 
 With ``--chunks auto|N`` the map is a chunked map (``stdloc map --chunks``): the child's
 windows are then one per chunk (closed when the chunk's photos stage is complete), and the
