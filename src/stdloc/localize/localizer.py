@@ -382,11 +382,13 @@ class Localizer:
         return dense
 
     def _refine_with_photos(self, q: QueryState, w2c: np.ndarray | None, *,
-                            retrieved: np.ndarray | None = None) -> PhotoResult | None:
+                            retrieved: np.ndarray | None = None,
+                            turned: bool = True) -> PhotoResult | None:
         """The photo refinement from ``w2c`` (None: from the photos retrieved by descriptors,
         or ``retrieved``, the routing's); None when the map has no photos or the config
-        disables it. Where it fails (and the photos were not the routing's), the query's
-        turned descriptors are tried (``query_turns``). Adds its time to ``q.timing``."""
+        disables it. Where it fails, the query's turned descriptors are tried
+        (``query_turns``) if ``turned`` and the photos were not the routing's (it ranked them
+        by upright matches). Adds its time to ``q.timing``."""
         pcfg = self.config.photos
         if pcfg is None or self.photos is None or not self.photos_enabled:
             return None
@@ -401,8 +403,8 @@ class Localizer:
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,
                                    memo=q.photo_matches)
-        if (not photo.success and self.config.query_turns and pcfg.descriptor_retrieval
-                and retrieved is None):  # the routing ranked the photos by upright matches
+        if (not photo.success and turned and retrieved is None and self.config.query_turns
+                and pcfg.descriptor_retrieval):
             photo = self._turned_photos(q, cam) or photo
         q.timing["photo_refinement"] += 1e3 * (time.perf_counter() - t0)
         if not photo.success:
@@ -442,7 +444,7 @@ class Localizer:
         if not photo_succeeded(routed):
             return None
         assert routed is not None and routed.w2c is not None
-        by_pose = self._refine_with_photos(q, routed.w2c)
+        by_pose = self._refine_with_photos(q, routed.w2c, turned=False)  # routed's stands
         if photo_succeeded(by_pose):
             q.photo = by_pose
         assert q.photo is not None and q.photo.w2c is not None
