@@ -157,7 +157,7 @@ def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Pat
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     import stdloc.localize.chunked as chunked_module
     import stdloc.localize.localizer as localizer_module
-    from stdloc.localize.query import as_image
+    from stdloc.localize.query import RoutedQuery, as_image
 
     frame = load_dataset(building).split("test")[0]
     loc = open_localizer(chunked_map)
@@ -174,7 +174,7 @@ def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Pat
     calls.clear()
     best = int(routing.order[0])
     alone = loc.chunk(best).localize(frame.image_path, frame.camera,
-                                     routed_photos=routing.photos[best])
+                                     routed=RoutedQuery(photos=routing.photos[best]))
     assert calls == ["stdloc.localize.localizer"]
     np.testing.assert_allclose(alone.w2c, result.w2c, atol=1e-9)
 

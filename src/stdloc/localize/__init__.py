@@ -30,7 +30,7 @@ from stdloc.localize.pnp import (
     RansacConfig,
     estimate_absolute_pose,
 )
-from stdloc.localize.query import LocalizationInputError, load_image
+from stdloc.localize.query import LocalizationInputError, RoutedQuery, load_image
 from stdloc.localize.sparse import SparseConfig, SparseResult, localize_sparse, match_landmarks
 
 __all__ = [
@@ -52,6 +52,7 @@ __all__ = [
     "LocalizerConfig",
     "PoseEstimate",
     "RansacConfig",
+    "RoutedQuery",
     "RoutingConfig",
     "SparseConfig",
     "SparseResult",

@@ -57,6 +57,7 @@ from stdloc.localize.photos import PhotoConfig, match_counts
 from stdloc.localize.query import (
     QUERY_PREPROCESSING,
     LocalizationInputError,
+    RoutedQuery,
     as_image,
     check_camera,
     checked_prior,
@@ -294,10 +295,9 @@ class ChunkedLocalizer:
             first_photos = (routed.photos.get(int(c)) if same and self.config.routing.photos_first
                             else None)
             result = chunk.localize(raw, camera, prior_w2c, should_stop=should_stop,
-                                    photo_query=routed.query if same else None,
-                                    routed_photos=first_photos,
-                                    routed_fallback=routed is None or self._sees_well(
-                                        routed.scores[c]))
+                                    routed=RoutedQuery(
+                                        routed.query if same else None, first_photos,
+                                        routed is None or self._sees_well(routed.scores[c])))
             result = self._named(result, name, routing_ms, t0)
             if result.success:
                 return result

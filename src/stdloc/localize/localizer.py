@@ -9,9 +9,10 @@ Pipeline for one query (paper Sec. 3.4, and the photo refinement):
    detector (or the extractor's keypoints), landmark matching, PnP-RANSAC. When it fails, the
    photo refinement may still find the pose from the photos retrieved by descriptors. In
    tracking mode the caller's prior is the initial pose. On a chunk of a chunked map the
-   routing has ranked the chunk's photos already (``routed_photos``): the photo refinement
-   runs from them first, then from the photos nearest that pose, and a verified pose ends
-   the query before the sparse stage (which runs only when it fails).
+   routing has ranked the chunk's photos already (``routed``, a
+   :class:`~stdloc.localize.query.RoutedQuery`): the photo refinement runs from them first,
+   then from the photos nearest that pose, and a verified pose ends the query before the
+   sparse stage (which runs only when it fails).
 3. **Refinement.** The photo refinement (:mod:`stdloc.localize.photos`; when the map has its
    ``photos`` stage and ``LocalizerConfig.photos`` is set, the default): the query's keypoints
    matched with the mapping photos nearest the initial pose, lifted to 3D by the photos'
@@ -66,7 +67,6 @@ from stdloc.detector import SceneDetector, load_detector
 from stdloc.device import synchronize
 from stdloc.features import DenseExtractor, extractor_named
 from stdloc.features.keypoints import (
-    SparseFeatures,
     describe_turned,
     detect_and_describe,
     turn_image,
@@ -81,6 +81,7 @@ from stdloc.localize.photos import PhotoResult, photo_camera, refine_with_photos
 from stdloc.localize.query import (
     QUERY_PREPROCESSING,
     LocalizationInputError,
+    RoutedQuery,
     as_image,
     check_camera,
     checked_prior,
@@ -464,9 +465,7 @@ class Localizer:
     def localize(self, image: torch.Tensor | np.ndarray | str | os.PathLike[str],
                  camera: Camera, prior_w2c: np.ndarray | None = None, *,
                  should_stop: StopCheck | None = None,
-                 photo_query: SparseFeatures | None = None,
-                 routed_photos: np.ndarray | None = None,
-                 routed_fallback: bool = True) -> LocalizationResult:
+                 routed: RoutedQuery | None = None) -> LocalizationResult:
         """Estimate the pose of one query image (module docstring).
 
         Args:
@@ -476,19 +475,10 @@ class Localizer:
                 photo refinement or the dense stage starts there. # [4, 4]
             should_stop: asked between stages whether to give up (a service's timeout,
                 :mod:`stdloc.localize.cancel`).
-            photo_query: the preprocessed query's keypoints at the photos' resolution
-                (:func:`~stdloc.localize.photos.photo_camera`), detected with
-                ``config.photos``' ``max_keypoints`` and ``nms_radius``, when the caller has
-                them already (a chunked map's routing); detected here otherwise.
-            routed_photos: this map's photos that the caller ranked by their matches with
-                ``photo_query``, best first (a chunked map's routing,
-                :attr:`~stdloc.localize.config.RoutingConfig.photos_first`): the photo
-                refinement starts from them, before the sparse stage, which runs only if that
-                pose fails or is rejected. # [k]
-            routed_fallback: with ``routed_photos``, whether the usual stages run when
-                those photos give no verified pose (False: the query fails there; a chunked
-                map passes False where the chunk's photos match the query weakly,
-                :attr:`~stdloc.localize.config.RoutingConfig.retry_match_ratio`).
+            routed: what a chunked map's routing found for this map, one of its chunks
+                (:class:`~stdloc.localize.query.RoutedQuery`: the query's keypoints at the
+                photos' resolution, the photos to start from, whether the other stages may
+                follow); None for a query of this map alone.
 
         Raises:
             LocalizationInputError: the image is not RGB or its size differs from the
@@ -508,12 +498,13 @@ class Localizer:
                        else "the map has no photos"))
             prior_w2c = checked_prior(prior_w2c, camera)
         q = self._features(img, camera, prior_w2c, should_stop, t_start)
-        q.photo_query = photo_query
-        if routed_photos is not None and not q.tracking and self.photos_enabled:
-            routed = self._from_routed_photos(q, routed_photos)
-            if routed is not None:
-                return routed
-            if not routed_fallback:
+        routed = routed or RoutedQuery()
+        q.photo_query = routed.photo_query
+        if routed.photos is not None and not q.tracking and self.photos_enabled:
+            found = self._from_routed_photos(q, routed.photos)
+            if found is not None:
+                return found
+            if not routed.fallback:
                 why = q.photo.reason if q.photo is not None else "no photo refinement"
                 return q.result(False, f"photo refinement from the routed photos: {why}; the "
                                 "routing's matches are too few for the other stages", None)

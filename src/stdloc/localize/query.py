@@ -8,15 +8,41 @@ answer those as the client's error and everything else as its own bug.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from stdloc.cameras import Camera
+from stdloc.features.keypoints import SparseFeatures
 from stdloc.imageio import read_rgb
 
-__all__ = ["QUERY_PREPROCESSING", "LocalizationInputError", "as_image", "checked_prior",
-           "load_image", "preprocess_query"]
+__all__ = ["QUERY_PREPROCESSING", "LocalizationInputError", "RoutedQuery", "as_image",
+           "checked_prior", "load_image", "preprocess_query"]
+
+
+@dataclass(frozen=True, eq=False)
+class RoutedQuery:
+    """What a chunked map's routing hands the chunk it tries
+    (:meth:`~stdloc.localize.Localizer.localize`'s ``routed``).
+
+    Attributes:
+        photo_query: the preprocessed query's keypoints at the photos' resolution
+            (:func:`~stdloc.localize.photos.photo_camera`), detected with ``config.photos``'
+            ``max_keypoints`` and ``nms_radius`` (None: the chunk detects them).
+        photos: the chunk's photos the routing ranked by their matches with the query, best
+            first (:attr:`~stdloc.localize.config.RoutingConfig.photos_first`): the photo
+            refinement starts from them, before the sparse stage, which runs only if that
+            pose fails or is rejected (None: the usual stages). # [k]
+        fallback: with ``photos``, whether the usual stages run when those photos give no
+            verified pose (False: the query fails there; a chunked map passes False where
+            the chunk's photos match the query weakly,
+            :attr:`~stdloc.localize.config.RoutingConfig.retry_match_ratio`).
+    """
+
+    photo_query: SparseFeatures | None = None
+    photos: np.ndarray | None = None
+    fallback: bool = True
 
 
 class LocalizationInputError(ValueError):
