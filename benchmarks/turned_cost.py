@@ -43,24 +43,13 @@ def _child(num_photos: int, repeats: int) -> dict:
     from stdloc.photodb import PhotoDatabase
 
     width, height, per_photo, dim = 640, 480, 2048, 64
-    rng = np.random.default_rng(0)
     cams = []
     for i in range(num_photos):
         a = 2 * np.pi * i / num_photos
         cams.append(Camera.from_params(500, 500, width / 2, height / 2, width, height,
                                        look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.0]),
                                                np.zeros(3))))
-    desc = rng.normal(size=(num_photos * per_photo, dim)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-    db = PhotoDatabase([f"p{i}.png" for i in range(num_photos)],
-                       np.array([[width, height]] * num_photos),
-                       np.stack([c.K for c in cams]), np.stack([c.w2c for c in cams]),
-                       np.arange(num_photos + 1) * per_photo,
-                       rng.uniform(0, width, (num_photos * per_photo, 2)).astype(np.float32),
-                       desc.astype(np.float16),
-                       np.full((num_photos * per_photo, 3), np.nan, np.float32),
-                       {}).with_index(64)
-    del desc
+    db = PhotoDatabase.random(cams, per_photo, dim).with_index(64)
     before = _peak_rss_mb()
     ext = create_extractor("alike-t")
     image = torch.rand(height, width, 3, generator=torch.Generator().manual_seed(1))

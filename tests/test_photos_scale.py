@@ -108,18 +108,7 @@ class _CountingDatabase(PhotoDatabase):
 
 def _random_photos(num_photos: int, per_photo: int = 128, seed: int = 0) -> PhotoDatabase:
     """Photos of random unit descriptors (each photo its own) at the ring's cameras."""
-    rng = np.random.default_rng(seed)
-    desc = rng.normal(size=(num_photos * per_photo, 16)).astype(np.float32)
-    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-    cams = _ring(num_photos)
-    db = PhotoDatabase([f"p{i}.png" for i in range(num_photos)],
-                       np.array([[WIDTH, HEIGHT]] * num_photos),
-                       np.stack([c.K for c in cams]), np.stack([c.w2c for c in cams]),
-                       np.arange(num_photos + 1) * per_photo,
-                       rng.uniform(0, WIDTH, (num_photos * per_photo, 2)).astype(np.float32),
-                       desc.astype(np.float16),
-                       np.full((num_photos * per_photo, 3), np.nan, np.float32), {})
-    return db.with_index(16)
+    return PhotoDatabase.random(_ring(num_photos), per_photo, 16, seed).with_index(16)
 
 
 def test_retrieval_reads_the_shortlist_whatever_the_photo_count() -> None:

@@ -36,7 +36,7 @@ import dataclasses
 import json
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -88,6 +88,23 @@ class PhotoDatabase:
 
     def __len__(self) -> int:
         return len(self.names)
+
+    @classmethod
+    def random(cls, cameras: Sequence[Camera], per_photo: int, dim: int, seed: int = 0
+               ) -> PhotoDatabase:
+        """Photos of random unit descriptors (each photo its own) and uniform keypoint
+        positions at ``cameras``, with no tracks and no index: a database of any size for
+        measuring the photo path's cost (tests, ``benchmarks/``), not a scene."""
+        rng = np.random.default_rng(seed)
+        n = len(cameras) * per_photo
+        desc = rng.normal(size=(n, dim)).astype(np.float32)
+        desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+        sizes = np.array([[c.width, c.height] for c in cameras])
+        xy = rng.uniform(0, 1, (n, 2)) * np.repeat(sizes, per_photo, axis=0)
+        return cls([f"p{i}.png" for i in range(len(cameras))], sizes,
+                   np.stack([c.K for c in cameras]), np.stack([c.w2c for c in cameras]),
+                   np.arange(len(cameras) + 1) * per_photo, xy.astype(np.float32),
+                   desc.astype(np.float16), np.full((n, 3), np.nan, np.float32), {})
 
     @property
     def centers(self) -> np.ndarray:
