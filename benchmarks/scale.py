@@ -28,6 +28,12 @@ before the query.
     python benchmarks/scale.py --views 200 --pythonpath OLD_CHECKOUT/src   # an older tree
     python benchmarks/scale.py --views 1000 2000 --photos-only   # only the photos stage again
     python benchmarks/scale.py --views 2000 --rooms 4 5 --chunks auto   # a chunked building
+    python benchmarks/scale.py --views 10000 --rooms 10 10 --chunks auto --resume  # continue
+
+The dataset is generated with every usable CPU (``generate(..., workers=...)``) and resumes
+where an interrupted generation stopped; ``--resume`` keeps the map an interrupted mapping
+left, so a run longer than one sitting can be finished in several (the timings of the
+sittings are then not comparable with each other; memory is).
 
 Prints one table row per view count and writes the rows as JSON.
 """
@@ -58,6 +64,7 @@ def rss():
 
 data, out, *args = sys.argv[1:]
 windows, done = [], threading.Event()
+log = Path(out).parent / (Path(out).name + ".windows.jsonl")  # kept across --resume runs
 
 def sample():
     def finished(map_json):
@@ -83,6 +90,8 @@ def sample():
             now = time.perf_counter()
             windows.append({"stage": name, "wall_s": now - start, "peak_rss": peak,
                             "peak_anon": anon})
+            with open(log, "a") as f:
+                f.write(json.dumps(windows[-1]) + "\n")
             start, (peak, anon) = now, rss()
         time.sleep(0.02)
 
@@ -147,14 +156,16 @@ MAP_ARGS = ["--preset", "cpu-quick", "--longest-edge", "320", "--set", "steps=10
 
 def _dataset(work: Path, num_views: int, rooms: tuple[int, int] = (1, 1)) -> Path:
     from stdloc.data.synthetic import SyntheticConfig, generate
+    from stdloc.threads import usable_cpus
 
     if rooms == (1, 1):
         return generate(work / f"room_{num_views}",
                         SyntheticConfig(width=320, height=240, num_train=num_views,
-                                        num_test=10))
+                                        num_test=10), workers=usable_cpus())
     return generate(work / f"building_{rooms[0]}x{rooms[1]}_{num_views}",
                     SyntheticConfig(width=320, height=240, num_train=num_views,
-                                    num_test=10 * rooms[0] * rooms[1], rooms=rooms))
+                                    num_test=10 * rooms[0] * rooms[1], rooms=rooms),
+                    workers=usable_cpus())
 
 
 def _child(code: str, args: list[str], pythonpath: str | None) -> dict[str, Any]:
@@ -190,23 +201,28 @@ def _drop_photos(map_dir: Path) -> None:
 def run_one(work: Path, num_views: int, pythonpath: str | None,
             photos_only: bool = False, rooms: tuple[int, int] = (1, 1),
             chunks: list[str] | None = None, num_real: int = 10,
-            queries_only: bool = False) -> dict[str, Any]:
+            queries_only: bool = False, resume: bool = False) -> dict[str, Any]:
     """Generate, map and query the room (or building) of ``num_views`` views; the
     measurements (``photos_only``: rebuild only the photos stage of the map already there;
     ``chunks``: ``stdloc map``'s chunk flags, e.g. ``["--chunks", "auto"]``; ``num_real``:
     real queries, spread over the test split; ``queries_only``: the map already there, the
-    mapping row from ``previous``)."""
+    mapping row from ``previous``; ``resume``: continue the map an interrupted run left,
+    with the windows it had closed)."""
     data = _dataset(work, num_views, rooms)
     map_dir = work / (f"map_{data.name}" + ("_chunked" if chunks else ""))
     if queries_only:
         mapping = json.loads((map_dir / "mapping_row.json").read_text())
     else:
+        log = map_dir.with_name(map_dir.name + ".windows.jsonl")
         if photos_only:
             _drop_photos(map_dir)
-        else:
+        elif not resume:
             shutil.rmtree(map_dir, ignore_errors=True)
+            log.unlink(missing_ok=True)
         mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or [])],
                          pythonpath)
+        if resume and "windows" in mapping:
+            mapping = _with_earlier_windows(mapping, log)
     row: dict[str, Any] = {"views": num_views, "chunked": bool(chunks), "mapping": mapping}
     if "error" in mapping or mapping.get("code"):
         return row
@@ -214,6 +230,19 @@ def run_one(work: Path, num_views: int, pythonpath: str | None,
     row["files"] = _files(map_dir)
     row["query"] = _child(QUERY_CHILD, [str(map_dir), str(data), str(num_real)], pythonpath)
     return row
+
+
+def _with_earlier_windows(mapping: dict[str, Any], log: Path) -> dict[str, Any]:
+    """A resumed run's mapping row with the windows the earlier runs closed (``log``, one
+    JSON window a line, this run's last): the whole map's windows, and its wall time as
+    their sum plus this run's time after its last window. A window cut by an interruption
+    is not in the log; its chunk's time before the interruption is not counted."""
+    every = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    mine = len(mapping["windows"])
+    earlier = every[:len(every) - mine]
+    tail = mapping["wall_s"] - sum(w["wall_s"] for w in mapping["windows"])
+    return {**mapping, "windows": earlier + mapping["windows"], "runs_resumed": 1,
+            "wall_s": sum(w["wall_s"] for w in every) + max(tail, 0.0)}
 
 
 def _mb(n: float | None) -> str:
@@ -279,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="only the query child, on the maps already under --work")
     p.add_argument("--photos-only", action="store_true",
                    help="rebuild only the photos stage of the maps already under --work")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the map an interrupted run left under --work (chunks "
+                        "finished stay; every chunk's window is kept in MAP.windows.jsonl)")
     p.add_argument("--pythonpath", default=None,
                    help="prepended to the children's PYTHONPATH (measure another source tree)")
     args = p.parse_args(argv)
@@ -293,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.views:
         logging.info("views %d", n)
         rows.append(run_one(args.work, n, args.pythonpath, args.photos_only,
-                            tuple(args.rooms), chunks, args.real_queries, args.queries_only))
+                            tuple(args.rooms), chunks, args.real_queries, args.queries_only,
+                            args.resume))
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=2))

@@ -176,18 +176,38 @@ def test_generate_replaces_other_config_and_refuses_foreign_dirs(tmp_path: Path)
     assert (foreign / "notes.txt").read_text() == "mine"
 
 
-def test_interrupted_generate_leaves_nothing(tmp_path: Path,
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    cfg = SyntheticConfig(width=32, height=24, num_train=3, num_test=1, num_points=100)
+def test_an_interrupted_generate_resumes_with_the_same_files(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run killed after some views leaves no ``out_dir``, only its hidden partial folder;
+    the next run of the same config renders just the views that were missing, and the
+    dataset equals an uninterrupted run's (rendered in 2 processes), file for file."""
+    cfg = SyntheticConfig(width=32, height=24, num_train=40, num_test=4, num_points=100)
+    want = _files(generate(tmp_path / "whole", cfg, workers=2))
+    rendered: list[str] = []
+    real_write = synthetic_dataset._write_view
 
-    def interrupted(*args: object, **kwargs: object) -> None:
-        raise KeyboardInterrupt
+    def killed_after_five(room, root, view, config) -> None:
+        if len(rendered) == 5:
+            raise KeyboardInterrupt
+        rendered.append(view[0])
+        real_write(room, root, view, config)
 
-    # write_colmap runs after all images are written
-    monkeypatch.setattr(synthetic_dataset, "write_colmap", interrupted)
+    monkeypatch.setattr(synthetic_dataset, "_write_view", killed_after_five)
+    out = tmp_path / "ds"
     with pytest.raises(KeyboardInterrupt):
-        generate(tmp_path / "ds", cfg)
-    assert list(tmp_path.iterdir()) == []  # neither out_dir nor the temporary directory
+        generate(out, cfg)
+    assert not out.exists()
+    (partial,) = [p for p in tmp_path.iterdir() if p.name.startswith(".ds.partial-")]
+    assert len(list((partial / "images").rglob("*.png"))) == 5
+
+    rendered.clear()
+    monkeypatch.setattr(synthetic_dataset, "_write_view",
+                        lambda room, root, view, config: (rendered.append(view[0]),
+                                                          real_write(room, root, view, config)))
+    generate(out, cfg)
+    assert len(rendered) == 44 - 5
+    assert _files(out) == want
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "whole"]
 
 
 def test_leftover_temp_dir_and_partial_dataset(tmp_path: Path) -> None:

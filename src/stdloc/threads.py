@@ -4,11 +4,12 @@
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator
 
 import torch
 
-__all__ = ["default_threads", "torch_threads"]
+__all__ = ["default_threads", "torch_threads", "usable_cpus"]
 
 
 @contextlib.contextmanager
@@ -27,3 +28,9 @@ def torch_threads(n: int | None) -> Iterator[None]:
 def default_threads() -> int:
     """The serial run's torch thread count here (what Ray tasks copy by default)."""
     return max(1, torch.get_num_threads())
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the platform tells it)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else max(1, os.cpu_count() or 1)

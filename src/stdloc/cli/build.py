@@ -47,6 +47,10 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                    help="a building of R rows x C columns of rooms joined by doors, the "
                         "mapping views and queries split over its rooms and doors (default "
                         "1x1: the single room)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes rendering the views (default: the CPUs this process may "
+                        "use); the files are the same whatever the number. An interrupted "
+                        "run resumes where it stopped when run again")
     p.set_defaults(func=_run_synth)
 
 
@@ -60,10 +64,14 @@ def _rooms(text: str) -> tuple[int, int]:
 
 def _run_synth(args: argparse.Namespace) -> int:
     from stdloc.data.synthetic import generate, load_synthetic
+    from stdloc.threads import usable_cpus
 
     config = synthetic_config(args, query_lighting_change=args.lighting_change,
                               rooms=args.rooms)
-    root = generate(args.out_dir, config)
+    workers = args.workers if args.workers is not None else usable_cpus()
+    if workers < 1:
+        raise SystemExit(f"stdloc synth: --workers must be >= 1, got {workers}")
+    root = generate(args.out_dir, config, workers=workers)
     scene = load_synthetic(root)
     what = ("synthetic room" if config.num_rooms == 1 else
             f"synthetic building of {config.rooms[0]}x{config.rooms[1]} rooms")
