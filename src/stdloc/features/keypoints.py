@@ -23,11 +23,37 @@ import torch.nn.functional as F
 from stdloc.detector import nms_topk
 from stdloc.features.base import DenseExtractor
 
-__all__ = ["SparseFeatures", "describe_turned", "detect_and_describe", "subpixel_offsets",
-           "turn_image", "turn_points"]
+__all__ = ["KeypointBudget", "SparseFeatures", "describe_turned", "detect_and_describe",
+           "keypoint_budget", "subpixel_offsets", "turn_image", "turn_points"]
 
 #: Temperature of the 3x3 soft-argmax on the score map (ALIKE's scores lie in [0, 1]).
 SOFTARGMAX_TEMPERATURE = 0.02
+
+
+@dataclass(frozen=True)
+class KeypointBudget:
+    """Keypoints past a fixed count where an image holds many strong ones: beyond the
+    strongest ``max_keypoints`` of :func:`detect_and_describe`, those scoring at least
+    ``min_score`` are kept too, up to ``max_keypoints`` here in all. A richly textured photo
+    (a façade) then gives more keypoints, a sparse one (an object on black) its usual count.
+
+    Attributes:
+        min_score: score a keypoint past the fixed count needs (ALIKE's scores lie in
+            [0, 1]; its reference detection keeps those above 0.2).
+        max_keypoints: at most this many in all.
+    """
+
+    min_score: float = 0.2
+    max_keypoints: int = 8192
+
+
+def keypoint_budget(strong_score: float | None, strong_max_keypoints: int
+                    ) -> KeypointBudget | None:
+    """The budget of the photo configs' ``strong_score`` / ``strong_max_keypoints`` (None
+    where ``strong_score`` is None: a fixed count)."""
+    if strong_score is None:
+        return None
+    return KeypointBudget(strong_score, strong_max_keypoints)
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,15 +95,18 @@ def subpixel_offsets(scores: torch.Tensor, ij: torch.Tensor,
 
 @torch.no_grad()
 def detect_and_describe(extractor: DenseExtractor, image: torch.Tensor, max_keypoints: int,
-                        nms_radius: int = 2, mask: np.ndarray | None = None) -> SparseFeatures:
+                        nms_radius: int = 2, mask: np.ndarray | None = None,
+                        budget: KeypointBudget | None = None) -> SparseFeatures:
     """The ``max_keypoints`` strongest keypoints of an image and their descriptors.
 
     Args:
         extractor: a dense extractor with a score map (ALIKE, SuperPoint).
         image: RGB in [0, 1]. # [H, W, 3]
-        max_keypoints: at most this many, by descending score.
+        max_keypoints: at least this many (where the image has them), by descending score.
         nms_radius: non-maximum suppression radius in pixels of the score map.
         mask: valid pixels (False: no keypoint there), of the image's size. # [H, W] bool
+        budget: more keypoints where the image holds many strong ones
+            (:class:`KeypointBudget`); None: the strongest ``max_keypoints`` only.
 
     Raises:
         ValueError: the extractor has no score map.
@@ -94,11 +123,17 @@ def detect_and_describe(extractor: DenseExtractor, image: torch.Tensor, max_keyp
             m = F.interpolate(m[None, None].float(), size=tuple(scores.shape),
                               mode="nearest-exact")[0, 0] > 0.5
         scores = torch.where(m, scores, torch.zeros_like(scores))
-    kp = nms_topk(scores, nms_radius, max_keypoints, 0.0, 1)
-    xy = (kp.ij.flip(1).float() + 0.5 + subpixel_offsets(scores, kp.ij)) * stride  # [K, 2]
+    cap = max_keypoints if budget is None else max(max_keypoints, budget.max_keypoints)
+    kp = nms_topk(scores, nms_radius, cap, 0.0, 1)
+    ij, kp_scores = kp.ij, kp.scores
+    if budget is not None:  # the strongest max_keypoints, then those above the budget's score
+        keep = (torch.arange(len(kp_scores), device=kp_scores.device) < max_keypoints) | (
+            kp_scores >= budget.min_score)
+        ij, kp_scores = ij[keep], kp_scores[keep]
+    xy = (ij.flip(1).float() + 0.5 + subpixel_offsets(scores, ij)) * stride  # [K, 2]
     descriptors = describe(xy)
     return SparseFeatures(xy.cpu().numpy().astype(np.float64), descriptors.cpu(),
-                          kp.scores.cpu().numpy().astype(np.float32))
+                          kp_scores.cpu().numpy().astype(np.float32))
 
 
 def turn_image(image: torch.Tensor, k: int) -> torch.Tensor:

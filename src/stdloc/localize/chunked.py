@@ -49,7 +49,7 @@ import torch
 from stdloc.cameras import Camera
 from stdloc.chunkmap import ROUTING_NPZ, ChunkPlan, is_chunked_map, load_routing, read_chunk_plan
 from stdloc.features import DenseExtractor, create_extractor, extractor_named
-from stdloc.features.keypoints import SparseFeatures, detect_and_describe
+from stdloc.features.keypoints import SparseFeatures, detect_and_describe, keypoint_budget
 from stdloc.localize.cancel import StopCheck
 from stdloc.localize.config import LocalizerConfig
 from stdloc.localize.localizer import Localizer
@@ -222,7 +222,9 @@ class ChunkedLocalizer:
                                                                         camera.height))
         query = detect_and_describe(self.photo_extractor,
                                     resize_image(image, cam.width, cam.height),
-                                    pcfg.max_keypoints, pcfg.nms_radius)
+                                    pcfg.max_keypoints, pcfg.nms_radius,
+                                    budget=keypoint_budget(pcfg.strong_score,
+                                                           pcfg.strong_max_keypoints))
         entries, _ = self.routing.index.search(query.descriptors.numpy(),
                                                self.config.routing.shortlist)
         scores = np.zeros(self.num_chunks, dtype=np.float64)

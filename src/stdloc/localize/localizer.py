@@ -69,6 +69,7 @@ from stdloc.features import DenseExtractor, extractor_named
 from stdloc.features.keypoints import (
     describe_turned,
     detect_and_describe,
+    keypoint_budget,
     turn_image,
 )
 from stdloc.gaussians import FeatureGaussians, encode_features
@@ -400,7 +401,8 @@ class Localizer:
         if q.photo_query is None:
             q.photo_query = detect_and_describe(
                 self.photo_extractor, resize_image(q.img, cam.width, cam.height),
-                pcfg.max_keypoints, pcfg.nms_radius)
+                pcfg.max_keypoints, pcfg.nms_radius,
+                budget=keypoint_budget(pcfg.strong_score, pcfg.strong_max_keypoints))
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,
                                    memo=q.photo_matches)

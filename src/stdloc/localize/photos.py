@@ -92,6 +92,10 @@ class PhotoConfig(ConfigDict):
         min_similarity: cosine similarity a mutual nearest neighbour needs.
         max_keypoints: the query's keypoints, strongest first.
         nms_radius: their non-maximum suppression radius in pixels.
+        strong_score: keypoints past ``max_keypoints`` that score at least this are kept
+            too, up to ``strong_max_keypoints`` in all (:class:`~stdloc.features.keypoints.
+            KeypointBudget`); None (default): the strongest ``max_keypoints`` only.
+        strong_max_keypoints: the most keypoints ``strong_score`` may give.
         min_views: photos a query keypoint must be matched in to be triangulated.
         max_triangulation_error_px: reprojection error a triangulated point may have in each
             of its photos (1 px: 0.24 mm on temple-ring; 2 px: 0.30 mm).
@@ -125,6 +129,8 @@ class PhotoConfig(ConfigDict):
     min_similarity: float = 0.75
     max_keypoints: int = 2048
     nms_radius: int = 2
+    strong_score: float | None = None
+    strong_max_keypoints: int = 8192
     min_views: int = 2
     max_triangulation_error_px: float = 1.0
     ransac: RansacConfig = field(default_factory=lambda: PHOTO_RANSAC)
@@ -143,6 +149,9 @@ class PhotoConfig(ConfigDict):
             "min_similarity": similarity_rule(self.min_similarity),
             "max_keypoints": keypoints_rule(self.max_keypoints),
             "nms_radius": (self.nms_radius >= 0, ">= 0"),
+            "strong_score": (self.strong_score is None or 0.0 <= self.strong_score <= 1.0,
+                             "None or in [0, 1]"),
+            "strong_max_keypoints": keypoints_rule(self.strong_max_keypoints),
             "min_views": (2 <= self.min_views <= max(2, self.num_photos),
                           "between 2 and num_photos"),
             "max_triangulation_error_px": (self.max_triangulation_error_px > 0, "> 0"),

@@ -40,7 +40,7 @@ from stdloc.configs import ConfigDict, check_values
 from stdloc.data.frames import Frame
 from stdloc.data.preprocess import load_mask
 from stdloc.features.base import DenseExtractor
-from stdloc.features.keypoints import detect_and_describe
+from stdloc.features.keypoints import detect_and_describe, keypoint_budget
 from stdloc.features.registry import available_extractors
 from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
@@ -73,6 +73,10 @@ class PhotoStageConfig(ConfigDict):
             object's 320x240 photos: 1.9 mm at 320 and 1.2 mm at 640.
         max_keypoints: keypoints per photo, strongest first.
         nms_radius: non-maximum suppression radius in pixels.
+        strong_score: keypoints past ``max_keypoints`` that score at least this are kept
+            too, up to ``strong_max_keypoints`` in all (:class:`~stdloc.features.keypoints.
+            KeypointBudget`); None (default): the strongest ``max_keypoints`` only.
+        strong_max_keypoints: the most keypoints ``strong_score`` may give.
         track_photos: photos each photo is matched with for the tracks (0: no tracks; the
             refinement then triangulates only through the query's own matches).
         min_similarity: cosine similarity of a track's matches.
@@ -97,6 +101,8 @@ class PhotoStageConfig(ConfigDict):
     upsample_below: int = 640
     max_keypoints: int = 2048
     nms_radius: int = 2
+    strong_score: float | None = None
+    strong_max_keypoints: int = 8192
     track_photos: int = 5
     min_similarity: float = 0.75
     max_track_error_px: float = 1.0
@@ -114,6 +120,9 @@ class PhotoStageConfig(ConfigDict):
             "upsample_below": (self.upsample_below >= 0, ">= 0"),
             "max_keypoints": keypoints_rule(self.max_keypoints),
             "nms_radius": (self.nms_radius >= 0, ">= 0"),
+            "strong_score": (self.strong_score is None or 0.0 <= self.strong_score <= 1.0,
+                             "None or in [0, 1]"),
+            "strong_max_keypoints": keypoints_rule(self.strong_max_keypoints),
             "track_photos": (self.track_photos >= 0, ">= 0"),
             "min_similarity": similarity_rule(self.min_similarity),
             "max_track_error_px": (self.max_track_error_px > 0, "> 0"),
@@ -368,7 +377,9 @@ def _extract_photos(frames: Sequence[Frame], extractor: DenseExtractor,
             if frame.mask_path is not None:
                 mask = load_mask(frame, (cam.width, cam.height)).numpy()
             feats = detect_and_describe(extractor, image, config.max_keypoints,
-                                        config.nms_radius, mask)
+                                        config.nms_radius, mask,
+                                        keypoint_budget(config.strong_score,
+                                                        config.strong_max_keypoints))
             names.append(frame.name)
             sizes.append((cam.width, cam.height))
             Ks.append(cam.K)
