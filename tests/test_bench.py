@@ -269,6 +269,29 @@ def test_shipped_recipes_parse(name: str) -> None:
         assert all(s.folds == 5 for s in recipe.scenes)
 
 
+def test_own_errors_split_what_two_methods_share_from_their_own() -> None:
+    """A ground-truth error shared by both methods is told apart from each one's own, where
+    the ratio of their error sizes cannot show it."""
+    from stdloc.bench.stats import own_errors
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    truth = rng.normal(0.0, 2.0, (n, 3))  # the ground truth's error: larger than either's
+    a = rng.normal(0.0, 1.0, (n, 3)) + truth
+    b = rng.normal(0.0, 0.5, (n, 3)) + truth
+    out = own_errors(a, b, resamples=200)
+    assert out["num_queries"] == n
+    np.testing.assert_allclose([out["own_a"], out["own_b"], out["shared"]],
+                               np.sqrt(3) * np.array([1.0, 0.5, 2.0]), rtol=0.08)
+    # the sizes against the truth differ by 1.1x, the methods' own errors by 2x
+    assert out["rms_a"] / out["rms_b"] < 1.15
+    lo, hi = out["ratio_ci95"]
+    assert 1.6 < lo < out["ratio"] < hi < 2.4
+    assert own_errors(a, b, resamples=200) == out  # seeded
+    with pytest.raises(ValueError, match=r"two \[n, k\] arrays"):
+        own_errors(a, b[:10])
+
+
 def test_paired_comparison_counts_queries_and_bootstraps_the_ratio() -> None:
     """Wins and losses per query, failures as infinitely wrong, and a seeded bootstrap
     interval that holds the ratio of the medians and narrows with more queries."""

@@ -9,6 +9,10 @@ gives the same figures) to give the 2.5th and 97.5th percentiles of the ratio of
 medians. A failed query counts as infinitely wrong, as in the tables: it loses against any
 pose, ties with another failure, and a resample whose median is a failure gives an infinite
 ratio (or none, when both medians fail).
+
+Where the ground truth's own error is of the size of the methods' (a LIDAR-registered
+façade), :func:`own_errors` splits two methods' pose errors into each one's own part and the
+part they share (a three-cornered hat), from the errors' vectors rather than their sizes.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "paired_comparison"]
+__all__ = ["BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "own_errors", "paired_comparison"]
 
 #: Bootstrap resamples of the queries.
 BOOTSTRAP_RESAMPLES = 2000
@@ -80,3 +84,56 @@ def paired_comparison(method: dict[str, Sequence[float]], base: dict[str, Sequen
         out["num_queries"] = len(m)
         out[key] = {**_wins(m, b), "ratio_ci95": _ratio_interval(m, b, resamples, seed)}
     return out
+
+
+def _hat(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """Mean squared ``|a|``, ``|b|``, ``|a - b|`` and the three variances of the hat."""
+    ag, bg, ab = (float(np.mean(np.sum(x ** 2, axis=1))) for x in (a, b, a - b))
+    return ag, bg, ab, (ag + ab - bg) / 2, (bg + ab - ag) / 2, (ag + bg - ab) / 2
+
+
+def own_errors(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]], *,
+               resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
+               ) -> dict[str, Any]:
+    """Each method's own error and the error both share, from their error vectors against
+    the same ground truth (a three-cornered hat).
+
+    With ``a = e_A + g`` and ``b = e_B + g`` per query, where ``e_A``, ``e_B`` (the methods'
+    own errors) and ``g`` (the ground truth's, and whatever else both inherit) are
+    independent with zero mean: ``E|a|^2 = A + G``, ``E|b|^2 = B + G`` and ``E|a - b|^2 = A +
+    B``, so ``A = (|a|^2 + |a - b|^2 - |b|^2) / 2`` and likewise ``B`` and ``G``. Two
+    variants of one pipeline break the independence (their own errors are correlated, and
+    show up as shared).
+
+    Args:
+        a, b: the two methods' error vectors on the same queries in the same order (e.g.
+            rotation vectors in degrees, or camera-centre offsets). # [n, k]
+
+    Returns:
+        ``{"num_queries", "rms_a", "rms_b", "rms_between", "own_a", "own_b", "shared"}`` (RMS
+        values; NaN where the estimate is not positive), ``"ratio"`` (``own_a / own_b``),
+        ``"ratio_ci95"`` (bootstrap over the queries, seeded; resamples whose estimate is not
+        positive are left out) and ``"resamples_left_out"``.
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or len(a) < 3:
+        raise ValueError(f"own_errors: expected two [n, k] arrays of one shape with n >= 3, "
+                         f"got {a.shape} and {b.shape}")
+    ag, bg, ab, own_a, own_b, shared = _hat(a, b)
+
+    def root(v: float) -> float:
+        return float(np.sqrt(v)) if v > 0 else float("nan")
+
+    rng = np.random.default_rng(seed)
+    ratios = []
+    for _ in range(resamples):
+        pick = rng.integers(0, len(a), len(a))
+        *_, ra, rb, _ = _hat(a[pick], b[pick])
+        if ra > 0 and rb > 0:
+            ratios.append(np.sqrt(ra / rb))
+    interval = ([float(x) for x in np.percentile(ratios, [2.5, 97.5])] if ratios
+                else [float("nan"), float("nan")])
+    return {"num_queries": len(a), "rms_a": root(ag), "rms_b": root(bg),
+            "rms_between": root(ab), "own_a": root(own_a), "own_b": root(own_b),
+            "shared": root(shared), "ratio": root(own_a) / root(own_b),
+            "ratio_ci95": interval, "resamples_left_out": resamples - len(ratios)}
