@@ -31,7 +31,7 @@ def _peak_rss_mb() -> float:
     return float("nan")
 
 
-def _child(num_photos: int, repeats: int) -> dict:
+def _child(num_photos: int, repeats: int, keypoints: int = 2048) -> dict:
     """One size: build the database, then time the turned pass ``repeats`` times."""
     import torch
 
@@ -42,7 +42,7 @@ def _child(num_photos: int, repeats: int) -> dict:
     from stdloc.localize.photos import PhotoConfig, refine_with_photos
     from stdloc.photodb import PhotoDatabase
 
-    width, height, per_photo, dim = 640, 480, 2048, 64
+    width, height, per_photo, dim = 640, 480, keypoints, 64
     cams = []
     for i in range(num_photos):
         a = 2 * np.pi * i / num_photos
@@ -53,7 +53,7 @@ def _child(num_photos: int, repeats: int) -> dict:
     before = _peak_rss_mb()
     ext = create_extractor("alike-t")
     image = torch.rand(height, width, 3, generator=torch.Generator().manual_seed(1))
-    query = detect_and_describe(ext, image, 2048)
+    query = detect_and_describe(ext, image, keypoints)
     describe_ms, refine_ms = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -74,15 +74,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--photos", type=int, nargs="+", default=[200, 2000])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--keypoints", type=int, default=2048,
+                   help="keypoints per photo and per query (e.g. 4096: what photos.strong_score "
+                        "gives a façade)")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child is not None:
-        print(json.dumps(_child(args.child, args.repeats)))
+        print(json.dumps(_child(args.child, args.repeats, args.keypoints)))
         return 0
     rows = []
     for n in args.photos:
         out = subprocess.run([sys.executable, __file__, "--child", str(n), "--repeats",
-                              str(args.repeats)], check=True, capture_output=True, text=True)
+                              str(args.repeats), "--keypoints", str(args.keypoints)],
+                             check=True, capture_output=True, text=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print("| photos | describe turned, ms | turned refinement, ms | peak RSS before / after the "
           "turned passes, MB |")

@@ -152,8 +152,9 @@ def _write_dataset(tmp: Path, final: Path, config: SyntheticConfig, workers: int
     train, test = _trajectories(config, room, rng)
     views = list(_all_views(train, test))
     _render_views(room, tmp, views, config, workers)
-    frames = [Frame(_frame_name(split, i), final / "images" / _frame_name(split, i), cam, split,
-                    final / _depth_rel(_frame_name(split, i))) for split, i, cam in views]
+    names = [_frame_name(split, i) for split, i, _ in views]
+    frames = [Frame(name, final / "images" / name, cam, split, final / _depth_rel(name))
+              for name, (split, _, cam) in zip(names, views, strict=True)]
     logger.info("sampling %d surface points", config.total_points)
     points = room.sample_points(config.total_points, train, rng)
     write_colmap(tmp / "sparse" / "0", frames, points)
