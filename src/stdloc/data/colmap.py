@@ -188,14 +188,20 @@ def _assign_splits(root: Path, names: list[str]) -> dict[str, str]:
 
 
 def _read_points(rec: pycolmap.Reconstruction) -> PointCloud | None:
-    """Points3D (sorted by id) with colours in [0, 1], or None if the model has none."""
-    ids = sorted(rec.points3D.keys())
-    if not ids:
+    """Points3D (sorted by id) with colours in [0, 1], or None if the model has none.
+
+    The points are copied one by one into preallocated arrays: a list of every point's
+    Python objects first would hold about 500 bytes a point (1.5 GB at 2 million points)."""
+    n = rec.num_points3D()
+    if n == 0:
         return None
-    pts = [rec.points3D[i] for i in ids]
-    xyz = np.array([p.xyz for p in pts], dtype=np.float64)
-    rgb = np.array([p.color for p in pts], dtype=np.float64) / 255.0
-    return PointCloud(xyz, rgb)
+    ids = np.empty(n, dtype=np.int64)  # [N]
+    xyz = np.empty((n, 3), dtype=np.float64)  # [N, 3]
+    rgb = np.empty((n, 3), dtype=np.float64)  # [N, 3]
+    for j, (point_id, point) in enumerate(rec.points3D.items()):
+        ids[j], xyz[j], rgb[j] = point_id, point.xyz, point.color
+    order = np.argsort(ids)
+    return PointCloud(xyz[order], rgb[order] / 255.0)
 
 
 def load_reconstruction(model_dir: str | os.PathLike, fmt: str | None = None
