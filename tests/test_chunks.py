@@ -101,6 +101,31 @@ def test_a_chunk_takes_the_points_its_views_see_not_those_behind_walls(building:
         assert (~seen[~on_box]).sum() > 0.1 * (~on_box).sum()  # there were points to drop
 
 
+@pytest.mark.parametrize("depth", [True, False], ids=["depth", "no-depth"])
+def test_the_point_grid_keeps_what_testing_every_point_keeps(building: Path,
+                                                             depth: bool) -> None:
+    """A chunk's points come from the grid cells its frusta meet; that must keep exactly the
+    points a test of every point against every view keeps, while testing far fewer."""
+    import dataclasses
+
+    from stdloc.mapping.chunks import _depth_limit, _points_seen, _PointGrid, _reach, _visible
+
+    scene = load_dataset(building)
+    frames = scene.split("train")[::4]
+    if not depth:
+        frames = [dataclasses.replace(f, depth_path=None) for f in frames]
+    xyz = scene.points.xyz  # [N, 3]
+    every = np.zeros(len(xyz), dtype=bool)
+    for f in frames:
+        every[_visible(xyz, f, _depth_limit(f), np.arange(len(xyz)))] = True
+    kept = _points_seen(scene.points, frames)
+    np.testing.assert_array_equal(kept.xyz, xyz[every])
+    np.testing.assert_array_equal(kept.rgb, scene.points.rgb[every])
+    grid = _PointGrid(xyz)
+    tested = sum(len(grid.candidates(f, _reach(f, _depth_limit(f)))) for f in frames)
+    assert tested < 0.6 * len(frames) * len(xyz)
+
+
 def test_a_depth_map_of_another_size_is_a_clear_error(building: Path, tmp_path: Path) -> None:
     import dataclasses
 

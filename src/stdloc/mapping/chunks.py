@@ -173,32 +173,98 @@ def _depth_limit(frame: Frame) -> np.ndarray | None:
     return local * (1.0 + DEPTH_TOLERANCE)
 
 
+#: :class:`_PointGrid`'s cells: this many along the point cloud's longest side.
+GRID_CELLS = 128
+
+
+class _PointGrid:
+    """A point cloud (at least one point) bucketed into cubic cells, to find the points a
+    camera may see without testing them all (:meth:`candidates`)."""
+
+    def __init__(self, xyz: np.ndarray) -> None:
+        lo = xyz.min(axis=0)  # [3]
+        self.cell = max(float(np.max(np.ptp(xyz, axis=0))) / GRID_CELLS, 1e-9)
+        ijk = np.floor((xyz - lo) / self.cell).astype(np.int64)  # [N, 3]
+        shape = tuple(ijk.max(axis=0) + 1)
+        key = np.ravel_multi_index(ijk.T, shape)  # [N]
+        self.order = np.argsort(key, kind="stable")  # [N] the points, cell by cell
+        cells, self.starts, self.counts = np.unique(key[self.order], return_index=True,
+                                                    return_counts=True)  # [C]
+        self.centres = lo + (np.stack(np.unravel_index(cells, shape), 1) + 0.5) * self.cell
+        self.radius = self.cell * math.sqrt(3.0) / 2.0 * (1.0 + 1e-6) + 1e-9
+
+    def candidates(self, frame: Frame, reach: float) -> np.ndarray:
+        """The points of every cell that may meet ``frame``'s view frustum within ``reach``
+        of its centre: each cell's bounding sphere is tested against the image's four side
+        planes, the image plane and the reach, so no point the frame sees is left out.
+        # [M] int64, indices into the point cloud"""
+        cam = frame.camera
+        K = np.asarray(cam.K)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        planes = np.array([[fx, 0.0, cx], [-fx, 0.0, cam.width - cx],
+                           [0.0, fy, cy], [0.0, -fy, cam.height - cy]])  # [4, 3] inward
+        planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+        pc = self.centres @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [C, 3]
+        r = self.radius
+        near = ((pc @ planes.T).min(axis=1) >= -r) & (pc[:, 2] >= -r) & (
+            np.linalg.norm(pc, axis=1) <= reach + r)  # [C]
+        starts, counts = self.starts[near], self.counts[near]
+        offsets = np.repeat(starts - np.cumsum(counts) + counts, counts)  # [M]
+        return self.order[offsets + np.arange(len(offsets))]
+
+
 def _points_seen(points: PointCloud, frames: list[Frame]) -> PointCloud:
     """The points at least one of ``frames`` sees: in front of the camera, inside its image
     and, for a frame with a depth map, not behind the surface its depth map shows there.
 
     Without the depth test a chunk would take every point its views' frusta reach through the
-    walls, which in a building is most of the building. Each frame tests only the points no
-    earlier frame has seen."""
+    walls, which in a building is most of the building. Each frame tests only the points of
+    the grid cells its frustum meets within its reach (:func:`_reach`), so a chunk's cost
+    follows its own part of the scene, not the whole scene's points, and of those only the
+    points no earlier frame has seen."""
     xyz = points.xyz  # [N, 3]
+    if len(xyz) == 0:
+        return points
     seen = np.zeros(len(xyz), dtype=bool)
+    grid = _PointGrid(xyz)
     for f in frames:
-        idx = np.flatnonzero(~seen)
-        cam = f.camera
-        pc = xyz[idx] @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [M, 3]
-        z = pc[:, 2]
-        front = z > 1e-6
-        idx, pc, z = idx[front], pc[front], z[front]
-        K = np.asarray(cam.K)
-        u = np.floor(pc[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
-        v = np.floor(pc[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
-        inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-        idx, u, v, z = idx[inside], u[inside], v[inside], z[inside]
-        limit = _depth_limit(f)
-        if limit is not None:
-            idx = idx[z <= limit[v, u]]
-        seen[idx] = True
+        limit = _depth_limit(f)  # [H, W] or None
+        near = grid.candidates(f, _reach(f, limit))  # [M]
+        idx = near[~seen[near]]
+        seen[_visible(xyz[idx], f, limit, idx)] = True
     return PointCloud(xyz[seen], points.rgb[seen])
+
+
+def _reach(frame: Frame, limit: np.ndarray | None) -> float:
+    """How far from ``frame``'s camera centre a point it sees can lie: its depth ``limit``'s
+    largest value times the image's longest corner ray per unit of depth (``inf`` without a
+    depth map, or with pixels of no depth)."""
+    if limit is None:
+        return math.inf
+    cam = frame.camera
+    K = np.asarray(cam.K)
+    u = (np.array([0.0, cam.width]) - K[0, 2]) / K[0, 0]  # [2]
+    v = (np.array([0.0, cam.height]) - K[1, 2]) / K[1, 1]  # [2]
+    return float(np.max(limit)) * math.sqrt(1.0 + float(np.max(u ** 2) + np.max(v ** 2)))
+
+
+def _visible(xyz: np.ndarray, frame: Frame, limit: np.ndarray | None,
+             idx: np.ndarray) -> np.ndarray:
+    """The entries of ``idx`` # [M] whose points ``xyz`` # [M, 3] ``frame`` sees (in front,
+    inside the image, within its depth ``limit`` # [H, W] when it has one). # [S]"""
+    cam = frame.camera
+    pc = xyz @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [M, 3]
+    z = pc[:, 2]
+    front = z > 1e-6
+    idx, pc, z = idx[front], pc[front], z[front]
+    K = np.asarray(cam.K)
+    u = np.floor(pc[:, 0] / z * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.floor(pc[:, 1] / z * K[1, 1] + K[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    idx, u, v, z = idx[inside], u[inside], v[inside], z[inside]
+    if limit is not None:
+        idx = idx[z <= limit[v, u]]
+    return idx
 
 
 def chunk_scene(scene: Scene, chunk: ChunkEntry) -> Scene:
