@@ -108,7 +108,7 @@ def test_the_point_grid_keeps_what_testing_every_point_keeps(building: Path,
     points a test of every point against every view keeps, while testing far fewer."""
     import dataclasses
 
-    from stdloc.mapping.chunks import _depth_limit, _points_seen, _PointGrid, _reach, _visible
+    from stdloc.mapping.chunks import _depth_limit, _PointGrid, _points_seen, _reach, _visible
 
     scene = load_dataset(building)
     frames = scene.split("train")[::4]
