@@ -26,6 +26,7 @@ from stdloc.gaussians import (
     save_ply,
     sh_to_rgb,
 )
+from stdloc.ply import read_ply_means
 
 # -- helpers ----------------------------------------------------------------------------------
 
@@ -340,6 +341,21 @@ def test_a_ply_with_other_property_types_reads_like_float32(tmp_path: Path) -> N
     path = write_raw_ply(tmp_path / "mixed.ply", mixed, types={"x": "<f8", "flags": "<i4"})
     assert plyfile.PlyData.read(str(path))["vertex"].data.dtype["x"] == np.float64
     assert_bitwise_equal(g, load_ply(path))
+
+
+@pytest.mark.parametrize("step", [1, 4])
+def test_the_means_alone_read_like_the_whole_ply(tmp_path: Path, step: int) -> None:
+    """:func:`read_ply_means` (a chunked map's scene radius) gives the means
+    :func:`load_ply` gives, of an all-float32 vertex and of a mixed one."""
+    g = random_gaussians(9, 1, 3)
+    path = save_ply(g, tmp_path / "m.ply")
+    vertex = plyfile.PlyData.read(str(path))["vertex"].data
+    mixed = write_raw_ply(tmp_path / "mixed.ply", {n: vertex[n] for n in vertex.dtype.names},
+                          types={"y": "<f8"})
+    for p in (path, mixed):
+        means = read_ply_means(p, step)
+        assert means.flags.c_contiguous and means.dtype == np.float32
+        assert np.array_equal(means, load_ply(p).means.numpy()[::step])
 
 
 def test_load_dtype_and_device(tmp_path: Path, device: torch.device) -> None:

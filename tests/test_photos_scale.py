@@ -24,6 +24,7 @@ from stdloc.mapping.photos import (
     triangulate_tracks,
 )
 from stdloc.photodb import PhotoDatabase, load_photos, save_photos
+from stdloc.retrieval import VOCABULARY_SAMPLE_PER_PHOTO, vocabulary_sample
 
 WIDTH, HEIGHT, F = 320, 240, 300.0
 
@@ -90,6 +91,27 @@ def test_long_tracks_triangulate_without_padding_memory() -> None:
         np.testing.assert_allclose(tracked, truth, atol=1e-4)
         per_photo.append(peak / num)
     assert per_photo[1] < 1.5 * per_photo[0], per_photo
+
+
+def test_the_vocabulary_sample_keeps_only_its_rows_of_each_photo() -> None:
+    """Building a retrieval index holds the sample's rows, not every photo's descriptors: a
+    view of each photo's first rows kept the whole photo alive (1.6 GB at the 10,000-view
+    building's 13,028 routed photos)."""
+    keypoints, dim = 512, 16
+
+    def photos(num: int):
+        rng = np.random.default_rng(0)
+        for _ in range(num):
+            yield rng.standard_normal((keypoints, dim)).astype(np.float32)  # [K, D]
+
+    for num in (50, 500):
+        tracemalloc.start()
+        sample = vocabulary_sample(photos(num), num)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert sample.shape == (num * VOCABULARY_SAMPLE_PER_PHOTO, dim)
+        one_photo = keypoints * dim * 4
+        assert peak < 2 * sample.nbytes + 8 * one_photo, (num, peak, sample.nbytes)
 
 
 class _CountingDatabase(PhotoDatabase):

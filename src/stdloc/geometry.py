@@ -251,8 +251,9 @@ def scene_radius(points: np.ndarray) -> float:
     The scale of :data:`stdloc.evaluate.RELATIVE_THRESHOLDS`: for an object-centric map,
     about the object's radius; percentiles keep a few floaters from inflating it.
     """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = np.asarray(points).reshape(-1, 3)
     if len(pts) == 0:
         return math.nan
-    lo, hi = np.percentile(pts, 5, axis=0), np.percentile(pts, 95, axis=0)
-    return float(np.linalg.norm(hi - lo) / 2.0)
+    # one axis at a time in float64: the copies the percentiles make are a column's, not all
+    spans = [np.diff(np.percentile(pts[:, k].astype(np.float64), [5, 95]))[0] for k in range(3)]
+    return float(np.linalg.norm(spans) / 2.0)

@@ -23,7 +23,8 @@ import plyfile
 from stdloc.atomic import atomic_write
 from stdloc.spherical_harmonics import num_sh_coeffs
 
-__all__ = ["PlyArrays", "PlyFormatError", "ply_property_names", "read_ply", "write_ply"]
+__all__ = ["PlyArrays", "PlyFormatError", "ply_property_names", "read_ply", "read_ply_means",
+           "write_ply"]
 
 logger = logging.getLogger(__name__)
 
@@ -201,6 +202,19 @@ def _columns(vertex: plyfile.PlyElement, names: Sequence[str]) -> np.ndarray:
     for j, name in enumerate(names):
         out[:, j] = data[name]
     return out
+
+
+def read_ply_means(path: str | os.PathLike[str], step: int = 1) -> np.ndarray:
+    """Every ``step``-th Gaussian's mean of a 3DGS PLY, read without its other properties
+    (the file is memory-mapped; only the three columns are copied). # [ceil(N / step), 3]
+
+    Raises:
+        FileNotFoundError, PlyFormatError: as :func:`read_ply`.
+    """
+    path = Path(path)
+    vertex = _read_vertex_element(path)
+    _check_properties(path, vertex)
+    return np.ascontiguousarray(_columns(vertex, ("x", "y", "z"))[::step])
 
 
 def read_ply(path: str | os.PathLike[str]) -> PlyArrays:

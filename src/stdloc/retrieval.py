@@ -131,7 +131,8 @@ def vocabulary_sample(photos: Iterable[np.ndarray], num_photos: int) -> np.ndarr
     # [S, D] float32 (``[0, 1]`` for no descriptors)"""
     per_photo = max(1, min(VOCABULARY_SAMPLE_PER_PHOTO,
                            VOCABULARY_SAMPLE_MAX // max(num_photos, 1)))
-    sample = [np.asarray(desc[:per_photo], dtype=np.float32) for desc in photos]
+    # a copy of the rows, not a view: a view keeps each photo's whole array alive
+    sample = [np.array(desc[:per_photo], dtype=np.float32) for desc in photos]
     return np.concatenate(sample) if sample else np.zeros((0, 1), np.float32)
 
 

@@ -50,11 +50,11 @@ from stdloc.chunkmap import (
 )
 from stdloc.configs import ConfigDict, check_keys, check_override_types, check_values
 from stdloc.data.frames import Frame, PointCloud, Scene
-from stdloc.gaussians import load_ply
 from stdloc.geometry import scene_radius
 from stdloc.mapdir import read_map_json
 from stdloc.mapping.pipeline import STAGES, MapConfig, build_map, map_config_from_table
 from stdloc.photodb import load_photos
+from stdloc.ply import read_ply_means
 from stdloc.progress import progress_bar
 from stdloc.retrieval import build_global_index, train_vocabulary, vocabulary_sample
 
@@ -351,9 +351,8 @@ def photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
 
 def _scene_radius(map_dir: Path, plan: ChunkPlan) -> float:
     """:func:`stdloc.geometry.scene_radius` of the core chunks' Gaussian means together
-    (every fourth Gaussian of each chunk)."""
-    means = [load_ply(map_dir / c.dir / "gaussians.ply").means.detach().numpy()[::4]
-             for c in plan.chunks]
+    (every fourth Gaussian of each chunk, read without the Gaussians' other properties)."""
+    means = [read_ply_means(map_dir / c.dir / "gaussians.ply", step=4) for c in plan.chunks]
     return scene_radius(np.concatenate(means))
 
 
