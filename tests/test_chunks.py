@@ -178,6 +178,47 @@ def test_each_room_is_routed_to_its_chunk_and_localized_there(chunked_map: Path,
                                     for c in loc.plan.chunks)
 
 
+def test_a_whitened_routing_index_routes_each_room_to_its_chunk(
+        chunked_map: Path, building: Path, tmp_path: Path) -> None:
+    """The routing index rebuilt with its VLAD vectors whitened (as a map of thousands of
+    photos gets it) still sends each room's queries to that room's chunk, from the routing
+    alone."""
+    from stdloc.chunkmap import ROUTING_NPZ, save_routing
+    from stdloc.localize.query import as_image
+    from stdloc.mapping.chunks import build_routing
+
+    out = tmp_path / "map"
+    shutil.copytree(chunked_map, out)
+    plan = read_chunk_plan(out)
+    raw = open_localizer(out).routing
+    photos = len(raw.chunk)
+    save_routing(build_routing(out, plan, 128, 0, whitened_dims=photos // 4), out / ROUTING_NPZ)
+    loc = open_localizer(out)
+    assert loc.routing.index.index.d == raw.index.index.d  # the VLAD vector goes in
+    assert "PreTransform" in type(loc.routing.index.index).__name__
+    scene = load_dataset(building)
+    room_chunk = _room_of_chunks(loc.plan, scene)
+    routed = 0
+    for frame in scene.split("test"):
+        room = int(room_of(BUILDING, camera_centres([frame])[:, :2])[0])
+        if room in room_chunk:
+            order = loc.route(as_image(frame.image_path), frame.camera).order
+            assert order[0] == room_chunk.index(room), frame.name
+            routed += 1
+    assert routed >= 14 and loc.loaded_chunks == []
+
+
+def test_equal_scores_go_first_to_the_chunk_that_owns_the_photo(chunked_map: Path) -> None:
+    """A photo in two chunks' overlap scores both alike: the chunk holding it among its own
+    views is tried first (it maps the photo's surroundings whole)."""
+    loc = open_localizer(chunked_map)
+    high = loc.routing.match_scale  # scores every chunk is tried at
+    assert list(loc._ranked(np.array([high, high]), np.array([False, True]))) == [1, 0]
+    assert list(loc._ranked(np.array([high, high]), np.array([True, False]))) == [0, 1]
+    assert list(loc._ranked(np.array([high + 1, high]), np.array([False, True]))) == [0, 1]
+    assert list(loc._ranked(np.array([high, 0.0]), np.array([False, True]))) == [0]
+
+
 def test_the_chunk_reuses_the_routing_keypoints(chunked_map: Path, building: Path,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     import stdloc.localize.chunked as chunked_module
@@ -282,7 +323,13 @@ def test_an_interrupted_build_resumes_and_another_plan_is_refused(
     (out / "routing.npz").unlink()
     with pytest.raises(MapFormatError, match="not complete"):
         open_localizer(out)
+    # a plan written before the routing's settings changed (or before a field existed)
+    plan = json.loads((out / "chunks.json").read_text())
+    plan["config"]["retrieval_words"] = 32
+    del plan["config"]["retrieval_dims"]
+    (out / "chunks.json").write_text(json.dumps(plan))
     assert main(["map", str(building), str(out), *MAP_ARGS]) == 0
+    assert read_chunk_plan(out).config == ChunkConfig(num_chunks=2).to_dict()
     assert _digests(out) == _digests(chunked_map)  # chunk-000 reused, chunk-001 rebuilt
     assert isinstance(open_localizer(out), ChunkedLocalizer)
     assert main(["map", str(building), str(out), "--preset", "cpu-quick", "--set", "steps=150",
@@ -383,6 +430,8 @@ def test_junk_fails_at_the_routing_gate_without_loading_a_chunk(chunked_map: Pat
     assert junk.reason.count("chunk-") == 1, junk.reason
     assert "the routing's matches are too few for the other stages" in junk.reason
     assert junk.sparse is None and junk.dense is None
+    # ... decided on that chunk's photos alone: no chunk's map was loaded for it
+    assert off.loaded_chunks == [] and junk.timing_ms["photo_refinement"] > 0
     again = open_localizer(chunked_map, LocalizerConfig(routing=RoutingConfig(
         min_match_ratio=0.0, retry_match_ratio=0.0))).localize(noise, cam)
     assert again.reason.count("chunk-") == 2, again.reason

@@ -9,6 +9,7 @@ import shutil
 import tracemalloc
 from pathlib import Path
 
+import faiss
 import numpy as np
 import pytest
 import torch
@@ -24,7 +25,14 @@ from stdloc.mapping.photos import (
     triangulate_tracks,
 )
 from stdloc.photodb import PhotoDatabase, load_photos, save_photos
-from stdloc.retrieval import VOCABULARY_SAMPLE_PER_PHOTO, vocabulary_sample
+from stdloc.retrieval import (
+    VOCABULARY_SAMPLE_PER_PHOTO,
+    WHITENING_PHOTOS_PER_DIM,
+    GlobalIndex,
+    index_photos,
+    train_whitening,
+    vocabulary_sample,
+)
 
 WIDTH, HEIGHT, F = 320, 240, 300.0
 
@@ -112,6 +120,29 @@ def test_the_vocabulary_sample_keeps_only_its_rows_of_each_photo() -> None:
         assert sample.shape == (num * VOCABULARY_SAMPLE_PER_PHOTO, dim)
         one_photo = keypoints * dim * 4
         assert peak < 2 * sample.nbytes + 8 * one_photo, (num, peak, sample.nbytes)
+
+
+def test_a_whitened_index_needs_enough_photos_and_survives_its_file() -> None:
+    """Whitening applies from :data:`WHITENING_PHOTOS_PER_DIM` photos a dimension; a whitened
+    index finds each photo from its own descriptors, and reads back from its bytes giving the
+    same neighbours and similarities."""
+    photos = [np.asarray(d, np.float32) for d in _random_photos(80, per_photo=48)
+              .photo_descriptors()]
+
+    def index(dims: int):
+        return index_photos(lambda: iter(photos), len(photos), 16, 0, dims)
+
+    assert isinstance(index(80 // WHITENING_PHOTOS_PER_DIM + 1).index, faiss.IndexFlatIP)
+    whitened = index(80 // WHITENING_PHOTOS_PER_DIM)
+    assert isinstance(whitened.index, faiss.IndexPreTransform) and whitened.index.d == 16 * 16
+    again = GlobalIndex.from_bytes(whitened.vocabulary, whitened.to_bytes())
+    for f in (0, 33, 79):
+        found, sims = whitened.search(photos[f], 5)
+        assert found[0] == f and sims[0] == pytest.approx(1.0, abs=1e-4)
+        found2, sims2 = again.search(photos[f], 5)
+        assert np.array_equal(found, found2) and np.array_equal(sims, sims2)
+    with pytest.raises(ValueError, match="dimensions"):
+        train_whitening(np.zeros((10, 32), np.float32), 11)
 
 
 class _CountingDatabase(PhotoDatabase):

@@ -76,6 +76,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "camera_extent",
     "load_map",
     "new_map_meta",
     "read_map_json",
@@ -245,6 +246,12 @@ def read_map_json(map_dir: str | os.PathLike[str]) -> dict[str, Any]:
         raise MapFormatError(f"{path}: not valid JSON ({err})") from err
     validate_map_meta(meta, path)
     return meta
+
+
+def camera_extent(meta: Mapping[str, Any]) -> float:
+    """A map's camera extent (``scene_bounds.camera_extent`` of its ``map.json``, 1.0 where
+    absent): the photo retrieval's distance scale."""
+    return float(meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
 
 
 def update_stage(map_dir: str | os.PathLike[str], name: str,

@@ -11,12 +11,19 @@ over a small visual vocabulary learned at mapping time with faiss' spherical k-m
 
 The vectors sit in a faiss ``IndexFlatIP`` (exact inner-product search: ``F * C * D`` flops
 a query, 2 ms at 10,000 photos), serialised into the map's ``photos.npz``
-(:mod:`stdloc.photodb`). The query's shortlist is then re-ranked by its keypoints' mutual
+(:mod:`stdloc.photodb`). With enough photos (:data:`WHITENING_PHOTOS_PER_DIM` a dimension)
+the vectors can first be **PCA-whitened** (Jégou and Chum, ECCV 2012) to fewer dimensions,
+trained on up to :data:`WHITENING_SAMPLE` of the photos' own vectors and L2-normalised
+again: the whitening keeps a vocabulary of many words discriminative where raw VLAD vectors
+of thousands of photos all look alike (docs/tuning.md, "Routing at 10,000 views"). The
+whitening is a faiss ``LinearTransform`` in an ``IndexPreTransform``, serialised with the index.
+The query's shortlist is then re-ranked by its keypoints' mutual
 nearest neighbours with each shortlisted photo (:func:`stdloc.localize.photos.retrieve_photos`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -24,12 +31,16 @@ import faiss
 import numpy as np
 
 __all__ = ["GlobalIndex", "build_global_index", "index_photos", "train_vocabulary",
-           "vocabulary_sample", "vlad"]
+           "train_whitening", "vocabulary_sample", "vlad", "whitening_sample"]
 
 #: Descriptors per photo (its strongest) that the vocabulary is trained on.
 VOCABULARY_SAMPLE_PER_PHOTO = 64
 #: The most descriptors the vocabulary is trained on in all.
 VOCABULARY_SAMPLE_MAX = 100_000
+#: The most photos (evenly spread) whose VLAD vectors a whitening is trained on.
+WHITENING_SAMPLE = 4000
+#: Photos a whitened dimension needs: fewer photos keep the raw VLAD vectors.
+WHITENING_PHOTOS_PER_DIM = 2
 
 
 def train_vocabulary(sample: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
@@ -109,10 +120,49 @@ class GlobalIndex:
         return cls(np.ascontiguousarray(vocabulary, dtype=np.float32), index)
 
 
-def build_global_index(photos: Iterable[np.ndarray], vocabulary: np.ndarray) -> GlobalIndex:
+def whitening_sample(photos: Iterable[np.ndarray], vocabulary: np.ndarray, num_photos: int
+                     ) -> np.ndarray:
+    """The VLAD vectors a whitening is trained on: every ``ceil(num_photos /``
+    :data:`WHITENING_SAMPLE` ``)``-th photo's (``photos`` yields one ``[N_f, D]`` array per
+    photo). # [S, C * D] float32"""
+    step = max(1, math.ceil(num_photos / WHITENING_SAMPLE))
+    vectors = [vlad(desc, vocabulary) for f, desc in enumerate(photos) if f % step == 0]
+    return np.stack(vectors) if vectors else np.zeros((0, vocabulary.size), np.float32)
+
+
+def train_whitening(sample: np.ndarray, dims: int) -> faiss.VectorTransform:
+    """A PCA whitening of VLAD vectors # [S, C * D] to ``dims`` dimensions (trained as a faiss
+    ``PCAMatrix``, eigenvalue power -1/2, kept as its ``LinearTransform``: ``dims x C * D``
+    floats; :func:`build_global_index` L2-normalises after it).
+
+    Raises:
+        ValueError: ``dims`` not in ``[1, min(S, C * D)]``.
+    """
+    sample = np.ascontiguousarray(sample, dtype=np.float32)
+    if not 1 <= dims <= min(sample.shape):
+        raise ValueError(f"train_whitening: {dims} dimensions from a {sample.shape} sample; "
+                         f"expected 1 to {min(sample.shape)}")
+    pca = faiss.PCAMatrix(sample.shape[1], dims, -0.5)
+    pca.train(sample)
+    # only the projection: a PCAMatrix also keeps (and serialises) every eigenvector
+    out = faiss.LinearTransform(sample.shape[1], dims, True)
+    faiss.copy_array_to_vector(faiss.vector_to_array(pca.A), out.A)
+    faiss.copy_array_to_vector(faiss.vector_to_array(pca.b), out.b)
+    out.is_trained = True
+    return out
+
+
+def build_global_index(photos: Iterable[np.ndarray], vocabulary: np.ndarray,
+                       whitening: faiss.VectorTransform | None = None) -> GlobalIndex:
     """The index of every photo's descriptors (``photos`` yields one ``[N_f, D]`` array per
-    photo, read one at a time)."""
-    index = faiss.IndexFlatIP(vocabulary.size)
+    photo, read one at a time), their VLAD vectors whitened by ``whitening``
+    (:func:`train_whitening`) when given."""
+    if whitening is None:
+        index = faiss.IndexFlatIP(vocabulary.size)
+    else:
+        index = faiss.IndexPreTransform(faiss.IndexFlatIP(whitening.d_out))
+        index.prepend_transform(faiss.NormalizationTransform(whitening.d_out, 2.0))
+        index.prepend_transform(whitening)
     batch: list[np.ndarray] = []
     for desc in photos:
         batch.append(vlad(desc, vocabulary))
@@ -137,11 +187,18 @@ def vocabulary_sample(photos: Iterable[np.ndarray], num_photos: int) -> np.ndarr
 
 
 def index_photos(photos: Callable[[], Iterable[np.ndarray]], num_photos: int, num_words: int,
-                 seed: int = 0) -> GlobalIndex | None:
+                 seed: int = 0, whitened_dims: int | None = None) -> GlobalIndex | None:
     """A vocabulary of ``num_words`` words trained on :func:`vocabulary_sample` and the index
-    of every photo; ``photos()`` yields the photos' descriptors (``[N_f, D]``, strongest
-    first) one at a time and is called twice. None when there are no descriptors."""
+    of every photo, whitened to ``whitened_dims`` dimensions when there are at least
+    :data:`WHITENING_PHOTOS_PER_DIM` photos a dimension (module docstring; None: never);
+    ``photos()`` yields the photos' descriptors (``[N_f, D]``, strongest first) one at a time
+    and is called two or three times. None when there are no descriptors."""
     sample = vocabulary_sample(photos(), num_photos)
     if len(sample) == 0:
         return None
-    return build_global_index(photos(), train_vocabulary(sample, num_words, seed))
+    vocabulary = train_vocabulary(sample, num_words, seed)
+    whitening = None
+    if whitened_dims and num_photos >= WHITENING_PHOTOS_PER_DIM * whitened_dims:
+        vectors = whitening_sample(photos(), vocabulary, num_photos)
+        whitening = train_whitening(vectors, min(whitened_dims, *vectors.shape))
+    return build_global_index(photos(), vocabulary, whitening)

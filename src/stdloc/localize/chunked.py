@@ -9,7 +9,10 @@ with the number of chunks. For one query:
    vector searched in the routing index for the :attr:`RoutingConfig.shortlist` nearest
    photos of all chunks; each of them is ranked by its mutual nearest neighbours with the
    query (:func:`~stdloc.localize.photos.match_counts`, as the photo refinement ranks its
-   photos), and a chunk scores its best photo's count. In tracking mode the chunks are
+   photos), and a chunk scores its best photo's count. Chunks of equal score (a photo in
+   the overlap of two scores both alike) go first to the chunk whose own views (not its
+   overlap) hold its best photo: that chunk maps the photo's surroundings whole. In tracking
+   mode the chunks are
    ranked by the distance of their centres to the prior's camera centre instead.
    A query whose best photo has fewer matches than :attr:`RoutingConfig.min_match_ratio` of
    the photos' own typical count (uniform noise, a lens cap) fails here, at the routing's
@@ -23,8 +26,11 @@ with the number of chunks. For one query:
    photos (:attr:`RoutingConfig.photos_first`): the chunk refines from those photos, then
    from the photos nearest that pose, and runs its sparse stage only if verification does not
    accept the result, and only where the chunk's score reaches
-   :attr:`RoutingConfig.retry_match_ratio` of the typical count (a junk image that passes
-   the gate then costs the routing and one photo refinement). The result names its chunk
+   :attr:`RoutingConfig.retry_match_ratio` of the typical count. Below it, the photo
+   refinement from the routed photos runs on the chunk's memory-mapped photos before the
+   chunk is loaded, and the chunk is loaded (to verify that pose) only if it gives one: a
+   junk image that passes the gate costs the routing and one photo refinement, and loads no
+   chunk's Gaussians. The result names its chunk
    (:attr:`LocalizationResult.chunk`); on failure it is the first chunk's, with every tried
    chunk in its reason.
 
@@ -50,10 +56,17 @@ from stdloc.cameras import Camera
 from stdloc.chunkmap import ROUTING_NPZ, ChunkPlan, is_chunked_map, load_routing, read_chunk_plan
 from stdloc.features import DenseExtractor, create_extractor, extractor_named
 from stdloc.features.keypoints import SparseFeatures, detect_and_describe, keypoint_budget
-from stdloc.localize.cancel import StopCheck
+from stdloc.localize.cancel import StopCheck, check_stop
 from stdloc.localize.config import LocalizerConfig
 from stdloc.localize.localizer import Localizer
-from stdloc.localize.photos import PhotoConfig, match_counts
+from stdloc.localize.photos import (
+    MatchMemo,
+    PhotoConfig,
+    PhotoResult,
+    match_counts,
+    photo_camera,
+    refine_with_photos,
+)
 from stdloc.localize.query import (
     QUERY_PREPROCESSING,
     LocalizationInputError,
@@ -62,10 +75,11 @@ from stdloc.localize.query import (
     check_camera,
     checked_prior,
     preprocess_query,
+    routed_photos_failed,
 )
 from stdloc.localize.result import LocalizationResult
 from stdloc.localize.timing import TIMING_KEYS
-from stdloc.mapdir import LoadedMap, read_map_json
+from stdloc.mapdir import LoadedMap, camera_extent, read_map_json
 from stdloc.photodb import PHOTOS_NPZ, PhotoDatabase, load_photos
 from stdloc.tensor_ops import resize_image
 
@@ -114,7 +128,12 @@ class ChunkedLocalizer:
         first = read_map_json(self.map_dir / plan.chunks[0].dir)
         #: the chunks' working resolution (all are built with the same settings)
         self.map_longest_edge = first["stages"]["gaussians"]["config"].get("longest_edge")
-        self._counts = [_chunk_counts(self.map_dir / c.dir) for c in plan.chunks]
+        chunk_info = [_chunk_info(self.map_dir / c.dir) for c in plan.chunks]
+        self._counts = [(g, n) for g, n, _ in chunk_info]
+        #: each chunk's camera extent (its photo retrieval's distance scale)
+        self._extents = [extent for _, _, extent in chunk_info]
+        #: each chunk's own views (not its overlap), by name
+        self._core = [frozenset(c.views[:c.core_views]) for c in plan.chunks]
 
     @classmethod
     def from_map(cls, map_dir: str | os.PathLike[str],
@@ -228,14 +247,17 @@ class ChunkedLocalizer:
         entries, _ = self.routing.index.search(query.descriptors.numpy(),
                                                self.config.routing.shortlist)
         scores = np.zeros(self.num_chunks, dtype=np.float64)
+        own = np.zeros(self.num_chunks, dtype=bool)  # its best photo is one of its own views
         photos: dict[int, np.ndarray] = {}
         for c in np.unique(self.routing.chunk[entries]):
+            db = self._photos(int(c))
             shortlisted = self.routing.photo[entries[self.routing.chunk[entries] == c]]
-            counts = match_counts(self._photos(int(c)), query.descriptors, shortlisted,
-                                  pcfg.min_similarity)
+            counts = match_counts(db, query.descriptors, shortlisted, pcfg.min_similarity)
             scores[c] = counts.max()
+            own[c] = any(db.names[f] in self._core[c]
+                         for f in shortlisted[counts == counts.max()])
             photos[int(c)] = shortlisted[np.argsort(-counts, kind="stable")]
-        return Routing(self._ranked(scores), scores, photos, query)
+        return Routing(self._ranked(scores, own), scores, photos, query)
 
     def _photos(self, i: int) -> PhotoDatabase:
         """Chunk ``i``'s photos (memory-mapped; opened once)."""
@@ -250,10 +272,11 @@ class ChunkedLocalizer:
         :attr:`RoutingConfig.retry_match_ratio` of the photos' typical count."""
         return score >= self.config.routing.retry_match_ratio * self.routing.match_scale
 
-    def _ranked(self, scores: np.ndarray) -> np.ndarray:
-        """The chunks to try by score (module docstring, step 2). # [k']"""
+    def _ranked(self, scores: np.ndarray, own: np.ndarray) -> np.ndarray:
+        """The chunks to try by score # [K], a chunk holding its best photo among its own
+        views # [K] bool first among equal scores (module docstring, steps 1 and 2). # [k']"""
         rcfg = self.config.routing
-        order = np.argsort(-scores, kind="stable")[:rcfg.max_chunks]
+        order = np.lexsort((~own, -scores))[:rcfg.max_chunks]
         later = ((scores[order] >= rcfg.min_score_ratio * scores[order[0]])
                  & self._sees_well(scores[order]))
         return order[later | (order == order[0])]
@@ -290,16 +313,12 @@ class ChunkedLocalizer:
         reasons = []
         for c in order:
             name = self.plan.chunks[int(c)].name
-            chunk = self.chunk(int(c))
-            same = routed is not None and chunk.photos is not None and (
-                chunk.photos.longest_edge == (self.routing.longest_edge
-                                              or max(camera.width, camera.height)))
-            first_photos = (routed.photos.get(int(c)) if same and self.config.routing.photos_first
-                            else None)
-            result = chunk.localize(raw, camera, prior_w2c, should_stop=should_stop,
-                                    routed=RoutedQuery(
-                                        routed.query if same else None, first_photos,
-                                        routed is None or self._sees_well(routed.scores[c])))
+            hint = self._routed_query(int(c), routed, camera, should_stop)
+            if hint.photo is not None and not hint.photo.success:  # fails without its map
+                result = self._failed_unloaded(hint.photo)
+            else:
+                result = self.chunk(int(c)).localize(raw, camera, prior_w2c,
+                                                     should_stop=should_stop, routed=hint)
             result = self._named(result, name, routing_ms, t0)
             if result.success:
                 return result
@@ -307,6 +326,40 @@ class ChunkedLocalizer:
             first = first or result
         assert first is not None
         return dataclasses.replace(first, reason="; ".join(reasons))
+
+    def _routed_query(self, c: int, routed: Routing | None, camera: Camera,
+                      should_stop: StopCheck | None) -> RoutedQuery:
+        """What the routing hands chunk ``c`` (module docstring, step 2): the query's
+        keypoints where the chunk's photos have the routing's resolution, its ranking of the
+        chunk's photos (``photos_first``), whether the other stages may follow, and where
+        they may not, the photo refinement from those photos, run on the chunk's photos
+        alone."""
+        if routed is None:  # tracking
+            return RoutedQuery()
+        pcfg = self.config.photos
+        db = self._photos(c) if pcfg is not None else None
+        same = db is not None and db.longest_edge == (self.routing.longest_edge
+                                                      or max(camera.width, camera.height))
+        first = routed.photos.get(c) if same and self.config.routing.photos_first else None
+        fallback = bool(self._sees_well(routed.scores[c]))
+        hint = RoutedQuery(routed.query if same else None, first, fallback)
+        if first is None or fallback:
+            return hint
+        assert db is not None and pcfg is not None
+        check_stop(should_stop, "the photo refinement")
+        memo: MatchMemo = {}
+        photo = refine_with_photos(db, routed.query, photo_camera(camera, db), None, pcfg,
+                                   self._extents[c], retrieved=first, memo=memo)
+        return dataclasses.replace(hint, photo=photo, photo_matches=memo)
+
+    @staticmethod
+    def _failed_unloaded(photo: PhotoResult) -> LocalizationResult:
+        """The failure of a chunk whose routed photos gave no pose and whose other stages
+        may not follow, decided on its photos alone (its map not loaded)."""
+        timing = dict.fromkeys(TIMING_KEYS, 0.0)
+        timing["photo_refinement"] = photo.ms
+        return LocalizationResult(False, routed_photos_failed(photo.reason), None, None, None,
+                                  timing, photo=photo)
 
     @staticmethod
     def _unrouted(scores: np.ndarray, need: float, t0: float) -> LocalizationResult:
@@ -346,8 +399,10 @@ class Routing:
     query: SparseFeatures
 
 
-def _chunk_counts(chunk_dir: Path) -> tuple[int, int]:
-    """A chunk's Gaussians and landmarks, from its ``map.json``."""
-    stages = read_map_json(chunk_dir)["stages"]
+def _chunk_info(chunk_dir: Path) -> tuple[int, int, float]:
+    """A chunk's Gaussians, landmarks and camera extent, from its ``map.json``."""
+    meta = read_map_json(chunk_dir)
+    stages = meta["stages"]
     landmarks = stages.get("landmarks", {})
-    return int(stages["gaussians"]["num_gaussians"]), int(landmarks.get("num_landmarks", 0))
+    return (int(stages["gaussians"]["num_gaussians"]), int(landmarks.get("num_landmarks", 0)),
+            camera_extent(meta))

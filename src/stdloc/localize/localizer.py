@@ -88,6 +88,7 @@ from stdloc.localize.query import (
     checked_prior,
     load_image,
     preprocess_query,
+    routed_photos_failed,
 )
 from stdloc.localize.result import (
     LocalizationResult,
@@ -98,7 +99,7 @@ from stdloc.localize.result import (
 from stdloc.localize.sparse import SparseConfig, localize_sparse
 from stdloc.localize.timing import TIMING_KEYS
 from stdloc.localize.verify import Verification, texture_mask, verify_pose
-from stdloc.mapdir import MapFormatError, load_map
+from stdloc.mapdir import MapFormatError, camera_extent, load_map
 from stdloc.photodb import PhotoDatabase, load_photos
 from stdloc.render import render
 from stdloc.tensor_ops import resize_image
@@ -260,7 +261,7 @@ class Localizer:
         elif config.photos is not None:
             logger.info("%s: the map has no photos stage, so queries run the paper's "
                         "sparse-to-dense pipeline alone (`stdloc map` adds the stage)", map_dir)
-        extent = float(loaded.meta.get("scene_bounds", {}).get("camera_extent") or 1.0)
+        extent = camera_extent(loaded.meta)
         decoder = loaded.stage("gaussians").get("feature_decoder")
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
                    device=device, preprocess=preprocess, photos=photos, camera_extent=extent,
@@ -434,16 +435,20 @@ class Localizer:
                 return dataclasses.replace(photo, retrieval=f"descriptors, turned {k}")
         return None
 
-    def _from_routed_photos(self, q: QueryState, photos: np.ndarray
-                            ) -> LocalizationResult | None:
+    def _from_routed_photos(self, q: QueryState, photos: np.ndarray,
+                            done: PhotoResult | None = None) -> LocalizationResult | None:
         """Step 0 on a chunk of a chunked map: the photo refinement from the routing's
-        photos # [k], then once more from the photos nearest that pose (chosen by pose, as
-        from a sparse pose), verified. The result when verification accepts it; None
-        otherwise (the usual stages follow, with the chunk's own retrieval by descriptors,
-        which searches deeper than the routing's shortlist; ``q.photo`` holds the failure
-        until they replace it)."""
-        check_stop(q.should_stop, "the photo refinement")
-        routed = q.photo = self._refine_with_photos(q, None, retrieved=photos)
+        photos # [k] (``done``: already run by the routing), then once more from the photos
+        nearest that pose (chosen by pose, as from a sparse pose), verified. The result when
+        verification accepts it; None otherwise (the usual stages follow, with the chunk's
+        own retrieval by descriptors, which searches deeper than the routing's shortlist;
+        ``q.photo`` holds the failure until they replace it)."""
+        if done is None:
+            check_stop(q.should_stop, "the photo refinement")
+            done = self._refine_with_photos(q, None, retrieved=photos)
+        else:
+            q.timing["photo_refinement"] += done.ms
+        routed = q.photo = done
         if not photo_succeeded(routed):
             return None
         assert routed is not None and routed.w2c is not None
@@ -502,14 +507,15 @@ class Localizer:
         q = self._features(img, camera, prior_w2c, should_stop, t_start)
         routed = routed or RoutedQuery()
         q.photo_query = routed.photo_query
+        if routed.photo_matches is not None:
+            q.photo_matches = routed.photo_matches
         if routed.photos is not None and not q.tracking and self.photos_enabled:
-            found = self._from_routed_photos(q, routed.photos)
+            found = self._from_routed_photos(q, routed.photos, routed.photo)
             if found is not None:
                 return found
             if not routed.fallback:
                 why = q.photo.reason if q.photo is not None else "no photo refinement"
-                return q.result(False, f"photo refinement from the routed photos: {why}; the "
-                                "routing's matches are too few for the other stages", None)
+                return q.result(False, routed_photos_failed(why), None)
         start = q.prior if q.tracking else self._initial_pose(q)
         if start is None and (q.photo is None or not q.photo.success):
             assert q.sparse is not None

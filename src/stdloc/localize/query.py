@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -16,6 +17,9 @@ import torch
 from stdloc.cameras import Camera
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.imageio import read_rgb
+
+if TYPE_CHECKING:
+    from stdloc.localize.photos import MatchMemo, PhotoResult
 
 __all__ = ["QUERY_PREPROCESSING", "LocalizationInputError", "RoutedQuery", "as_image",
            "checked_prior", "load_image", "preprocess_query"]
@@ -38,11 +42,24 @@ class RoutedQuery:
             verified pose (False: the query fails there; a chunked map passes False where
             the chunk's photos match the query weakly,
             :attr:`~stdloc.localize.config.RoutingConfig.retry_match_ratio`).
+        photo: the photo refinement from ``photos``, already run on the chunk's photos
+            before its map was loaded (a chunked map does so where ``fallback`` is False, so
+            that a query failing there never loads the chunk); None: run it here.
+        photo_matches: the query's matches with the photos that refinement met (reused).
     """
 
     photo_query: SparseFeatures | None = None
     photos: np.ndarray | None = None
     fallback: bool = True
+    photo: PhotoResult | None = None
+    photo_matches: MatchMemo | None = None
+
+
+def routed_photos_failed(why: str) -> str:
+    """The failure reason of a query whose routed photos gave no verified pose where the
+    other stages may not follow (:attr:`RoutedQuery.fallback` False)."""
+    return (f"photo refinement from the routed photos: {why}; the routing's matches are too "
+            "few for the other stages")
 
 
 class LocalizationInputError(ValueError):

@@ -12,15 +12,19 @@ each an ordinary map, and a routing index over all of them (:mod:`stdloc.chunkma
    Every chunk's stages write atomically and resume, so an interrupted build continues with
    the chunk it was building; a complete chunk is skipped.
 3. **Routing** (:func:`build_routing`). One vocabulary is trained on all chunks' photos and
-   each chunk's photos get a VLAD vector in one index (``routing.npz``): a query goes to the
-   chunks whose photos it resembles most.
+   each chunk's photos get a VLAD vector in one index (``routing.npz``), PCA-whitened when
+   there are enough photos (:mod:`stdloc.retrieval`): a query goes to the chunks whose photos
+   it resembles most. The routing settings can change on a resumed build (the routing is
+   built last, from the chunks' photos).
 
 Memory and time per chunk do not depend on the scene's size: a chunk's stages see only its
-views; the routing index holds 8 KB a photo.
+views; the routing index holds 4 KB a whitened photo (``retrieval_dims`` floats), 32 KB an
+unwhitened one (``retrieval_words`` x D floats).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -30,7 +34,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import faiss
 import numpy as np
@@ -56,7 +60,7 @@ from stdloc.mapping.pipeline import STAGES, MapConfig, build_map, map_config_fro
 from stdloc.photodb import load_photos
 from stdloc.ply import read_ply_means
 from stdloc.progress import progress_bar
-from stdloc.retrieval import build_global_index, train_vocabulary, vocabulary_sample
+from stdloc.retrieval import index_photos
 
 __all__ = ["ChunkConfig", "build_chunked_map", "build_from_settings", "build_routing",
            "chunk_config_from_setting", "chunk_scene", "photo_matches", "plan_chunks",
@@ -74,22 +78,39 @@ class ChunkConfig(ConfigDict):
         views_per_chunk: ``auto``'s views per chunk before the overlap.
         overlap: a view also belongs to a chunk whose centroid is at most this many times
             the centroids' median nearest-neighbour spacing farther than its own.
-        seed: the k-means seed.
+        seed: the k-means seed (and the vocabulary's).
         retrieval_words: visual words of the routing index's vocabulary.
+        retrieval_dims: the dimensions the routing's VLAD vectors are PCA-whitened to, with
+            at least :data:`~stdloc.retrieval.WHITENING_PHOTOS_PER_DIM` routed photos a
+            dimension (fewer keep the raw vectors); None: never. On the 10,000-view
+            building's 13,028 routed photos, 100 held-out queries found a photo that sees
+            them well (70 % of the best nearby photo's matches) among the 20 shortlisted
+            for 60 % with 32 raw words, 81 % with 128 raw words and 100 % with 128 words
+            whitened to 1,024 (docs/tuning.md, "Routing at 10,000 views").
     """
 
     num_chunks: int | None = None
     views_per_chunk: int = 250
     overlap: float = 0.25
     seed: int = 0
-    retrieval_words: int = 32
+    retrieval_words: int = 128
+    retrieval_dims: int | None = 1024
+
+    #: the fields the routing alone reads: a resumed build may change them
+    ROUTING_FIELDS: ClassVar[tuple[str, ...]] = ("retrieval_words", "retrieval_dims")
 
     def __post_init__(self) -> None:
         check_values(self, {
             "num_chunks": (self.num_chunks is None or self.num_chunks >= 1, "None or >= 1"),
             "views_per_chunk": (self.views_per_chunk >= 1, ">= 1"),
             "overlap": (self.overlap >= 0, ">= 0"),
-            "retrieval_words": (self.retrieval_words >= 1, ">= 1")})
+            "retrieval_words": (self.retrieval_words >= 1, ">= 1"),
+            "retrieval_dims": (self.retrieval_dims is None or self.retrieval_dims >= 1,
+                               "None or >= 1")})
+
+    def split(self) -> dict[str, Any]:
+        """The fields that decide the chunks (all but :attr:`ROUTING_FIELDS`), as saved."""
+        return {k: v for k, v in self.to_dict().items() if k not in self.ROUTING_FIELDS}
 
     def chunks_for(self, num_views: int) -> int:
         """The number of chunks of a scene with ``num_views`` mapping views."""
@@ -305,10 +326,15 @@ def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConf
     return chunk.name
 
 
-def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
-                  ) -> RoutingIndex:
-    """The routing index of a chunked map's built chunks (module docstring, step 3): one
-    chunk's memory-mapped ``photos.npz`` open at a time, its photos read one by one."""
+def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0,
+                  whitened_dims: int | None = None) -> RoutingIndex:
+    """The routing index of a chunked map's built chunks (module docstring, step 3;
+    :func:`stdloc.retrieval.index_photos`): one chunk's memory-mapped ``photos.npz`` open at
+    a time, its photos read one by one.
+
+    Raises:
+        ValueError: no chunk's photos hold a keypoint.
+    """
 
     def chunks():
         for c in plan.chunks:
@@ -324,9 +350,9 @@ def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0
         sizes.append(len(db))
         longest = max(longest, db.longest_edge)
         matches.append(photo_matches(db))
-    sample = vocabulary_sample(photos(), sum(sizes))
-    vocabulary = train_vocabulary(sample, num_words, seed)
-    index = build_global_index(photos(), vocabulary)
+    index = index_photos(photos, sum(sizes), num_words, seed, whitened_dims)
+    if index is None:
+        raise ValueError(f"{map_dir}: the chunks' photos hold no keypoints to route by")
     chunk = np.concatenate([np.full(n, i, np.int64) for i, n in enumerate(sizes)])
     photo = np.concatenate([np.arange(n, dtype=np.int64) for n in sizes])
     return RoutingIndex(index, chunk, photo, longest, float(np.median(np.concatenate(matches))))
@@ -411,7 +437,8 @@ def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: Map
         logger.info("%s: chunks built up to %s; rerun with every stage to route queries",
                     map_dir, stages[-1])
         return map_dir
-    routing = build_routing(map_dir, plan, chunks.retrieval_words, chunks.seed)
+    routing = build_routing(map_dir, plan, chunks.retrieval_words, chunks.seed,
+                            chunks.retrieval_dims)
     save_routing(routing, map_dir / ROUTING_NPZ)
     plan = ChunkPlan(plan.chunks, plan.config, plan.settings, plan.preprocess, STATUS_COMPLETE,
                      _scene_radius(map_dir, plan))
@@ -419,6 +446,18 @@ def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: Map
     logger.info("chunked map %s: %d chunks, %d photos routed", map_dir, len(plan.chunks),
                 len(routing.chunk))
     return map_dir
+
+
+def _split_only(plan: ChunkPlan) -> ChunkPlan:
+    """``plan`` without the routing's settings (:attr:`ChunkConfig.ROUTING_FIELDS`, in its
+    config and in a ``chunks`` table of its mapping settings), an older plan's missing
+    fields filled with their defaults: what decides its chunks."""
+    settings = dict(plan.settings)
+    if isinstance(settings.get("chunks"), Mapping):
+        settings["chunks"] = {k: v for k, v in settings["chunks"].items()
+                              if k not in ChunkConfig.ROUTING_FIELDS}
+    return dataclasses.replace(plan, config=ChunkConfig.from_dict(plan.config).split(),
+                               settings=settings)
 
 
 def _resumable(map_dir: Path, plan: ChunkPlan, force: bool) -> ChunkPlan:
@@ -432,7 +471,7 @@ def _resumable(map_dir: Path, plan: ChunkPlan, force: bool) -> ChunkPlan:
         shutil.rmtree(map_dir / CHUNKS_DIR, ignore_errors=True)
         return plan
     old = read_chunk_plan(map_dir, complete=False)
-    if not old.same_plan(plan):
+    if not _split_only(old).same_plan(_split_only(plan)):
         raise ValueError(f"{map_dir / CHUNKS_JSON} holds another plan (other views, chunk "
                          "settings or mapping settings); use --force to rebuild it")
     return plan
