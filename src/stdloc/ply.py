@@ -33,6 +33,10 @@ _REQUIRED_SCALARS = (
     "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
     "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3",
 )
+#: each array of :class:`PlyArrays` read from scalar properties -> its properties, in order
+_SCALAR_FIELDS = {"means": ("x", "y", "z"), "dc": ("f_dc_0", "f_dc_1", "f_dc_2"),
+                  "opacity": ("opacity",), "scales": ("scale_0", "scale_1", "scale_2"),
+                  "quats": ("rot_0", "rot_1", "rot_2", "rot_3")}
 _REST_PREFIX = "f_rest_"
 _FEAT_PREFIX = "feat_"
 
@@ -185,19 +189,25 @@ def _check_properties(path: Path, vertex: plyfile.PlyElement) -> tuple[list[str]
 
 
 def _columns(vertex: plyfile.PlyElement, names: Sequence[str]) -> np.ndarray:
-    """The named vertex properties as a float32 matrix (a copy). # [N, len(names)]
+    """The named vertex properties as a C-contiguous float32 matrix (a copy).
+    # [N, len(names)]
 
-    A vertex of float32 properties only (every PLY :func:`write_ply` writes) is read as one
-    matrix in a single pass over the file's pages; the column-by-column copy makes one pass
-    per property, 2x slower on a chunk of 100,000 Gaussians."""
+    A vertex of float32 properties only (every PLY :func:`write_ply` writes) is viewed as one
+    matrix: properties that are adjacent in the file, in order, are one strided copy of its
+    columns, others a gather. Any other vertex is copied property by property."""
     data = vertex.data
+    if not names:
+        return np.zeros((vertex.count, 0), dtype=np.float32)
     fields = data.dtype.fields or {}
     little_f4 = np.dtype("<f4")
     if (data.dtype.names and all(fields[n][0] == little_f4 for n in data.dtype.names)
             and data.dtype.itemsize == 4 * len(data.dtype.names) and data.flags.c_contiguous):
         matrix = data.view(np.float32).reshape(len(data), len(data.dtype.names))  # [N, P]
         order = {n: i for i, n in enumerate(data.dtype.names)}
-        return matrix[:, [order[n] for n in names]]  # fancy indexing copies
+        idx = [order[n] for n in names]
+        if idx == list(range(idx[0], idx[0] + len(idx))):
+            return np.ascontiguousarray(matrix[:, idx[0]:idx[0] + len(idx)])
+        return matrix[:, idx]  # fancy indexing copies
     out = np.empty((vertex.count, len(names)), dtype=np.float32)
     for j, name in enumerate(names):
         out[:, j] = data[name]
@@ -238,12 +248,12 @@ def read_ply(path: str | os.PathLike[str]) -> PlyArrays:
     vertex = _read_vertex_element(path)
     rest, feat = _check_properties(path, vertex)
     n, k = vertex.count, len(rest) // 3 + 1
-    mat = _columns(vertex, [*_REQUIRED_SCALARS, *rest, *feat])  # [N, 14 + 3(K-1) + D]
+    cols = {field: _columns(vertex, props) for field, props in _SCALAR_FIELDS.items()}
+    sh_rest = _columns(vertex, rest).reshape(n, 3, k - 1).transpose(0, 2, 1)  # [N, K-1, 3]
+    out = PlyArrays(means=cols["means"], quats=cols["quats"], log_scales=cols["scales"],
+                    opacity_logits=cols["opacity"][:, 0],
+                    sh=np.concatenate([cols["dc"][:, None, :], sh_rest], 1),
+                    features=_columns(vertex, feat))
     del vertex
-    dc = mat[:, 3:6]  # [N, 3]
-    sh_rest = mat[:, 14:14 + 3 * (k - 1)].reshape(n, 3, k - 1).transpose(0, 2, 1)  # [N, K-1, 3]
-    out = PlyArrays(means=mat[:, 0:3], quats=mat[:, 10:14], log_scales=mat[:, 7:10],
-                    opacity_logits=mat[:, 6], sh=np.concatenate([dc[:, None, :], sh_rest], 1),
-                    features=mat[:, 14 + 3 * (k - 1):])
     logger.debug("read %d Gaussians (SH %d, D=%d) from %s", n, out.sh_degree, len(feat), path)
     return out
