@@ -126,6 +126,36 @@ def test_the_point_grid_keeps_what_testing_every_point_keeps(building: Path,
     assert tested < 0.6 * len(frames) * len(xyz)
 
 
+def test_a_depth_cap_keeps_the_near_points_each_view_sees(building: Path) -> None:
+    """``max_depth_ratio`` keeps what a test of every point within each view's capped depth
+    keeps: a subset of the uncapped points that loses the far ones, and every point seen
+    nearer than the cap."""
+    from stdloc.mapping.chunks import _depth_cap, _depth_limit, _points_seen, _visible
+
+    scene = load_dataset(building)
+    frames = scene.split("train")[::4]
+    xyz = scene.points.xyz  # [N, 3]
+    ratio = 1.5
+    every = np.zeros(len(xyz), dtype=bool)
+    near = np.zeros(len(xyz), dtype=bool)
+    for f in frames:
+        limit = _depth_limit(f)
+        cap = _depth_cap(limit, ratio)
+        finite = limit[np.isfinite(limit)]
+        assert cap == pytest.approx(ratio * np.median(finite))
+        every[_visible(xyz, f, limit, np.arange(len(xyz)), cap)] = True
+        seen = _visible(xyz, f, limit, np.arange(len(xyz)))
+        z = (xyz[seen] @ f.camera.w2c[:3, :3].T + f.camera.w2c[:3, 3])[:, 2]
+        near[seen[z <= cap]] = True
+    np.testing.assert_array_equal(every, near)
+    capped = _points_seen(scene.points, frames, ratio)
+    np.testing.assert_array_equal(capped.xyz, xyz[every])
+    uncapped = _points_seen(scene.points, frames)
+    assert 0.3 * len(uncapped.xyz) < len(capped.xyz) < 0.95 * len(uncapped.xyz)
+    with pytest.raises(ValueError, match="max_depth_ratio"):
+        ChunkConfig(max_depth_ratio=0.0)
+
+
 def test_a_depth_map_of_another_size_is_a_clear_error(building: Path, tmp_path: Path) -> None:
     import dataclasses
 

@@ -79,6 +79,10 @@ class ChunkConfig(ConfigDict):
         overlap: a view also belongs to a chunk whose centroid is at most this many times
             the centroids' median nearest-neighbour spacing farther than its own.
         seed: the k-means seed (and the vocabulary's).
+        max_depth_ratio: a chunk keeps only the points that one of its views sees within this
+            many times that view's median depth (views with a depth map; None: every point
+            a view sees). Through a row of aligned doors a view sees rooms far beyond its
+            own, a few pixels each; this leaves them to their own chunks.
         retrieval_words: visual words of the routing index's vocabulary.
         retrieval_dims: the dimensions the routing's VLAD vectors are PCA-whitened to, with
             at least :data:`~stdloc.retrieval.WHITENING_PHOTOS_PER_DIM` routed photos a
@@ -93,6 +97,7 @@ class ChunkConfig(ConfigDict):
     views_per_chunk: int = 250
     overlap: float = 0.25
     seed: int = 0
+    max_depth_ratio: float | None = None
     retrieval_words: int = 128
     retrieval_dims: int | None = 1024
 
@@ -104,6 +109,8 @@ class ChunkConfig(ConfigDict):
             "num_chunks": (self.num_chunks is None or self.num_chunks >= 1, "None or >= 1"),
             "views_per_chunk": (self.views_per_chunk >= 1, ">= 1"),
             "overlap": (self.overlap >= 0, ">= 0"),
+            "max_depth_ratio": (self.max_depth_ratio is None or self.max_depth_ratio > 0,
+                                "None or > 0"),
             "retrieval_words": (self.retrieval_words >= 1, ">= 1"),
             "retrieval_dims": (self.retrieval_dims is None or self.retrieval_dims >= 1,
                                "None or >= 1")})
@@ -234,9 +241,11 @@ class _PointGrid:
         return self.order[offsets + np.arange(len(offsets))]
 
 
-def _points_seen(points: PointCloud, frames: list[Frame]) -> PointCloud:
+def _points_seen(points: PointCloud, frames: list[Frame],
+                 max_depth_ratio: float | None = None) -> PointCloud:
     """The points at least one of ``frames`` sees: in front of the camera, inside its image
-    and, for a frame with a depth map, not behind the surface its depth map shows there.
+    and, for a frame with a depth map, not behind the surface its depth map shows there, nor
+    farther than ``max_depth_ratio`` times its median depth (:class:`ChunkConfig`).
 
     Without the depth test a chunk would take every point its views' frusta reach through the
     walls, which in a building is most of the building. Each frame tests only the points of
@@ -250,29 +259,42 @@ def _points_seen(points: PointCloud, frames: list[Frame]) -> PointCloud:
     grid = _PointGrid(xyz)
     for f in frames:
         limit = _depth_limit(f)  # [H, W] or None
-        near = grid.candidates(f, _reach(f, limit))  # [M]
+        cap = _depth_cap(limit, max_depth_ratio)
+        near = grid.candidates(f, _reach(f, limit, cap))  # [M]
         idx = near[~seen[near]]
-        seen[_visible(xyz[idx], f, limit, idx)] = True
+        seen[_visible(xyz[idx], f, limit, idx, cap)] = True
     return PointCloud(xyz[seen], points.rgb[seen])
 
 
-def _reach(frame: Frame, limit: np.ndarray | None) -> float:
+def _depth_cap(limit: np.ndarray | None, ratio: float | None) -> float:
+    """The farthest camera z a view keeps a point at: ``ratio`` times the median of its
+    depth ``limit``'s finite values (``inf`` without a ratio, a depth map or a finite
+    depth)."""
+    if ratio is None or limit is None:
+        return math.inf
+    finite = limit[np.isfinite(limit)]
+    return float(ratio * np.median(finite)) if len(finite) else math.inf
+
+
+def _reach(frame: Frame, limit: np.ndarray | None, cap: float = math.inf) -> float:
     """How far from ``frame``'s camera centre a point it sees can lie: its depth ``limit``'s
-    largest value times the image's longest corner ray per unit of depth (``inf`` without a
-    depth map, or with pixels of no depth)."""
+    largest value (at most ``cap``) times the image's longest corner ray per unit of depth
+    (``inf`` without a depth map, or with pixels of no depth and no cap)."""
     if limit is None:
         return math.inf
     cam = frame.camera
     K = np.asarray(cam.K)
     u = (np.array([0.0, cam.width]) - K[0, 2]) / K[0, 0]  # [2]
     v = (np.array([0.0, cam.height]) - K[1, 2]) / K[1, 1]  # [2]
-    return float(np.max(limit)) * math.sqrt(1.0 + float(np.max(u ** 2) + np.max(v ** 2)))
+    deepest = min(float(np.max(limit)), cap)
+    return deepest * math.sqrt(1.0 + float(np.max(u ** 2) + np.max(v ** 2)))
 
 
 def _visible(xyz: np.ndarray, frame: Frame, limit: np.ndarray | None,
-             idx: np.ndarray) -> np.ndarray:
+             idx: np.ndarray, cap: float = math.inf) -> np.ndarray:
     """The entries of ``idx`` # [M] whose points ``xyz`` # [M, 3] ``frame`` sees (in front,
-    inside the image, within its depth ``limit`` # [H, W] when it has one). # [S]"""
+    inside the image, within its depth ``limit`` # [H, W] when it has one, at a camera z of
+    at most ``cap``). # [S]"""
     cam = frame.camera
     pc = xyz @ cam.w2c[:3, :3].T + cam.w2c[:3, 3]  # [M, 3]
     z = pc[:, 2]
@@ -284,24 +306,29 @@ def _visible(xyz: np.ndarray, frame: Frame, limit: np.ndarray | None,
     inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     idx, u, v, z = idx[inside], u[inside], v[inside], z[inside]
     if limit is not None:
-        idx = idx[z <= limit[v, u]]
-    return idx
+        keep = z <= limit[v, u]
+        idx, z = idx[keep], z[keep]
+    return idx[z <= cap] if math.isfinite(cap) else idx
 
 
-def chunk_scene(scene: Scene, chunk: ChunkEntry) -> Scene:
+def chunk_scene(scene: Scene, chunk: ChunkEntry, max_depth_ratio: float | None = None
+                ) -> Scene:
     """The scene of one chunk: its mapping views (no queries) and the dataset's points that
-    one of them sees (None without points)."""
+    one of them sees (None without points; ``max_depth_ratio``: :class:`ChunkConfig`'s)."""
     by_name = {f.name: f for f in scene.split("train")}
     missing = [n for n in chunk.views if n not in by_name]
     if missing:
         raise ValueError(f"{chunk.name}: the scene has no mapping views {missing[:5]}; the "
                          "chunked map was planned from another scene (use --force)")
-    return views_scene(scene, [by_name[n] for n in chunk.views])
+    return views_scene(scene, [by_name[n] for n in chunk.views], max_depth_ratio)
 
 
-def views_scene(scene: Scene, frames: list[Frame]) -> Scene:
-    """A scene of ``frames`` (mapping views of ``scene``) and the points one of them sees."""
-    points = None if scene.points is None else _points_seen(scene.points, frames)
+def views_scene(scene: Scene, frames: list[Frame], max_depth_ratio: float | None = None
+                ) -> Scene:
+    """A scene of ``frames`` (mapping views of ``scene``) and the points one of them sees
+    (``max_depth_ratio``: :class:`ChunkConfig`'s)."""
+    points = (None if scene.points is None
+              else _points_seen(scene.points, frames, max_depth_ratio))
     return Scene(scene.root, frames, points, dict(scene.info))
 
 
@@ -316,11 +343,11 @@ def _chunk_complete(chunk_dir: Path, stages: tuple[str, ...]) -> bool:
 
 def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConfig,
                  stages: tuple[str, ...], device: str, settings: Mapping[str, Any],
-                 progress: bool) -> str:
+                 progress: bool, max_depth_ratio: float | None = None) -> str:
     """One chunk's map (a Ray task's body, or one step of the sequential loop)."""
     t0 = time.perf_counter()
-    build_map(chunk_scene(scene, chunk), map_dir / chunk.dir, config, stages=stages,
-              progress=progress, device=device, settings=settings)
+    build_map(chunk_scene(scene, chunk, max_depth_ratio), map_dir / chunk.dir, config,
+              stages=stages, progress=progress, device=device, settings=settings)
     logger.info("%s: %d views mapped in %.1f s", chunk.name, len(chunk.views),
                 time.perf_counter() - t0)
     return chunk.name
@@ -427,7 +454,8 @@ def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: Map
     todo = [c for c in plan.chunks if not _chunk_complete(map_dir / c.dir, required)]
     logger.info("%s: %d of %d chunks to build", map_dir, len(todo), len(plan.chunks))
     job = functools.partial(_build_chunk, scene, map_dir=map_dir, config=config,
-                            stages=stages, device=str(device), settings=settings)
+                            stages=stages, device=str(device), settings=settings,
+                            max_depth_ratio=chunks.max_depth_ratio)
     if engine is not None and todo:
         engine.run_jobs([functools.partial(job, chunk=c, progress=False) for c in todo])
     else:
