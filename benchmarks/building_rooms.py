@@ -3,7 +3,9 @@
 The synthetic building (``stdloc synth --rooms RxC``) is mapped three ways, each with the same
 mapping settings (default: the ``cpu-quick`` preset at the views' resolution):
 
-* **chunked**: ``stdloc map --chunks N`` (default one chunk per room) of every mapping view;
+* **chunked**: ``stdloc map --chunks N`` (default one chunk per room) of every mapping view
+  (``--chunk-depth-ratio R``: its chunks' points capped at R times each view's median
+  depth, ``ChunkConfig.max_depth_ratio``);
 * **one room**: for every room, a map of the mapping views standing in it (and the points
   they see, as a chunk gets);
 * **sift-pnp**: the SIFT + PnP baseline on every mapping view.
@@ -72,7 +74,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     chunked_dir = work / "chunked"
     build_from_settings(scene, chunked_dir, {**settings, "chunks": {
-        "num_chunks": args.chunks or num_rooms}}, progress=False)
+        "num_chunks": args.chunks or num_rooms, "max_depth_ratio": args.chunk_depth_ratio}},
+        progress=False)
     times["chunked_map_s"] = time.perf_counter() - t0
 
     train, queries = scene.split("train"), scene.split("test")
@@ -155,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                    type=lambda s: (s.split("=")[0], json.loads(s.split("=")[1])),
                    help="a Gaussian-stage field for every map (steps=500)")
     p.add_argument("--chunks", type=int, default=None, help="chunks (default: one per room)")
+    p.add_argument("--chunk-depth-ratio", type=float, default=None, metavar="R",
+                   help="the chunked map's ChunkConfig.max_depth_ratio (default: none)")
     p.add_argument("--work", type=Path, default=Path("outputs/building"))
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
