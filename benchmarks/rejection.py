@@ -9,6 +9,12 @@ calibrated on (docs/tuning.md).
 
     python benchmarks/rejection.py --case stdloc_demo/map:stdloc_demo/data \
         --case maps/temple:../shared/realdata/temple-ring --num 100 --json outputs/rejection.json
+
+``DATA_DIR@K/N`` takes the queries of fold K of N (:func:`stdloc.bench.folds.fold_scene`), for
+a map that ``stdloc bench --folds N`` built. Each kind's line gives its median time against
+the queries' (a junk image's cost) and how many were stopped at the photos' gate
+(``PhotoResult.unseen``: no mapping photo sees them). Run it with ``PYTHONPATH=OTHER/src`` to
+measure another tree on the same images.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stdloc.bench.folds import fold_scene
 from stdloc.data.formats import load_dataset
 from stdloc.evaluate import write_json
 from stdloc.localize import Localizer
@@ -31,9 +38,34 @@ def _image_dir(data_dir: Path) -> Path:
     return data_dir / "images" if (data_dir / "images").is_dir() else data_dir
 
 
+def _case(spec: str) -> tuple[Path, Path, tuple[int, int] | None]:
+    """``MAP_DIR:DATA_DIR[@K/N]`` -> (map, data, (K, N) or None)."""
+    map_dir, data = spec.split(":", 1)
+    data, _, fold = data.partition("@")
+    if not fold:
+        return Path(map_dir), Path(data), None
+    k, n = (int(x) for x in fold.split("/"))
+    return Path(map_dir), Path(data), (k, n)
+
+
+def _cost(rows: list[dict]) -> dict[str, dict]:
+    """Per kind (the queries, then each negative kind): count, accepted, stopped at the
+    photos' gate, median ms, and that median over the queries'."""
+    kinds = ["query"] + sorted({r["kind"] for r in rows if r["role"] == "negative"})
+    base = float(np.median([r["ms"] for r in rows if r["role"] == "positive"]))
+    out = {}
+    for kind in kinds:
+        mine = [r for r in rows if r["kind"] == kind]
+        ms = float(np.median([r["ms"] for r in mine]))
+        out[kind] = {"num": len(mine), "accepted": sum(r["success"] for r in mine),
+                     "unseen": sum(bool(r.get("unseen")) for r in mine), "median_ms": ms,
+                     "ratio": ms / base}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--case", action="append", required=True, help="MAP_DIR:DATA_DIR")
+    p.add_argument("--case", action="append", required=True, help="MAP_DIR:DATA_DIR[@K/N]")
     p.add_argument("--foreign", action="append", type=Path, default=[],
                    help="more folders of photos of other scenes (negatives for every map)")
     p.add_argument("--num", type=int, default=100, help="negatives per map")
@@ -48,12 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     from stdloc.rejection import negative_images
 
-    cases = [tuple(Path(x) for x in c.split(":", 1)) for c in args.case]
+    cases = [_case(c) for c in args.case]
     results = {}
-    for i, (map_dir, data_dir) in enumerate(cases):
+    for i, (map_dir, data_dir, fold) in enumerate(cases):
         scene = load_dataset(data_dir)
+        if fold is not None:
+            scene = fold_scene(scene, fold[1], fold[0])
         queries = scene.split("test")
-        others = [_image_dir(d) for j, (_, d) in enumerate(cases) if j != i]
+        others = sorted({_image_dir(d) for _, d, _ in cases if d != data_dir})
         others += [d for d in args.foreign if d.resolve() != _image_dir(data_dir).resolve()]
         negs = negative_images(queries[0].camera, args.num, seed=args.seed + i,
                                foreign=others, own=[_image_dir(data_dir)])
@@ -73,9 +107,12 @@ def main(argv: list[str] | None = None) -> int:
               f"(max margin {n['max_margin']}), by kind {n['by_kind']}; "
               f"queries accepted {q['accepted']}/{q['num']} (min margin {q['min_margin']})")
         print("  accepted negatives:", n["accepted_labels"][:10])
-        for role in ("negative", "positive"):
-            ms = [r["ms"] for r in rep["rows"] if r["role"] == role]
-            print(f"  {role}s: median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
+        rep["cost"] = _cost(rep["rows"])
+        print("  | kind | n | accepted | stopped at the photos' gate | median ms | x queries |")
+        print("  |---|---|---|---|---|---|")
+        for kind, c in rep["cost"].items():
+            print(f"  | {kind} | {c['num']} | {c['accepted']} | {c['unseen']} | "
+                  f"{c['median_ms']:.0f} | {c['ratio']:.2f} |")
     if args.json is not None:
         write_json(args.json, results)
     return 0

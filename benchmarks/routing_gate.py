@@ -28,10 +28,9 @@ from stdloc.bench.folds import fold_scene
 from stdloc.data import load_dataset
 from stdloc.features import create_extractor
 from stdloc.features.keypoints import detect_and_describe
-from stdloc.localize.photos import PhotoConfig, match_counts, photo_camera
+from stdloc.localize.photos import PhotoConfig, match_counts, match_scale, photo_camera
 from stdloc.localize.query import as_image
 from stdloc.mapdir import read_map_json
-from stdloc.mapping.chunks import photo_matches
 from stdloc.photodb import PHOTOS_NPZ, load_photos
 from stdloc.tensor_ops import resize_image
 
@@ -64,7 +63,7 @@ def measure(pairs: list[tuple[Path, str]]) -> dict[str, dict]:
     for map_dir, spec in pairs:
         db = load_photos(map_dir / PHOTOS_NPZ)
         extractor = create_extractor(read_map_json(map_dir)["feature_extractor"]["name"])
-        scale = float(np.median(photo_matches(db)))
+        scale = match_scale(db, min_similarity=config.min_similarity)
         root, queries = scenes[spec]
         real = [_best(db, extractor, as_image(f.image_path), f.camera, config) for f in queries]
         cam = queries[0].camera

@@ -14,7 +14,7 @@ import torch
 from stdloc.cameras import Camera
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import look_at, perturb_pose, pose_errors, triangulate_observations
-from stdloc.localize.photos import PhotoConfig, refine_with_photos
+from stdloc.localize.photos import PhotoConfig, match_scale, refine_with_photos
 from stdloc.mapping.photos import PhotoStageConfig, triangulate_tracks
 from stdloc.photodb import PhotoDatabase, PhotoFormatError, load_photos, save_photos
 
@@ -26,12 +26,12 @@ def _camera(eye: np.ndarray) -> Camera:
                               look_at(eye, np.zeros(3)))
 
 
-def _scene(seed: int = 0, num_points: int = 600, num_photos: int = 8):
+def _scene(seed: int = 0, num_points: int = 600, num_photos: int = 8, dim: int = 16):
     """Points on a box face in front of a ring of cameras, each point with a random unit
-    descriptor: ``(points # [P, 3], descriptors # [P, 16], cameras)``."""
+    descriptor: ``(points # [P, 3], descriptors # [P, dim], cameras)``."""
     rng = np.random.default_rng(seed)
     points = rng.uniform([-1, -1, -0.2], [1, 1, 0.2], size=(num_points, 3))
-    desc = rng.normal(size=(num_points, 16)).astype(np.float32)
+    desc = rng.normal(size=(num_points, dim)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     angles = np.linspace(-0.5, 0.5, num_photos)
     cameras = [_camera(np.array([4 * np.sin(a), -4 * np.cos(a), 1.0])) for a in angles]
@@ -189,6 +189,33 @@ def test_refinement_of_an_unrelated_query_fails_with_a_reason() -> None:
     assert "photos" in result.reason or "PnP" in result.reason, result.reason
 
 
+def test_retrieval_stops_where_no_photo_sees_the_query() -> None:
+    """A query of another place shares almost no mutual matches with the photos: under
+    ``min_matches`` the retrieval by descriptors is not refined (``unseen``, no PnP), from no
+    start and after a failed start alike; a query of the place passes the same gate."""
+    points, desc, cameras = _scene(dim=64)  # 64-D: chance cosines stay below 0.75
+    db = _database(points, desc, cameras)
+    scale = match_scale(db)
+    assert scale > 100, scale  # each photo shares most of its points with its neighbours
+    need = PhotoConfig().min_match_ratio * scale
+    other_points, other_desc, _ = _scene(seed=5, dim=64)
+    truth = _camera(np.array([0.3, -3.8, 1.2]))
+    junk = _query(other_points, other_desc, truth)
+    config = PhotoConfig(num_photos=4)
+    for start in (None, truth.w2c):
+        result = refine_with_photos(db, junk, truth, start, config, extent=4.0,
+                                    min_matches=need)
+        assert not result.success and result.unseen, result.reason
+        assert "no mapping photo sees the query" in result.reason, result.reason
+    assert refine_with_photos(db, junk, truth, None, config, extent=4.0,
+                              min_matches=need).pose is None  # no PnP was run
+    ungated = refine_with_photos(db, junk, truth, None, config, extent=4.0)
+    assert not ungated.unseen and ungated.pose is not None
+    found = refine_with_photos(db, _query(points, desc, truth), truth, None, config,
+                               extent=4.0, min_matches=need)
+    assert found.success and not found.unseen, found.reason
+
+
 def test_matches_that_disagree_fail_the_inlier_ratio_gate() -> None:
     """Every descriptor passes the similarity gate, but only 15 % of the query's keypoints
     sit where their point projects (the rest are shuffled): the PnP finds those 15 % as
@@ -263,6 +290,28 @@ def test_photo_refinement_is_more_accurate_than_the_paper_pipeline(localizer, qu
         errors["paper"].append(pose_errors(theirs.w2c, frame.camera.w2c)[1])
     assert np.median(errors["photo"]) < 0.5 * np.median(errors["paper"]), errors
     assert np.median(errors["photo"]) < 0.006, errors
+
+
+def test_the_photos_typical_match_count_is_stored_and_gates_a_blank_frame(
+        small_map: Path, queries) -> None:
+    """The photos stage stores the photos' typical match count; a localizer of a map without
+    it (built before) computes the same once. A blank frame fails at the gate, and a query
+    of the room passes it."""
+    from stdloc.localize import Localizer
+    from stdloc.mapdir import read_map_json
+
+    stored = read_map_json(small_map)["stages"]["photos"]["metrics"]["match_scale"]
+    loc = Localizer.from_map(small_map)
+    assert loc.match_scale == stored > 50, stored
+    loc.match_scale = None  # as a map built before the stage stored it
+    assert loc.min_photo_matches() == pytest.approx(PhotoConfig().min_match_ratio * stored)
+    assert loc.match_scale == stored
+    camera = queries[0].camera
+    blank = loc.localize(np.full((camera.height, camera.width, 3), 128, np.uint8), camera)
+    assert not blank.success and blank.photo is not None and blank.photo.unseen, blank.reason
+    assert "no mapping photo sees the query" in blank.reason, blank.reason
+    real = loc.localize(queries[1].image_path, queries[1].camera)
+    assert real.success and not real.photo.unseen, real.reason
 
 
 def test_photos_stage_can_be_disabled_and_rebuilt(small_map: Path, small_room: Path,

@@ -72,3 +72,22 @@ def test_temple_ring_rejects_noise_and_foreign_photos(temple_map: Path, temple_r
     # scalar native kernel, STDLOC_NATIVE_SIMD=0): both sides of the 0.15 threshold
     assert neg["max_margin"] is None or neg["max_margin"] < 0.13, neg["max_margin"]
     assert np.min(pos["margins"]) > 0.15
+
+
+def test_a_noise_image_stops_where_no_temple_photo_sees_it(temple_map: Path,
+                                                          temple_ring: Path) -> None:
+    """Uniform noise gets a chance sparse pose on temple-ring (measured: 16 of 2,048
+    correspondences), but none of the temple's photos shares matches with it (measured: at
+    most 1 % of their typical count): the query ends at the photos' gate, before the dense
+    stage and verification render anything."""
+    from stdloc.data import load_dataset
+    from stdloc.localize import Localizer
+
+    camera = load_dataset(temple_ring).split("test")[0].camera
+    localizer = Localizer.from_map(temple_map)
+    noise = np.random.default_rng(0).integers(0, 256, (camera.height, camera.width, 3),
+                                              dtype=np.uint8)
+    result = localizer.localize(noise, camera)
+    assert not result.success and result.photo is not None and result.photo.unseen
+    assert "no mapping photo sees the query" in result.reason, result.reason
+    assert result.timing_ms["rasterization"] == result.timing_ms["verification"] == 0.0

@@ -145,6 +145,7 @@ def rejection_report(localizer: Any, negatives: Sequence[NegativeImage], camera:
                      "margin": None if v is None else v.margin,
                      "coverage": None if v is None else v.coverage,
                      "sparse_inliers": r.sparse.pose.num_inliers if r.sparse else 0,
+                     "unseen": r.photo is not None and r.photo.unseen,
                      "turns": None if v is None else v.turns,
                      "ms": r.timing_ms.get("total", 0.0)})
 

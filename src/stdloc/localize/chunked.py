@@ -213,6 +213,8 @@ class ChunkedLocalizer:
             localizer = Localizer.from_map(self.map_dir / entry.dir, self.config,
                                            device=self.device, extractor=self.extractor,
                                            photo_extractor=self.photo_extractor)
+            if localizer.match_scale is None:  # a chunk built before the photos stored it
+                localizer.match_scale = self.routing.match_scale or None
             self._loaded[i] = localizer
             while len(self._loaded) > self.config.routing.max_loaded:
                 dropped, _ = self._loaded.popitem(last=False)

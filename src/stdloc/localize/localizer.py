@@ -20,7 +20,12 @@ Pipeline for one query (paper Sec. 3.4, and the photo refinement):
    (:mod:`stdloc.localize.dense`): the query features at the fine resolution aligned with the
    feature field rendered at the initial pose, ``iterations`` times. The dense stage runs when
    the photo refinement fails, when verification rejects the photo pose, or always with
-   ``dense_always=True``. ``photos=None`` is the paper's sparse-to-dense pipeline.
+   ``dense_always=True``. ``photos=None`` is the paper's sparse-to-dense pipeline. Where the
+   photo refinement finds that no mapping photo sees the query (``PhotoResult.unseen``: its
+   best photo retrieved by descriptors, upright and turned, holds fewer matches than
+   ``PhotoConfig.min_match_ratio`` of the photos' typical count), the query fails there, in
+   full mode: a junk image costs the sparse stage and the retrieval, not the dense stage and
+   verification.
 4. **Verification of the candidates** (:mod:`stdloc.localize.verify`), best first: the photo
    pose, the dense pose, the sparse pose (a later stage may walk away from a good earlier
    pose). The first accepted one is the answer.
@@ -78,7 +83,12 @@ from stdloc.landmarks import Landmarks, load_landmarks
 from stdloc.localize.cancel import LocalizationCancelledError, StopCheck, check_stop
 from stdloc.localize.config import LocalizerConfig
 from stdloc.localize.dense import DenseResult, refine_dense
-from stdloc.localize.photos import PhotoResult, photo_camera, refine_with_photos
+from stdloc.localize.photos import (
+    PhotoResult,
+    match_scale,
+    photo_camera,
+    refine_with_photos,
+)
 from stdloc.localize.query import (
     QUERY_PREPROCESSING,
     LocalizationInputError,
@@ -126,7 +136,8 @@ class Localizer:
                  preprocess: tuple[str, ...] = (), photos: PhotoDatabase | None = None,
                  camera_extent: float = 1.0,
                  feature_decoder: torch.Tensor | None = None,
-                 photo_extractor: DenseExtractor | None = None) -> None:
+                 photo_extractor: DenseExtractor | None = None,
+                 match_scale: float | None = None) -> None:
         unknown = sorted(set(preprocess) - set(QUERY_PREPROCESSING))
         if unknown:
             raise ValueError(f"unknown query preprocessing {unknown}; known: "
@@ -154,6 +165,9 @@ class Localizer:
         self.photo_extractor = photo_extractor or extractor
         #: the mapping cameras' extent (the photo retrieval's distance scale)
         self.camera_extent = camera_extent
+        #: the photos' typical photo-to-photo match count (:func:`~stdloc.localize.photos.
+        #: match_scale`, stored by the photos stage; None: computed when first needed)
+        self.match_scale = match_scale
 
     @property
     def sparse_config(self) -> SparseConfig:
@@ -263,10 +277,14 @@ class Localizer:
                         "sparse-to-dense pipeline alone (`stdloc map` adds the stage)", map_dir)
         extent = camera_extent(loaded.meta)
         decoder = loaded.stage("gaussians").get("feature_decoder")
+        scale = None
+        if photos is not None:
+            scale = (loaded.stage("photos").get("metrics") or {}).get("match_scale")
         return cls(loaded.gaussians, landmarks, detector, extractor, longest, config,
                    device=device, preprocess=preprocess, photos=photos, camera_extent=extent,
                    feature_decoder=None if decoder is None else torch.tensor(decoder),
-                   photo_extractor=photo_extractor if photos is not None else None)
+                   photo_extractor=photo_extractor if photos is not None else None,
+                   match_scale=None if scale is None else float(scale))
 
     def warm_up(self) -> float:
         """Run every stage once, on a view rendered from the map itself, so that the first
@@ -279,6 +297,7 @@ class Localizer:
         even when the sparse stage finds nothing there.
         """
         t0 = time.perf_counter()
+        self.min_photo_matches()
         camera = self._warm_up_camera()
         with torch.no_grad():
             rgb = render(self.gaussians, camera, render_features=False).rgb
@@ -384,6 +403,22 @@ class Localizer:
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
 
+    def min_photo_matches(self) -> float:
+        """The mutual matches the best photo retrieved by descriptors needs
+        (:attr:`PhotoConfig.min_match_ratio` of :attr:`match_scale`; 0: no gate). A map
+        whose photos stage predates the stored scale has it computed here, once (about a
+        second per 20 photos sampled, at most 64)."""
+        pcfg = self.config.photos
+        if pcfg is None or pcfg.min_match_ratio <= 0 or not self.photos_enabled:
+            return 0.0
+        if self.match_scale is None:
+            assert self.photos is not None
+            t0 = time.perf_counter()
+            self.match_scale = match_scale(self.photos)
+            logger.info("the photos' typical match count (%.0f) computed in %.1f s (a map "
+                        "built now stores it)", self.match_scale, time.perf_counter() - t0)
+        return pcfg.min_match_ratio * self.match_scale
+
     def _refine_with_photos(self, q: QueryState, w2c: np.ndarray | None, *,
                             retrieved: np.ndarray | None = None,
                             turned: bool = True) -> PhotoResult | None:
@@ -406,19 +441,20 @@ class Localizer:
                 budget=keypoint_budget(pcfg.strong_score, pcfg.strong_max_keypoints))
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
                                    self.camera_extent, retrieved=retrieved,
-                                   memo=q.photo_matches)
+                                   memo=q.photo_matches, min_matches=self.min_photo_matches())
         if (not photo.success and turned and retrieved is None and self.config.query_turns
                 and pcfg.descriptor_retrieval):
-            photo = self._turned_photos(q, cam) or photo
+            photo = self._turned_photos(q, cam, photo)
         q.timing["photo_refinement"] += 1e3 * (time.perf_counter() - t0)
         if not photo.success:
             logger.debug("photo refinement: %s", photo.reason)
         return photo
 
-    def _turned_photos(self, q: QueryState, cam: Camera) -> PhotoResult | None:
+    def _turned_photos(self, q: QueryState, cam: Camera, upright: PhotoResult) -> PhotoResult:
         """The photo refinement from the photos retrieved by descriptors with the query
         described turned by each of ``query_turns`` in turn (its keypoints unchanged): the
-        first that succeeds, or None. Each turn's matches are memoised for the query."""
+        first that succeeds, else ``upright`` (the failed upright pass), ``unseen`` only if
+        no turn's photos see the query either. Each turn's matches are memoised."""
         assert q.photo_query is not None and self.photos is not None
         pcfg = self.config.photos
         assert pcfg is not None
@@ -428,12 +464,14 @@ class Localizer:
                                      self.config.query_turns)
             q.turned_photo_queries = {k: (dataclasses.replace(q.photo_query, descriptors=d), {})
                                       for k, d in turned.items()}
+        unseen = upright.unseen
         for k, (query, memo) in q.turned_photo_queries.items():
             photo = refine_with_photos(self.photos, query, cam, None, pcfg, self.camera_extent,
-                                       memo=memo)
+                                       memo=memo, min_matches=self.min_photo_matches())
             if photo.success:
                 return dataclasses.replace(photo, retrieval=f"descriptors, turned {k}")
-        return None
+            unseen = unseen and photo.unseen
+        return dataclasses.replace(upright, unseen=unseen)
 
     def _from_routed_photos(self, q: QueryState, photos: np.ndarray,
                             done: PhotoResult | None = None) -> LocalizationResult | None:
@@ -524,6 +562,8 @@ class Localizer:
         if start is not None:
             check_stop(should_stop, "the photo refinement")
             q.photo = self._refine_with_photos(q, start)
+            if q.photo is not None and q.photo.unseen and not q.tracking:
+                return q.result(False, f"photo refinement: {q.photo.reason}", None)
             if self.dense_enabled and (not photo_succeeded(q.photo) or self.config.dense_always):
                 self._run_dense(q, start)
         return self._verified(q, start)

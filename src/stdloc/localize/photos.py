@@ -14,7 +14,10 @@ as MeshLoc (Panek et al., ECCV 2022) does with a mesh's renders and real images:
    mutual nearest neighbours with the query among the strongest
    :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of each (as the SIFT + PnP baseline
    ranks its mapping images), and the refinement runs again from the best ones. Its cost does
-   not grow with the number of photos.
+   not grow with the number of photos. Where even the best of them shares fewer matches with
+   the query than ``min_match_ratio`` of the map's typical photo-to-photo count
+   (:func:`match_scale`), no photo sees the query: the stage stops there, ``unseen``, and the
+   localizer gives the query up (a junk image costs its retrieval, not the other stages).
 2. **Matching**: the query's keypoints (:func:`stdloc.features.keypoints.detect_and_describe`
    at the photos' resolution) with each photo's (cached at mapping time, :mod:`stdloc.photodb`),
    mutual nearest neighbours with cosine similarity above ``min_similarity``.
@@ -60,8 +63,8 @@ from stdloc.localize.pnp import (
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
 __all__ = ["PHOTO_RANSAC", "MatchMemo", "PhotoConfig", "PhotoResult", "keypoints_rule",
-           "match_counts", "photo_camera", "refine_with_photos", "retrieve_photos",
-           "similarity_rule"]
+           "match_counts", "match_scale", "photo_camera", "photo_match_counts",
+           "ranked_photos", "refine_with_photos", "retrieve_photos", "similarity_rule"]
 
 #: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
 #: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
@@ -110,6 +113,14 @@ class PhotoConfig(ConfigDict):
             sparse pose came from the far side of the near-symmetric temple).
         retrieval_shortlist: photos the retrieval index proposes for retrieval by
             descriptors; their matches with the query rank them.
+        min_match_ratio: retrieval by descriptors whose best photo shares fewer mutual
+            matches with the query than this share of the map's typical photo-to-photo
+            count (:func:`match_scale`) stops the stage: no photo sees the query, and the
+            localizer gives it up without its dense stage and verification. 0 turns the gate
+            off. The chunked maps' routing gate (``RoutingConfig.min_match_ratio``) with the
+            same 0.1: on the real scenes measured real queries kept 0.53-0.97 of the scale,
+            uniform noise 0.00-0.01 and photos of another scene 0.14-0.22; the synthetic
+            rooms' noise-like textures keep noise at 0.16-0.32, above it (docs/tuning.md).
         sparse_max_iterations: with the photo refinement on, the sparse stage's RANSAC stops
             after this many iterations (None: its own ``max_iterations``, the paper's
             100,000). The paper's budget is for a sparse pose that stays; here the photos
@@ -138,6 +149,7 @@ class PhotoConfig(ConfigDict):
     use_tracks: bool = True
     descriptor_retrieval: bool = True
     retrieval_shortlist: int = 20
+    min_match_ratio: float = 0.1
     sparse_max_iterations: int | None = 10_000
     hybrid_refinement: bool = False
     max_epipolar_error_px: float = 1.0
@@ -157,6 +169,7 @@ class PhotoConfig(ConfigDict):
             "max_triangulation_error_px": (self.max_triangulation_error_px > 0, "> 0"),
             "min_inlier_ratio": (0.0 <= self.min_inlier_ratio <= 1.0, "in [0, 1]"),
             "retrieval_shortlist": (self.retrieval_shortlist >= 1, ">= 1"),
+            "min_match_ratio": (0.0 <= self.min_match_ratio <= 1.0, "in [0, 1]"),
             "max_epipolar_error_px": (self.max_epipolar_error_px > 0, "> 0"),
             "sparse_max_iterations": (budget is None or budget >= 1, ">= 1 or None")})
 
@@ -183,6 +196,8 @@ class PhotoResult:
         num_points: triangulated 2D-3D correspondences.
         pose: the PnP estimate (None if it was not run).
         ms: the stage's time (keypoints, matching, triangulation, PnP).
+        unseen: retrieval by descriptors found no photo that sees the query (fewer matches
+            than ``min_matches``, :func:`refine_with_photos`), so nothing was refined.
     """
 
     success: bool
@@ -194,6 +209,7 @@ class PhotoResult:
     pose: PoseEstimate | None
     ms: float
     retrieval: str = "pose"
+    unseen: bool = False
 
     @property
     def num_inliers(self) -> int:
@@ -203,24 +219,59 @@ class PhotoResult:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
         return {"success": self.success, "reason": self.reason, "photos": list(self.photos),
-                "retrieval": self.retrieval,
+                "retrieval": self.retrieval, "unseen": self.unseen,
                 "num_matches": self.num_matches, "num_points": self.num_points,
                 "num_inliers": self.num_inliers, "ms": self.ms}
 
 
-def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
-                    min_similarity: float, shortlist: int) -> np.ndarray:
-    """Indices of ``k`` photos that see the query, most likely first: the ``shortlist``
-    nearest in the retrieval index (:mod:`stdloc.retrieval`), ranked by their mutual nearest
-    neighbours with the query among the strongest :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS`
-    keypoints of each. Cost is flat in the number of photos (a database without an index,
-    built by hand, ranks every photo). # [k']"""
+def ranked_photos(db: PhotoDatabase, query: SparseFeatures, k: int, min_similarity: float,
+                  shortlist: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` photos that most likely see the query and their mutual matches with it,
+    most first: the ``shortlist`` nearest in the retrieval index (:mod:`stdloc.retrieval`),
+    ranked by their mutual nearest neighbours with the query among the strongest
+    :data:`~stdloc.photodb.RETRIEVAL_KEYPOINTS` keypoints of each (:func:`match_counts`).
+    Cost is flat in the number of photos (a database without an index, built by hand, ranks
+    every photo). ``(indices # [k'], counts # [k'])``"""
     if db.index is None:
         candidates = np.arange(len(db))
     else:
         candidates, _ = db.index.search(query.descriptors.numpy(), max(shortlist, k))
     counts = match_counts(db, query.descriptors, candidates, min_similarity)
-    return candidates[np.argsort(-counts, kind="stable")[:k]]
+    order = np.argsort(-counts, kind="stable")[:k]
+    return candidates[order], counts[order]
+
+
+def retrieve_photos(db: PhotoDatabase, query: SparseFeatures, k: int,
+                    min_similarity: float, shortlist: int) -> np.ndarray:
+    """Indices of the ``k`` photos that most likely see the query, most likely first
+    (:func:`ranked_photos`). # [k']"""
+    return ranked_photos(db, query, k, min_similarity, shortlist)[0]
+
+
+def photo_match_counts(db: PhotoDatabase, sample: int = 64, shortlist: int = 20,
+                       min_similarity: float = PhotoConfig.min_similarity) -> np.ndarray:
+    """How many mutual matches a mapping photo has with its best other photo (its retrieval
+    shortlist, ranked as a query's is: :func:`match_counts`), for up to ``sample`` photos
+    evenly spread. # [S] float64"""
+    picks = np.unique(np.linspace(0, len(db) - 1, min(sample, len(db))).round().astype(int))
+    out = []
+    for f in picks if len(db) > 1 else ():
+        desc = db.retrieval_descriptors(int(f))  # [R, D]
+        if db.index is None:
+            candidates = np.arange(len(db))
+        else:
+            candidates, _ = db.index.search(desc.numpy(), shortlist + 1)
+        candidates = candidates[candidates != f][:shortlist]
+        out.append(match_counts(db, desc, candidates, min_similarity).max(initial=0))
+    return np.asarray(out, dtype=np.float64)
+
+
+def match_scale(db: PhotoDatabase, sample: int = 64, shortlist: int = 20,
+                min_similarity: float = PhotoConfig.min_similarity) -> float:
+    """The map's typical photo-to-photo count: the median of :func:`photo_match_counts` (0
+    for fewer than two photos). A query's best retrieved photo is compared with it."""
+    counts = photo_match_counts(db, sample, shortlist, min_similarity)
+    return float(np.median(counts)) if len(counts) else 0.0
 
 
 def match_counts(db: PhotoDatabase, descriptors: torch.Tensor, photos: np.ndarray,
@@ -332,7 +383,7 @@ def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarra
 def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
                        w2c: np.ndarray | None, config: PhotoConfig,
                        extent: float, *, retrieved: np.ndarray | None = None,
-                       memo: MatchMemo | None = None) -> PhotoResult:
+                       memo: MatchMemo | None = None, min_matches: float = 0.0) -> PhotoResult:
     """Refine ``w2c`` # [4, 4] with the mapping photos nearest it, and retry from the photos
     retrieved by descriptors when that fails (module docstring).
 
@@ -348,6 +399,9 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
             ``num_photos`` of them instead of searching again. # [k]
         memo: the query's matches with the photos met so far, filled here: another pass of
             the same query (a retry, a later stage) reuses those it meets again.
+        min_matches: the mutual matches the best photo retrieved by descriptors needs
+            (:attr:`PhotoConfig.min_match_ratio` of :func:`match_scale`); below it the retry
+            is not refined and the result is ``unseen``. Not applied to ``retrieved``.
     """
     t0 = time.perf_counter()
     result = None
@@ -356,18 +410,35 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
         result = _refine_from(db, query, camera, photos, config, "pose", memo)
     if config.descriptor_retrieval and (result is None or not result.success):
         if retrieved is None:
-            photos = retrieve_photos(db, query, config.num_photos, config.min_similarity,
-                                     config.retrieval_shortlist)
-            how = "descriptors"
+            photos, counts = ranked_photos(db, query, config.num_photos, config.min_similarity,
+                                           config.retrieval_shortlist)
+            best = int(counts[0]) if len(counts) else 0
+            retry = (_unseen(db, photos, best, min_matches) if best < min_matches else
+                     _refine_from(db, query, camera, photos, config, "descriptors", memo))
         else:
-            photos, how = np.asarray(retrieved)[:config.num_photos], "routing"
-        retry = _refine_from(db, query, camera, photos, config, how, memo)
+            photos = np.asarray(retrieved)[:config.num_photos]
+            retry = _refine_from(db, query, camera, photos, config, "routing", memo)
         if result is None or retry.success:
             result = retry
+        elif retry.unseen:  # the pose's photos failed, and no photo sees the query
+            result = dataclasses.replace(result, unseen=True,
+                                         reason=f"{result.reason}; {retry.reason}")
     if result is None:
         raise ValueError("refine_with_photos: no starting pose and descriptor_retrieval is "
                          "off: nothing to retrieve the photos by")
     return dataclasses.replace(result, ms=1e3 * (time.perf_counter() - t0))
+
+
+def _unseen(db: PhotoDatabase, photos: np.ndarray, best: int, min_matches: float
+            ) -> PhotoResult:
+    """The result of retrieval by descriptors whose best photo (of ``photos`` # [P]) shares
+    only ``best`` mutual matches with the query, below ``min_matches``."""
+    return PhotoResult(False, f"retrieval: no mapping photo sees the query (the best "
+                              f"retrieved photo shares {best} mutual matches with it, "
+                              f"{min_matches:.0f} needed: PhotoConfig.min_match_ratio of the "
+                              f"map's typical photo-to-photo count)",
+                       None, [db.names[int(f)] for f in photos], 0, 0, None, 0.0,
+                       "descriptors", unseen=True)
 
 
 def _refine_from(db: PhotoDatabase, query: SparseFeatures, camera: Camera, photos: np.ndarray,

@@ -55,6 +55,7 @@ from stdloc.chunkmap import (
 from stdloc.configs import ConfigDict, check_keys, check_override_types, check_values
 from stdloc.data.frames import Frame, PointCloud, Scene
 from stdloc.geometry import scene_radius
+from stdloc.localize.photos import photo_match_counts
 from stdloc.mapdir import read_map_json
 from stdloc.mapping.pipeline import STAGES, MapConfig, build_map, map_config_from_table
 from stdloc.photodb import load_photos
@@ -63,8 +64,7 @@ from stdloc.progress import progress_bar
 from stdloc.retrieval import index_photos
 
 __all__ = ["ChunkConfig", "build_chunked_map", "build_from_settings", "build_routing",
-           "chunk_config_from_setting", "chunk_scene", "photo_matches", "plan_chunks",
-           "views_scene"]
+           "chunk_config_from_setting", "chunk_scene", "plan_chunks", "views_scene"]
 
 logger = logging.getLogger(__name__)
 
@@ -376,30 +376,13 @@ def build_routing(map_dir: Path, plan: ChunkPlan, num_words: int, seed: int = 0,
     for db in chunks():
         sizes.append(len(db))
         longest = max(longest, db.longest_edge)
-        matches.append(photo_matches(db))
+        matches.append(photo_match_counts(db))
     index = index_photos(photos, sum(sizes), num_words, seed, whitened_dims)
     if index is None:
         raise ValueError(f"{map_dir}: the chunks' photos hold no keypoints to route by")
     chunk = np.concatenate([np.full(n, i, np.int64) for i, n in enumerate(sizes)])
     photo = np.concatenate([np.arange(n, dtype=np.int64) for n in sizes])
     return RoutingIndex(index, chunk, photo, longest, float(np.median(np.concatenate(matches))))
-
-
-def photo_matches(db, sample: int = 64, shortlist: int = 20) -> np.ndarray:
-    """How many mutual matches a mapping photo has with its best other photo (its
-    retrieval shortlist in its own chunk, as a query's is ranked), for up to ``sample``
-    photos evenly spread: the scale a query's routing matches are compared with. # [S]"""
-    from stdloc.localize.photos import PhotoConfig, match_counts
-
-    min_similarity = PhotoConfig().min_similarity
-    picks = np.unique(np.linspace(0, len(db) - 1, min(sample, len(db))).round().astype(int))
-    out = []
-    for f in picks:
-        desc = db.retrieval_descriptors(int(f))  # [R, D]
-        candidates, _ = db.index.search(desc.numpy(), shortlist + 1)
-        candidates = candidates[candidates != f][:shortlist]
-        out.append(match_counts(db, desc, candidates, min_similarity).max(initial=0))
-    return np.asarray(out, dtype=np.float64)
 
 
 def _scene_radius(map_dir: Path, plan: ChunkPlan) -> float:

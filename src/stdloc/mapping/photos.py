@@ -45,7 +45,7 @@ from stdloc.features.registry import available_extractors
 from stdloc.geometry import triangulate_observations
 from stdloc.imageio import read_rgb
 from stdloc.localize.matching import mutual_nearest_neighbours
-from stdloc.localize.photos import keypoints_rule, similarity_rule
+from stdloc.localize.photos import keypoints_rule, match_scale, similarity_rule
 from stdloc.mapping.sift import epipolar_distances
 from stdloc.photodb import DEFAULT_RETRIEVAL_WORDS, PhotoDatabase, load_photos, save_photos
 from stdloc.progress import progress_bar
@@ -333,7 +333,8 @@ def build_photos(frames: Sequence[Frame], extractor: DenseExtractor, config: Pho
 
     Returns:
         ``(database, metrics)``: the written database (memory-mapped) and the keypoints per
-        photo, the tracks and the seconds.
+        photo, the tracks, the photos' typical match count
+        (:func:`~stdloc.localize.photos.match_scale`, the localizer's gate) and the seconds.
     """
     if not frames:
         raise ValueError("photos stage: no mapping frames")
@@ -352,13 +353,14 @@ def build_photos(frames: Sequence[Frame], extractor: DenseExtractor, config: Pho
         del db, tracked
     db = load_photos(path)
     counts = np.diff(db.offsets)
+    scale = match_scale(db)  # at the localizer's default similarity, as queries are
     seconds = time.perf_counter() - t0
     logger.info("photos: %d photos at up to %d px, %.0f keypoints each (median), %d tracks "
                 "(longest %d photos), %.1f s (keypoints %.1f s, tracks %.1f s)", len(db),
                 db.longest_edge, float(np.median(counts)), track_metrics["num_tracks"],
                 track_metrics.get("longest_track", 0), seconds, t1 - t0, t2 - t1)
     return db, {**track_metrics, "num_photos": len(db), "num_keypoints": int(db.offsets[-1]),
-                "median_keypoints": float(np.median(counts)),
+                "median_keypoints": float(np.median(counts)), "match_scale": scale,
                 "longest_edge": db.longest_edge, "seconds": seconds,
                 "keypoint_seconds": t1 - t0, "track_seconds": t2 - t1}
 
