@@ -38,11 +38,12 @@ import numpy as np
 from stdloc.baselines import SiftPnPLocalizer, evaluate_sift_pnp
 from stdloc.bench.rows import stage_errors
 from stdloc.bench.stats import paired_comparison
+from stdloc.cli.common import photo_options
 from stdloc.data import load_dataset
 from stdloc.data.synthetic import SyntheticConfig, generate
 from stdloc.data.synthetic.building import room_of
 from stdloc.evaluate import evaluate_queries
-from stdloc.localize import open_localizer
+from stdloc.localize import LocalizerConfig, open_localizer
 from stdloc.mapping.chunks import build_from_settings, camera_centres, views_scene
 
 
@@ -92,15 +93,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     sift = SiftPnPLocalizer.open(train, work / "sift", progress=False)
     times["sift_map_s"] = time.perf_counter() - t0
 
-    chunked = open_localizer(chunked_dir)
+    loc_config = LocalizerConfig.from_options({"photos": photo_options(args.photo_set)})
+    chunked = open_localizer(chunked_dir, loc_config)
     radius = chunked.scene_radius
     c_rows, _ = evaluate_queries(chunked, queries, progress=False, radius=radius)
     s_rows, _ = evaluate_sift_pnp(sift, queries, progress=False)
     by_name = {}
     for room in range(num_rooms):
         todo = [q for q, r in zip(queries, query_room, strict=True) if r == room]
-        rows, _ = evaluate_queries(open_localizer(room_dirs[room]), todo, progress=False,
-                                   radius=radius)
+        rows, _ = evaluate_queries(open_localizer(room_dirs[room], loc_config), todo,
+                                   progress=False, radius=radius)
         by_name.update({r["name"]: r for r in rows})
     r_rows = [by_name[q.name] for q in queries]
 
@@ -119,7 +121,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "chunks": sorted({c for c, k in zip(chunk_of, keep, strict=True) if k and c})})
     ms = {m: float(np.median([r["ms_total"] for r in rows]))
           for m, rows in (("chunked", c_rows), ("one-room", r_rows), ("sift-pnp", s_rows))}
-    return {"config": config.to_dict(), "settings": settings, "times": times,
+    return {"config": config.to_dict(), "settings": settings, "photo_set": args.photo_set,
+            "times": times,
             "ms_per_query": ms, "rooms": rooms}
 
 
@@ -160,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunks", type=int, default=None, help="chunks (default: one per room)")
     p.add_argument("--chunk-depth-ratio", type=float, default=None, metavar="R",
                    help="the chunked map's ChunkConfig.max_depth_ratio (default: none)")
+    p.add_argument("--photo-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a PhotoConfig field for every localizer (distance_scale=extent); "
+                        "rerun with the same --work to localize the maps already built again")
     p.add_argument("--work", type=Path, default=Path("outputs/building"))
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)

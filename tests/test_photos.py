@@ -189,6 +189,30 @@ def test_refinement_of_an_unrelated_query_fails_with_a_reason() -> None:
     assert "photos" in result.reason or "PnP" in result.reason, result.reason
 
 
+def test_the_photos_depth_scale_is_their_points_median_depth() -> None:
+    """``depth_scale`` is the median depth of the tracked points in the photos sampled; it
+    does not change when photos of a far place widen the area the photos cover (their
+    camera extent does), and photos without tracks have none."""
+    points, desc, cameras = _scene()
+    db = _database(points, desc, cameras)
+    assert db.depth_scale() is None  # no tracks
+    rows = [_observe(points, c)[0] for c in cameras]
+    tracked = dataclasses.replace(db, points=np.concatenate(
+        [points[r] for r in rows]).astype(np.float32))
+    depths = np.concatenate([points[r] @ c.w2c[2, :3] + c.w2c[2, 3]
+                             for r, c in zip(rows, cameras, strict=True)])
+    assert tracked.depth_scale() == pytest.approx(np.median(depths), rel=1e-5)
+    far = [_camera_at(c, np.array([50.0, 0.0, 0.0])) for c in cameras]
+    wide = _database(np.concatenate([points, points + [50.0, 0.0, 0.0]]),
+                     np.concatenate([desc, desc]), cameras + far)
+    wide = dataclasses.replace(wide, points=np.concatenate(
+        [points[r] for r in rows] + [points[r] + [50.0, 0.0, 0.0] for r in rows]
+    ).astype(np.float32))
+    assert wide.depth_scale() == pytest.approx(tracked.depth_scale(), rel=0.05)
+    with pytest.raises(ValueError, match="distance_scale: expected 'depth' or 'extent'"):
+        PhotoConfig(distance_scale="width")
+
+
 def test_retrieval_stops_where_no_photo_sees_the_query() -> None:
     """A query of another place shares almost no mutual matches with the photos: under
     ``min_matches`` the retrieval by descriptors is not refined (``unseen``, no PnP), from no
@@ -302,6 +326,10 @@ def test_the_photos_typical_match_count_is_stored_and_gates_a_blank_frame(
 
     stored = read_map_json(small_map)["stages"]["photos"]["metrics"]["match_scale"]
     loc = Localizer.from_map(small_map)
+    assert loc.photo_distance_scale == loc.photo_depth == loc.photos.depth_scale() > 0
+    extent = dataclasses.replace(loc.config, photos=dataclasses.replace(
+        loc.config.photos, distance_scale="extent"))
+    assert Localizer.from_map(small_map, extent).photo_distance_scale == loc.camera_extent
     assert loc.match_scale == stored > 50, stored
     loc.match_scale = None  # as a map built before the stage stored it
     assert loc.min_photo_matches() == pytest.approx(PhotoConfig().min_match_ratio * stored)

@@ -76,10 +76,10 @@ def test_temple_ring_rejects_noise_and_foreign_photos(temple_map: Path, temple_r
 
 def test_a_noise_image_stops_where_no_temple_photo_sees_it(temple_map: Path,
                                                           temple_ring: Path) -> None:
-    """Uniform noise gets a chance sparse pose on temple-ring (measured: 16 of 2,048
-    correspondences), but none of the temple's photos shares matches with it (measured: at
-    most 1 % of their typical count): the query ends at the photos' gate, before the dense
-    stage and verification render anything."""
+    """None of the temple's photos shares matches with uniform noise (measured: at most 1 %
+    of their typical count), so the query ends at the photos' gate, before the dense stage
+    and verification render anything, even from the chance sparse pose noise can get (16 of
+    2,048 correspondences on the 320-px fold maps)."""
     from stdloc.data import load_dataset
     from stdloc.localize import Localizer
 

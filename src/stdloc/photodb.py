@@ -126,10 +126,25 @@ class PhotoDatabase:
         """Each photo's projection matrix ``K [R | t]``. # [F, 3, 4]"""
         return self.intrinsics @ self.w2c[:, :3]
 
+    def depth_scale(self, sample: int = 64) -> float | None:
+        """The photos' typical scene depth: the median depth of the tracked keypoints' 3D
+        points in up to ``sample`` photos evenly spread (None: no tracked keypoint there).
+        Unlike the camera extent it does not grow with the area the photos cover."""
+        picks = np.unique(np.linspace(0, len(self) - 1, min(sample, len(self))).round()
+                          .astype(int)) if len(self) else []
+        depths = [np.zeros(0)]
+        for f in picks:
+            points = np.asarray(self.points[self.offsets[f]:self.offsets[f + 1]], np.float64)
+            points = points[np.isfinite(points[:, 0])]  # [T, 3]
+            z = points @ self.w2c[f, 2, :3] + self.w2c[f, 2, 3]
+            depths.append(z[z > 0])
+        found = np.concatenate(depths)
+        return float(np.median(found)) if len(found) else None
+
     def nearest(self, w2c: np.ndarray, k: int, extent: float) -> np.ndarray:
         """Indices of the ``k`` photos nearest the pose ``w2c`` # [4, 4]: camera-centre
-        distance over ``extent`` plus the viewing directions' angle over 30 deg, smallest
-        first. # [k']"""
+        distance over ``extent`` (the distance scale) plus the viewing directions' angle over
+        30 deg, smallest first. # [k']"""
         center = -w2c[:3, :3].T @ w2c[:3, 3]
         cos = np.clip(self.axes @ w2c[2, :3], -1.0, 1.0)
         cost = (np.linalg.norm(self.centers - center, axis=1) / max(extent, 1e-12)

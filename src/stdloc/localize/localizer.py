@@ -163,8 +163,11 @@ class Localizer:
         #: the extractor of the photos' keypoints and the query's for the photo refinement
         #: (``PhotoStageConfig.extractor``; the map's own by default)
         self.photo_extractor = photo_extractor or extractor
-        #: the mapping cameras' extent (the photo retrieval's distance scale)
+        #: the mapping cameras' extent (retrieval by pose's distance scale with
+        #: ``PhotoConfig.distance_scale="extent"``, or where the photos have no tracks)
         self.camera_extent = camera_extent
+        #: the photos' typical scene depth (:meth:`PhotoDatabase.depth_scale`; None: none)
+        self.photo_depth = photos.depth_scale() if photos is not None else None
         #: the photos' typical photo-to-photo match count (:func:`~stdloc.localize.photos.
         #: match_scale`, stored by the photos stage; None: computed when first needed)
         self.match_scale = match_scale
@@ -403,6 +406,15 @@ class Localizer:
             timing[key] = dense.timing_ms.get(key, 0.0)
         return dense
 
+    @property
+    def photo_distance_scale(self) -> float:
+        """What retrieval by pose divides camera-centre distances by
+        (:attr:`PhotoConfig.distance_scale`): the photos' depth, else the camera extent."""
+        pcfg = self.config.photos
+        if pcfg is not None and pcfg.distance_scale == "depth" and self.photo_depth:
+            return self.photo_depth
+        return self.camera_extent
+
     def min_photo_matches(self) -> float:
         """The mutual matches the best photo retrieved by descriptors needs
         (:attr:`PhotoConfig.min_match_ratio` of :attr:`match_scale`; 0: no gate). A map
@@ -440,7 +452,7 @@ class Localizer:
                 pcfg.max_keypoints, pcfg.nms_radius,
                 budget=keypoint_budget(pcfg.strong_score, pcfg.strong_max_keypoints))
         photo = refine_with_photos(self.photos, q.photo_query, cam, w2c, pcfg,
-                                   self.camera_extent, retrieved=retrieved,
+                                   self.photo_distance_scale, retrieved=retrieved,
                                    memo=q.photo_matches, min_matches=self.min_photo_matches())
         if (not photo.success and turned and retrieved is None and self.config.query_turns
                 and pcfg.descriptor_retrieval):
@@ -466,8 +478,9 @@ class Localizer:
                                       for k, d in turned.items()}
         unseen = upright.unseen
         for k, (query, memo) in q.turned_photo_queries.items():
-            photo = refine_with_photos(self.photos, query, cam, None, pcfg, self.camera_extent,
-                                       memo=memo, min_matches=self.min_photo_matches())
+            photo = refine_with_photos(self.photos, query, cam, None, pcfg,
+                                       self.photo_distance_scale, memo=memo,
+                                       min_matches=self.min_photo_matches())
             if photo.success:
                 return dataclasses.replace(photo, retrieval=f"descriptors, turned {k}")
             unseen = unseen and photo.unseen

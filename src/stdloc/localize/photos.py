@@ -6,8 +6,9 @@ photos it was trained on). This stage goes past that bound with the mapping phot
 as MeshLoc (Panek et al., ECCV 2022) does with a mesh's renders and real images:
 
 1. **Retrieval by pose**: the ``num_photos`` mapping photos nearest the current pose (camera
-   centre distance over the map's camera extent, plus the viewing directions' angle over
-   30 deg). The pose comes from the sparse or dense stage, so no global descriptor is needed.
+   centre distance over the photos' typical scene depth, plus the viewing directions' angle
+   over 30 deg; ``distance_scale``). The pose comes from the sparse or dense stage, so no
+   global descriptor is needed.
    When that fails (or there is no pose: the sparse stage failed), **retrieval by
    descriptors** takes the ``retrieval_shortlist`` photos nearest the query in the map's
    retrieval index (one VLAD vector per photo, :mod:`stdloc.retrieval`), ranks them by their
@@ -49,7 +50,7 @@ import numpy as np
 import torch
 
 from stdloc.cameras import Camera
-from stdloc.configs import ConfigDict, check_values
+from stdloc.configs import ConfigDict, check_choice, check_values
 from stdloc.features.keypoints import SparseFeatures
 from stdloc.geometry import triangulate_observations
 from stdloc.localize.matching import batched_mutual_nearest_neighbours, mutual_nearest_neighbours
@@ -62,15 +63,21 @@ from stdloc.localize.pnp import (
 )
 from stdloc.photodb import RETRIEVAL_KEYPOINTS, PhotoDatabase
 
-__all__ = ["PHOTO_RANSAC", "MatchMemo", "PhotoConfig", "PhotoResult", "keypoints_rule",
-           "match_counts", "match_scale", "photo_camera", "photo_match_counts",
-           "ranked_photos", "refine_with_photos", "retrieve_photos", "similarity_rule"]
+__all__ = ["DISTANCE_SCALES", "PHOTO_RANSAC", "MatchMemo", "PhotoConfig", "PhotoResult",
+           "keypoints_rule", "match_counts", "match_scale", "photo_camera",
+           "photo_match_counts", "ranked_photos", "refine_with_photos", "retrieve_photos",
+           "similarity_rule"]
 
 #: PnP on triangulated photo points: 3 px at the photos' resolution, at least 20 inliers (on
 #: the demo room at 320 px, 1 / 2 / 3 / 4 / 6 px gave 5.0 / 3.6 / 3.4 / 3.5 / 4.3 mm; on
 #: temple-ring at 640 px, 2 / 4 / 6 px gave 0.20 / 0.16 / 0.38 mm).
 PHOTO_RANSAC = RansacConfig(max_reproj_error=3.0, min_iterations=100, max_iterations=10000,
                             min_inliers=20)
+
+
+#: What retrieval by pose divides camera-centre distances by
+#: (:attr:`PhotoConfig.distance_scale`).
+DISTANCE_SCALES = ("depth", "extent")
 
 
 def similarity_rule(value: float) -> tuple[bool, str]:
@@ -113,6 +120,13 @@ class PhotoConfig(ConfigDict):
             sparse pose came from the far side of the near-symmetric temple).
         retrieval_shortlist: photos the retrieval index proposes for retrieval by
             descriptors; their matches with the query rank them.
+        distance_scale: what a camera-centre distance is divided by in retrieval by pose:
+            ``"depth"`` (default), the photos' typical scene depth
+            (:meth:`~stdloc.photodb.PhotoDatabase.depth_scale`), or ``"extent"``, the map's
+            camera extent (as before). The extent grows with the area a map covers: a chunk
+            of a building, 17 % wider than its room, chose photos 1.0-1.9 m away where the
+            room's map chose 0.2-0.6 m. Over 192 queries of seven maps "depth" won 50 and
+            lost 18 (ratio of medians 0.95, 95 % CI [0.86, 1.00]; docs/tuning.md).
         min_match_ratio: retrieval by descriptors whose best photo shares fewer mutual
             matches with the query than this share of the map's typical photo-to-photo
             count (:func:`match_scale`) stops the stage: no photo sees the query, and the
@@ -149,6 +163,7 @@ class PhotoConfig(ConfigDict):
     use_tracks: bool = True
     descriptor_retrieval: bool = True
     retrieval_shortlist: int = 20
+    distance_scale: str = "depth"
     min_match_ratio: float = 0.1
     sparse_max_iterations: int | None = 10_000
     hybrid_refinement: bool = False
@@ -156,6 +171,7 @@ class PhotoConfig(ConfigDict):
 
     def __post_init__(self) -> None:
         budget = self.sparse_max_iterations
+        check_choice("PhotoConfig.distance_scale", self.distance_scale, DISTANCE_SCALES)
         check_values(self, {
             "num_photos": (self.num_photos >= 1, ">= 1"),
             "min_similarity": similarity_rule(self.min_similarity),
@@ -393,7 +409,8 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
         camera: the query's intrinsics at the resolution of ``query``.
         w2c: the starting pose, or None (retrieval by descriptors only).
         config: the stage's settings.
-        extent: the map's camera extent (the scale of the retrieval's distances).
+        extent: the distance scale of retrieval by pose (:attr:`PhotoConfig.distance_scale`;
+            the localizer's ``photo_distance_scale``).
         retrieved: photos already ranked by descriptors, best first (a chunked map's
             routing ranks them as :func:`retrieve_photos` would): the retry takes the first
             ``num_photos`` of them instead of searching again. # [k]
