@@ -26,10 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from stdloc.bench.folds import fold_scene
+from stdloc.bench.folds import load_fold
 from stdloc.bench.stats import paired_comparison
 from stdloc.cli.common import photo_options
-from stdloc.data import load_dataset
 from stdloc.geometry import pose_errors
 from stdloc.localize import LocalizerConfig, open_localizer
 
@@ -37,12 +36,7 @@ from stdloc.localize import LocalizerConfig, open_localizer
 def _queries(spec: str):
     """``MAP=DATA[@K/N]`` -> (map directory, the query frames)."""
     map_dir, data = spec.split("=", 1)
-    data, _, fold = data.partition("@")
-    scene = load_dataset(data)
-    if fold:
-        k, n = (int(x) for x in fold.split("/"))
-        scene = fold_scene(scene, n, k)
-    return Path(map_dir), scene.split("test")
+    return Path(map_dir), load_fold(data).split("test")
 
 
 def _variant(spec: str) -> tuple[str, LocalizerConfig]:

@@ -27,8 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stdloc.bench.folds import fold_scene
-from stdloc.data.formats import load_dataset
+from stdloc.bench.folds import load_fold
 from stdloc.evaluate import write_json
 from stdloc.localize import Localizer
 from stdloc.rejection import rejection_report
@@ -38,14 +37,10 @@ def _image_dir(data_dir: Path) -> Path:
     return data_dir / "images" if (data_dir / "images").is_dir() else data_dir
 
 
-def _case(spec: str) -> tuple[Path, Path, tuple[int, int] | None]:
-    """``MAP_DIR:DATA_DIR[@K/N]`` -> (map, data, (K, N) or None)."""
+def _case(spec: str) -> tuple[Path, Path, str]:
+    """``MAP_DIR:DATA_DIR[@K/N]`` -> (map, data directory, ``DATA_DIR[@K/N]``)."""
     map_dir, data = spec.split(":", 1)
-    data, _, fold = data.partition("@")
-    if not fold:
-        return Path(map_dir), Path(data), None
-    k, n = (int(x) for x in fold.split("/"))
-    return Path(map_dir), Path(data), (k, n)
+    return Path(map_dir), Path(data.partition("@")[0]), data
 
 
 def _cost(rows: list[dict]) -> dict[str, dict]:
@@ -82,11 +77,8 @@ def main(argv: list[str] | None = None) -> int:
 
     cases = [_case(c) for c in args.case]
     results = {}
-    for i, (map_dir, data_dir, fold) in enumerate(cases):
-        scene = load_dataset(data_dir)
-        if fold is not None:
-            scene = fold_scene(scene, fold[1], fold[0])
-        queries = scene.split("test")
+    for i, (map_dir, data_dir, data) in enumerate(cases):
+        queries = load_fold(data).split("test")
         others = sorted({_image_dir(d) for _, d, _ in cases if d != data_dir})
         others += [d for d in args.foreign if d.resolve() != _image_dir(data_dir).resolve()]
         negs = negative_images(queries[0].camera, args.num, seed=args.seed + i,

@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stdloc.bench.folds import fold_scene
-from stdloc.data import load_dataset
+from stdloc.bench.folds import load_fold
 from stdloc.features import create_extractor
 from stdloc.features.keypoints import detect_and_describe
 from stdloc.localize.photos import PhotoConfig, match_counts, match_scale, photo_camera
@@ -37,12 +36,7 @@ from stdloc.tensor_ops import resize_image
 
 def _queries(spec: str):
     """``DATA`` or ``DATA@K/N`` -> (dataset root, its queries)."""
-    data, _, fold = spec.partition("@")
-    scene = load_dataset(data)
-    if fold:
-        k, n = (int(x) for x in fold.split("/"))
-        scene = fold_scene(scene, n, k)
-    return Path(data), scene.split("test")
+    return Path(spec.partition("@")[0]), load_fold(spec).split("test")
 
 
 def _best(db, extractor, image: torch.Tensor, camera, config: PhotoConfig) -> int:

@@ -366,3 +366,18 @@ gaussians = {{steps = 30, checkpoint_every = 0}}
     (ratio,) = summary["ratios"]
     assert ratio["scene"] == "room" and ratio["paired"]["num_queries"] == 80
     assert "80 queries (2 folds" in (out / "summary.md").read_text()
+
+
+def test_a_fold_named_by_data_at_k_of_n_is_that_folds_scene(small_room: Path) -> None:
+    """``DATA@K/N`` (the benchmarks' name for a fold map's queries) gives fold K's queries:
+    every ``N``-th photo from the ``K``-th; a fold outside ``[0, N)`` or not ``K/N`` is named
+    in the error."""
+    from stdloc.bench.folds import load_fold
+    from stdloc.data import load_dataset
+
+    everyone = sorted(f.name for f in load_dataset(small_room).frames)
+    assert [f.name for f in load_fold(f"{small_room}@1/4").split("test")] == everyone[1::4]
+    assert len(load_fold(str(small_room)).split("test")) == 20  # the dataset's own split
+    for bad, match in (("@4/4", "fold K must be in"), ("@x", "expected DATA@K/N")):
+        with pytest.raises(ValueError, match=match):
+            load_fold(f"{small_room}{bad}")

@@ -23,7 +23,8 @@ from stdloc.bench.rows import cell_row, stage_errors
 from stdloc.data.frames import Scene
 from stdloc.evaluate import summarize, write_evaluation
 
-__all__ = ["FoldOf", "expand_folds", "fold_name", "fold_scene", "merge_folds", "merged_mapping"]
+__all__ = ["FoldOf", "expand_folds", "fold_name", "fold_scene", "load_fold", "merge_folds",
+           "merged_mapping"]
 
 #: A fold scene's ``(parent scene name, fold k, folds K)``.
 FoldOf = tuple[str, int, int]
@@ -74,6 +75,28 @@ def fold_scene(scene: Scene, folds: int, k: int) -> Scene:
     dealt = [dataclasses.replace(f, split="test" if i % folds == k else "train")
              for i, f in enumerate(frames)]
     return dataclasses.replace(scene, frames=dealt)
+
+
+def load_fold(spec: str) -> Scene:
+    """The dataset of ``DATA``, or fold ``K`` of ``N`` of it for ``DATA@K/N``
+    (:func:`fold_scene`), as benchmarks name a map of ``stdloc bench --folds N``'s.
+
+    Raises:
+        ValueError: a fold that is not ``K/N`` with ``0 <= K < N``.
+    """
+    from stdloc.data import load_dataset
+
+    data, _, fold = spec.partition("@")
+    scene = load_dataset(data)
+    if not fold:
+        return scene
+    try:
+        k, n = (int(x) for x in fold.split("/"))
+    except ValueError:
+        raise ValueError(f"{spec!r}: expected DATA@K/N, e.g. {data}@0/5") from None
+    if not 0 <= k < n:
+        raise ValueError(f"{spec!r}: fold K must be in [0, N), got {k} of {n}")
+    return fold_scene(scene, n, k)
 
 
 def merged_mapping(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
