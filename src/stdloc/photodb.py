@@ -126,14 +126,19 @@ class PhotoDatabase:
         """Each photo's projection matrix ``K [R | t]``. # [F, 3, 4]"""
         return self.intrinsics @ self.w2c[:, :3]
 
+    def spread(self, sample: int) -> np.ndarray:
+        """Up to ``sample`` photo indices evenly spread over the database, in order. # [S]"""
+        if not len(self):
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.linspace(0, len(self) - 1, min(sample, len(self))).round()
+                         .astype(np.int64))
+
     def depth_scale(self, sample: int = 64) -> float | None:
         """The photos' typical scene depth: the median depth of the tracked keypoints' 3D
         points in up to ``sample`` photos evenly spread (None: no tracked keypoint there).
         Unlike the camera extent it does not grow with the area the photos cover."""
-        picks = np.unique(np.linspace(0, len(self) - 1, min(sample, len(self))).round()
-                          .astype(int)) if len(self) else []
         depths = [np.zeros(0)]
-        for f in picks:
+        for f in self.spread(sample):
             points = np.asarray(self.points[self.offsets[f]:self.offsets[f + 1]], np.float64)
             points = points[np.isfinite(points[:, 0])]  # [T, 3]
             z = points @ self.w2c[f, 2, :3] + self.w2c[f, 2, 3]

@@ -269,9 +269,8 @@ def photo_match_counts(db: PhotoDatabase, sample: int = 64, shortlist: int = 20,
     """How many mutual matches a mapping photo has with its best other photo (its retrieval
     shortlist, ranked as a query's is: :func:`match_counts`), for up to ``sample`` photos
     evenly spread. # [S] float64"""
-    picks = np.unique(np.linspace(0, len(db) - 1, min(sample, len(db))).round().astype(int))
     out = []
-    for f in picks if len(db) > 1 else ():
+    for f in db.spread(sample) if len(db) > 1 else ():
         desc = db.retrieval_descriptors(int(f))  # [R, D]
         if db.index is None:
             candidates = np.arange(len(db))
