@@ -130,7 +130,9 @@ class ChunkedLocalizer:
         self.map_longest_edge = first["stages"]["gaussians"]["config"].get("longest_edge")
         chunk_info = [_chunk_info(self.map_dir / c.dir) for c in plan.chunks]
         self._counts = [(g, n) for g, n, _ in chunk_info]
-        #: each chunk's camera extent (its photo retrieval's distance scale)
+        #: each chunk's camera extent: the scale :func:`refine_with_photos` takes, unused from
+        #: the routed photos (retrieved without a pose; the chunk's localizer, once loaded,
+        #: retrieves by pose at its ``photo_distance_scale``)
         self._extents = [extent for _, _, extent in chunk_info]
         #: each chunk's own views (not its overlap), by name
         self._core = [frozenset(c.views[:c.core_views]) for c in plan.chunks]
