@@ -156,6 +156,32 @@ def test_a_depth_cap_keeps_the_near_points_each_view_sees(building: Path) -> Non
         ChunkConfig(max_depth_ratio=0.0)
 
 
+def test_far_points_are_thinned_rather_than_dropped(building: Path) -> None:
+    """``far_point_stride`` keeps what the cap keeps, plus every k-th point (by index) that
+    a view sees only beyond the cap: the points of a test of every point, no more."""
+    from stdloc.mapping.chunks import _depth_cap, _depth_limit, _points_seen, _visible
+
+    scene = load_dataset(building)
+    frames = scene.split("train")[::4]
+    xyz = scene.points.xyz  # [N, 3]
+    ratio, stride = 1.5, 3
+    near = np.zeros(len(xyz), dtype=bool)
+    anywhere = np.zeros(len(xyz), dtype=bool)
+    for f in frames:
+        limit = _depth_limit(f)
+        near[_visible(xyz, f, limit, np.arange(len(xyz)), _depth_cap(limit, ratio))] = True
+        anywhere[_visible(xyz, f, limit, np.arange(len(xyz)))] = True
+    expected = near | (anywhere & (np.arange(len(xyz)) % stride == 0))
+    assert near.sum() < expected.sum() < anywhere.sum()
+    thinned = _points_seen(scene.points, frames, ratio, stride)
+    np.testing.assert_array_equal(thinned.xyz, xyz[expected])
+    # without a cap there is nothing beyond it: the stride changes nothing
+    np.testing.assert_array_equal(_points_seen(scene.points, frames, None, stride).xyz,
+                                  xyz[anywhere])
+    with pytest.raises(ValueError, match="far_point_stride"):
+        ChunkConfig(far_point_stride=0)
+
+
 def test_a_depth_map_of_another_size_is_a_clear_error(building: Path, tmp_path: Path) -> None:
     import dataclasses
 

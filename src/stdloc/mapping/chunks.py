@@ -82,7 +82,15 @@ class ChunkConfig(ConfigDict):
         max_depth_ratio: a chunk keeps only the points that one of its views sees within this
             many times that view's median depth (views with a depth map; None: every point
             a view sees). Through a row of aligned doors a view sees rooms far beyond its
-            own, a few pixels each; this leaves them to their own chunks.
+            own, a few pixels each; this leaves them to their own chunks. On the
+            10,000-view building's three largest chunks it took 17-28 % off the peak
+            memory and lost one query of 22-29 on each: verification needs the far rooms a
+            view sees through a door (docs/tuning.md). Off by default.
+        far_point_stride: with ``max_depth_ratio``, every ``far_point_stride``-th of the
+            points its views see only beyond the cap is kept too (None: none), so the far
+            rooms start thinned rather than missing (3DGS's initial scales grow with the
+            spacing). At 4 on those chunks: 16-21 % off the peak, one query lost of 79.
+            Off by default.
         retrieval_words: visual words of the routing index's vocabulary.
         retrieval_dims: the dimensions the routing's VLAD vectors are PCA-whitened to, with
             at least :data:`~stdloc.retrieval.WHITENING_PHOTOS_PER_DIM` routed photos a
@@ -98,6 +106,7 @@ class ChunkConfig(ConfigDict):
     overlap: float = 0.25
     seed: int = 0
     max_depth_ratio: float | None = None
+    far_point_stride: int | None = None
     retrieval_words: int = 128
     retrieval_dims: int | None = 1024
 
@@ -111,6 +120,8 @@ class ChunkConfig(ConfigDict):
             "overlap": (self.overlap >= 0, ">= 0"),
             "max_depth_ratio": (self.max_depth_ratio is None or self.max_depth_ratio > 0,
                                 "None or > 0"),
+            "far_point_stride": (self.far_point_stride is None or self.far_point_stride >= 1,
+                                 "None or >= 1"),
             "retrieval_words": (self.retrieval_words >= 1, ">= 1"),
             "retrieval_dims": (self.retrieval_dims is None or self.retrieval_dims >= 1,
                                "None or >= 1")})
@@ -242,10 +253,12 @@ class _PointGrid:
 
 
 def _points_seen(points: PointCloud, frames: list[Frame],
-                 max_depth_ratio: float | None = None) -> PointCloud:
+                 max_depth_ratio: float | None = None,
+                 far_stride: int | None = None) -> PointCloud:
     """The points at least one of ``frames`` sees: in front of the camera, inside its image
     and, for a frame with a depth map, not behind the surface its depth map shows there, nor
-    farther than ``max_depth_ratio`` times its median depth (:class:`ChunkConfig`).
+    farther than ``max_depth_ratio`` times its median depth (:class:`ChunkConfig`); with
+    ``far_stride``, also every ``far_stride``-th point (by index) seen only beyond that.
 
     Without the depth test a chunk would take every point its views' frusta reach through the
     walls, which in a building is most of the building. Each frame tests only the points of
@@ -255,14 +268,21 @@ def _points_seen(points: PointCloud, frames: list[Frame],
     xyz = points.xyz  # [N, 3]
     if len(xyz) == 0:
         return points
-    seen = np.zeros(len(xyz), dtype=bool)
+    seen = np.zeros(len(xyz), dtype=bool)  # within the cap
+    beyond = np.zeros(len(xyz), dtype=bool)  # seen at any depth (far_stride only)
+    thin = far_stride is not None and max_depth_ratio is not None
     grid = _PointGrid(xyz)
     for f in frames:
         limit = _depth_limit(f)  # [H, W] or None
         cap = _depth_cap(limit, max_depth_ratio)
-        near = grid.candidates(f, _reach(f, limit, cap))  # [M]
+        near = grid.candidates(f, _reach(f, limit, math.inf if thin else cap))  # [M]
         idx = near[~seen[near]]
+        if thin:
+            idx = _visible(xyz[idx], f, limit, idx)
+            beyond[idx] = True
         seen[_visible(xyz[idx], f, limit, idx, cap)] = True
+    if thin:
+        seen |= beyond & (np.arange(len(xyz)) % far_stride == 0)
     return PointCloud(xyz[seen], points.rgb[seen])
 
 
@@ -311,24 +331,25 @@ def _visible(xyz: np.ndarray, frame: Frame, limit: np.ndarray | None,
     return idx[z <= cap] if math.isfinite(cap) else idx
 
 
-def chunk_scene(scene: Scene, chunk: ChunkEntry, max_depth_ratio: float | None = None
-                ) -> Scene:
+def chunk_scene(scene: Scene, chunk: ChunkEntry, max_depth_ratio: float | None = None,
+                far_stride: int | None = None) -> Scene:
     """The scene of one chunk: its mapping views (no queries) and the dataset's points that
-    one of them sees (None without points; ``max_depth_ratio``: :class:`ChunkConfig`'s)."""
+    one of them sees (None without points; ``max_depth_ratio``, ``far_stride``:
+    :class:`ChunkConfig`'s ``max_depth_ratio``, ``far_point_stride``)."""
     by_name = {f.name: f for f in scene.split("train")}
     missing = [n for n in chunk.views if n not in by_name]
     if missing:
         raise ValueError(f"{chunk.name}: the scene has no mapping views {missing[:5]}; the "
                          "chunked map was planned from another scene (use --force)")
-    return views_scene(scene, [by_name[n] for n in chunk.views], max_depth_ratio)
+    return views_scene(scene, [by_name[n] for n in chunk.views], max_depth_ratio, far_stride)
 
 
-def views_scene(scene: Scene, frames: list[Frame], max_depth_ratio: float | None = None
-                ) -> Scene:
+def views_scene(scene: Scene, frames: list[Frame], max_depth_ratio: float | None = None,
+                far_stride: int | None = None) -> Scene:
     """A scene of ``frames`` (mapping views of ``scene``) and the points one of them sees
-    (``max_depth_ratio``: :class:`ChunkConfig`'s)."""
+    (``max_depth_ratio``, ``far_stride``: as :func:`chunk_scene`)."""
     points = (None if scene.points is None
-              else _points_seen(scene.points, frames, max_depth_ratio))
+              else _points_seen(scene.points, frames, max_depth_ratio, far_stride))
     return Scene(scene.root, frames, points, dict(scene.info))
 
 
@@ -343,10 +364,12 @@ def _chunk_complete(chunk_dir: Path, stages: tuple[str, ...]) -> bool:
 
 def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConfig,
                  stages: tuple[str, ...], device: str, settings: Mapping[str, Any],
-                 progress: bool, max_depth_ratio: float | None = None) -> str:
+                 progress: bool, max_depth_ratio: float | None = None,
+                 far_stride: int | None = None) -> str:
     """One chunk's map (a Ray task's body, or one step of the sequential loop)."""
     t0 = time.perf_counter()
-    build_map(chunk_scene(scene, chunk, max_depth_ratio), map_dir / chunk.dir, config,
+    build_map(chunk_scene(scene, chunk, max_depth_ratio, far_stride), map_dir / chunk.dir,
+              config,
               stages=stages, progress=progress, device=device, settings=settings)
     logger.info("%s: %d views mapped in %.1f s", chunk.name, len(chunk.views),
                 time.perf_counter() - t0)
@@ -438,7 +461,8 @@ def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: Map
     logger.info("%s: %d of %d chunks to build", map_dir, len(todo), len(plan.chunks))
     job = functools.partial(_build_chunk, scene, map_dir=map_dir, config=config,
                             stages=stages, device=str(device), settings=settings,
-                            max_depth_ratio=chunks.max_depth_ratio)
+                            max_depth_ratio=chunks.max_depth_ratio,
+                            far_stride=chunks.far_point_stride)
     if engine is not None and todo:
         engine.run_jobs([functools.partial(job, chunk=c, progress=False) for c in todo])
     else:
