@@ -79,7 +79,7 @@ from stdloc.localize.query import (
 )
 from stdloc.localize.result import LocalizationResult
 from stdloc.localize.timing import TIMING_KEYS
-from stdloc.mapdir import LoadedMap, camera_extent, read_map_json
+from stdloc.mapdir import LoadedMap, read_map_json
 from stdloc.photodb import PHOTOS_NPZ, PhotoDatabase, load_photos
 from stdloc.tensor_ops import resize_image
 
@@ -128,12 +128,8 @@ class ChunkedLocalizer:
         first = read_map_json(self.map_dir / plan.chunks[0].dir)
         #: the chunks' working resolution (all are built with the same settings)
         self.map_longest_edge = first["stages"]["gaussians"]["config"].get("longest_edge")
-        chunk_info = [_chunk_info(self.map_dir / c.dir) for c in plan.chunks]
-        self._counts = [(g, n) for g, n, _ in chunk_info]
-        #: each chunk's camera extent: the scale :func:`refine_with_photos` takes, unused from
-        #: the routed photos (retrieved without a pose; the chunk's localizer, once loaded,
-        #: retrieves by pose at its ``photo_distance_scale``)
-        self._extents = [extent for _, _, extent in chunk_info]
+        #: each chunk's Gaussians and landmarks
+        self._counts = [_chunk_counts(self.map_dir / c.dir) for c in plan.chunks]
         #: each chunk's own views (not its overlap), by name
         self._core = [frozenset(c.views[:c.core_views]) for c in plan.chunks]
 
@@ -353,7 +349,7 @@ class ChunkedLocalizer:
         check_stop(should_stop, "the photo refinement")
         memo: MatchMemo = {}
         photo = refine_with_photos(db, routed.query, photo_camera(camera, db), None, pcfg,
-                                   self._extents[c], retrieved=first, memo=memo)
+                                   None, retrieved=first, memo=memo)
         return dataclasses.replace(hint, photo=photo, photo_matches=memo)
 
     @staticmethod
@@ -403,10 +399,9 @@ class Routing:
     query: SparseFeatures
 
 
-def _chunk_info(chunk_dir: Path) -> tuple[int, int, float]:
-    """A chunk's Gaussians, landmarks and camera extent, from its ``map.json``."""
+def _chunk_counts(chunk_dir: Path) -> tuple[int, int]:
+    """A chunk's Gaussians and landmarks, from its ``map.json``."""
     meta = read_map_json(chunk_dir)
     stages = meta["stages"]
     landmarks = stages.get("landmarks", {})
-    return (int(stages["gaussians"]["num_gaussians"]), int(landmarks.get("num_landmarks", 0)),
-            camera_extent(meta))
+    return int(stages["gaussians"]["num_gaussians"]), int(landmarks.get("num_landmarks", 0))

@@ -478,8 +478,7 @@ class Localizer:
                                       for k, d in turned.items()}
         unseen = upright.unseen
         for k, (query, memo) in q.turned_photo_queries.items():
-            photo = refine_with_photos(self.photos, query, cam, None, pcfg,
-                                       self.photo_distance_scale, memo=memo,
+            photo = refine_with_photos(self.photos, query, cam, None, pcfg, None, memo=memo,
                                        min_matches=self.min_photo_matches())
             if photo.success:
                 return dataclasses.replace(photo, retrieval=f"descriptors, turned {k}")

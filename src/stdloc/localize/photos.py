@@ -397,7 +397,7 @@ def _correspondences(query: SparseFeatures, db: PhotoDatabase, photos: np.ndarra
 
 def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
                        w2c: np.ndarray | None, config: PhotoConfig,
-                       extent: float, *, retrieved: np.ndarray | None = None,
+                       extent: float | None, *, retrieved: np.ndarray | None = None,
                        memo: MatchMemo | None = None, min_matches: float = 0.0) -> PhotoResult:
     """Refine ``w2c`` # [4, 4] with the mapping photos nearest it, and retry from the photos
     retrieved by descriptors when that fails (module docstring).
@@ -409,7 +409,7 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
         w2c: the starting pose, or None (retrieval by descriptors only).
         config: the stage's settings.
         extent: the distance scale of retrieval by pose (:attr:`PhotoConfig.distance_scale`;
-            the localizer's ``photo_distance_scale``).
+            the localizer's ``photo_distance_scale``); None only without ``w2c``.
         retrieved: photos already ranked by descriptors, best first (a chunked map's
             routing ranks them as :func:`retrieve_photos` would): the retry takes the first
             ``num_photos`` of them instead of searching again. # [k]
@@ -422,6 +422,9 @@ def refine_with_photos(db: PhotoDatabase, query: SparseFeatures, camera: Camera,
     t0 = time.perf_counter()
     result = None
     if w2c is not None:
+        if extent is None:
+            raise ValueError("refine_with_photos: retrieval by pose needs its distance scale "
+                             "(extent)")
         photos = db.nearest(np.asarray(w2c, dtype=np.float64), config.num_photos, extent)
         result = _refine_from(db, query, camera, photos, config, "pose", memo)
     if config.descriptor_retrieval and (result is None or not result.success):

@@ -369,8 +369,7 @@ def _build_chunk(scene: Scene, chunk: ChunkEntry, map_dir: Path, config: MapConf
     """One chunk's map (a Ray task's body, or one step of the sequential loop)."""
     t0 = time.perf_counter()
     build_map(chunk_scene(scene, chunk, max_depth_ratio, far_stride), map_dir / chunk.dir,
-              config,
-              stages=stages, progress=progress, device=device, settings=settings)
+              config, stages=stages, progress=progress, device=device, settings=settings)
     logger.info("%s: %d views mapped in %.1f s", chunk.name, len(chunk.views),
                 time.perf_counter() - t0)
     return chunk.name
