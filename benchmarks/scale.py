@@ -29,6 +29,8 @@ before the query.
     python benchmarks/scale.py --views 1000 2000 --photos-only   # only the photos stage again
     python benchmarks/scale.py --views 2000 --rooms 4 5 --chunks auto   # a chunked building
     python benchmarks/scale.py --views 10000 --rooms 10 10 --chunks auto --resume  # continue
+    python benchmarks/scale.py --views 10000 --rooms 10 10 --chunks auto \
+        --set chunks.max_depth_ratio=3 --set chunks.far_point_stride=4  # far points thinned
 
 The dataset is generated with every usable CPU (``generate(..., workers=...)``) and resumes
 where an interrupted generation stopped; ``--resume`` keeps the map an interrupted mapping
@@ -201,13 +203,15 @@ def _drop_photos(map_dir: Path) -> None:
 def run_one(work: Path, num_views: int, pythonpath: str | None,
             photos_only: bool = False, rooms: tuple[int, int] = (1, 1),
             chunks: list[str] | None = None, num_real: int = 10,
-            queries_only: bool = False, resume: bool = False) -> dict[str, Any]:
+            queries_only: bool = False, resume: bool = False,
+            sets: list[str] | None = None) -> dict[str, Any]:
     """Generate, map and query the room (or building) of ``num_views`` views; the
     measurements (``photos_only``: rebuild only the photos stage of the map already there;
     ``chunks``: ``stdloc map``'s chunk flags, e.g. ``["--chunks", "auto"]``; ``num_real``:
     real queries, spread over the test split; ``queries_only``: the map already there, the
     mapping row from ``previous``; ``resume``: continue the map an interrupted run left,
-    with the windows it had closed)."""
+    with the windows it had closed; ``sets``: more ``stdloc map`` flags, ``["--set",
+    "KEY=VALUE", ...]``)."""
     data = _dataset(work, num_views, rooms)
     map_dir = work / (f"map_{data.name}" + ("_chunked" if chunks else ""))
     if queries_only:
@@ -219,7 +223,8 @@ def run_one(work: Path, num_views: int, pythonpath: str | None,
         elif not resume:
             shutil.rmtree(map_dir, ignore_errors=True)
             log.unlink(missing_ok=True)
-        mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or [])],
+        mapping = _child(MAP_CHILD, [str(data), str(map_dir), *MAP_ARGS, *(chunks or []),
+                                      *(sets or [])],
                          pythonpath)
         if resume and "windows" in mapping:
             mapping = _with_earlier_windows(mapping, log)
@@ -302,6 +307,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="map a chunked map (stdloc map --chunks)")
     p.add_argument("--chunk-views", type=int, default=None,
                    help="views per chunk of --chunks auto")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="one more mapping setting for stdloc map, repeatable (e.g. "
+                        "chunks.max_depth_ratio=3)")
     p.add_argument("--real-queries", type=int, default=10,
                    help="real queries localized (spread over the test split)")
     p.add_argument("--queries-only", action="store_true",
@@ -321,12 +329,13 @@ def main(argv: list[str] | None = None) -> int:
         chunks = ["--chunks", args.chunks]
         if args.chunk_views:
             chunks += ["--chunk-views", str(args.chunk_views)]
+    sets = [arg for item in args.set for arg in ("--set", item)]
     rows = []
     for n in args.views:
         logging.info("views %d", n)
         rows.append(run_one(args.work, n, args.pythonpath, args.photos_only,
                             tuple(args.rooms), chunks, args.real_queries, args.queries_only,
-                            args.resume))
+                            args.resume, sets))
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=2))

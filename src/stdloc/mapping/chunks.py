@@ -264,26 +264,30 @@ def _points_seen(points: PointCloud, frames: list[Frame],
     walls, which in a building is most of the building. Each frame tests only the points of
     the grid cells its frustum meets within its reach (:func:`_reach`), so a chunk's cost
     follows its own part of the scene, not the whole scene's points, and of those only the
-    points no earlier frame has seen."""
+    points no earlier frame has seen. With ``far_stride`` only the points it keeps (every
+    ``far_stride``-th) are tested beyond the cap, on a grid of their own."""
     xyz = points.xyz  # [N, 3]
     if len(xyz) == 0:
         return points
-    seen = np.zeros(len(xyz), dtype=bool)  # within the cap
-    beyond = np.zeros(len(xyz), dtype=bool)  # seen at any depth (far_stride only)
-    thin = far_stride is not None and max_depth_ratio is not None
+    seen = _seen_mask(xyz, frames, max_depth_ratio)  # [N] within the cap
+    if far_stride is not None and max_depth_ratio is not None:
+        seen[::far_stride] |= _seen_mask(xyz[::far_stride], frames)
+    return PointCloud(xyz[seen], points.rgb[seen])
+
+
+def _seen_mask(xyz: np.ndarray, frames: list[Frame],
+               max_depth_ratio: float | None = None) -> np.ndarray:
+    """Which points # [N, 3] (at least one) one of ``frames`` sees within ``max_depth_ratio``
+    times its median depth (:func:`_points_seen`). # [N] bool"""
+    seen = np.zeros(len(xyz), dtype=bool)
     grid = _PointGrid(xyz)
     for f in frames:
         limit = _depth_limit(f)  # [H, W] or None
         cap = _depth_cap(limit, max_depth_ratio)
-        near = grid.candidates(f, _reach(f, limit, math.inf if thin else cap))  # [M]
+        near = grid.candidates(f, _reach(f, limit, cap))  # [M]
         idx = near[~seen[near]]
-        if thin:
-            idx = _visible(xyz[idx], f, limit, idx)
-            beyond[idx] = True
         seen[_visible(xyz[idx], f, limit, idx, cap)] = True
-    if thin:
-        seen |= beyond & (np.arange(len(xyz)) % far_stride == 0)
-    return PointCloud(xyz[seen], points.rgb[seen])
+    return seen
 
 
 def _depth_cap(limit: np.ndarray | None, ratio: float | None) -> float:
