@@ -269,25 +269,30 @@ def _points_seen(points: PointCloud, frames: list[Frame],
     xyz = points.xyz  # [N, 3]
     if len(xyz) == 0:
         return points
-    seen = _seen_mask(xyz, frames, max_depth_ratio)  # [N] within the cap
-    if far_stride is not None and max_depth_ratio is not None:
-        seen[::far_stride] |= _seen_mask(xyz[::far_stride], frames)
+    seen = np.zeros(len(xyz), dtype=bool)  # [N] within the cap
+    grid = _PointGrid(xyz)
+    thin = far_stride is not None and max_depth_ratio is not None
+    far_xyz = xyz[::far_stride] if thin else xyz[:0]  # [N / far_stride, 3]
+    far_seen = np.zeros(len(far_xyz), dtype=bool)  # at any depth
+    far_grid = _PointGrid(far_xyz) if thin else None
+    for f in frames:
+        limit = _depth_limit(f)  # [H, W] or None, read once a frame
+        cap = _depth_cap(limit, max_depth_ratio)
+        _mark_seen(seen, grid, xyz, f, limit, cap)
+        if far_grid is not None:
+            _mark_seen(far_seen, far_grid, far_xyz, f, limit)
+    if thin:
+        seen[::far_stride] |= far_seen
     return PointCloud(xyz[seen], points.rgb[seen])
 
 
-def _seen_mask(xyz: np.ndarray, frames: list[Frame],
-               max_depth_ratio: float | None = None) -> np.ndarray:
-    """Which points # [N, 3] (at least one) one of ``frames`` sees within ``max_depth_ratio``
-    times its median depth (:func:`_points_seen`). # [N] bool"""
-    seen = np.zeros(len(xyz), dtype=bool)
-    grid = _PointGrid(xyz)
-    for f in frames:
-        limit = _depth_limit(f)  # [H, W] or None
-        cap = _depth_cap(limit, max_depth_ratio)
-        near = grid.candidates(f, _reach(f, limit, cap))  # [M]
-        idx = near[~seen[near]]
-        seen[_visible(xyz[idx], f, limit, idx, cap)] = True
-    return seen
+def _mark_seen(seen: np.ndarray, grid: _PointGrid, xyz: np.ndarray, frame: Frame,
+               limit: np.ndarray | None, cap: float = math.inf) -> None:
+    """Set ``seen`` # [N] for the points ``xyz`` # [N, 3] (bucketed in ``grid``) that
+    ``frame`` sees at a camera z of at most ``cap``; points already seen are not tested."""
+    near = grid.candidates(frame, _reach(frame, limit, cap))  # [M]
+    idx = near[~seen[near]]
+    seen[_visible(xyz[idx], frame, limit, idx, cap)] = True
 
 
 def _depth_cap(limit: np.ndarray | None, ratio: float | None) -> float:
