@@ -4,8 +4,9 @@ The synthetic building (``stdloc synth --rooms RxC``) is mapped three ways, each
 mapping settings (default: the ``cpu-quick`` preset at the views' resolution):
 
 * **chunked**: ``stdloc map --chunks N`` (default one chunk per room) of every mapping view
-  (``--chunk-depth-ratio R``: its chunks' points capped at R times each view's median
-  depth, ``ChunkConfig.max_depth_ratio``);
+  (``--chunk-depth-ratio R`` / ``--chunk-far-stride K``: its chunks' points capped at R
+  times each view's median depth with every K-th point beyond kept,
+  ``ChunkConfig.max_depth_ratio`` / ``far_point_stride``; ``inf`` turns the cap off);
 * **one room**: for every room, a map of the mapping views standing in it (and the points
   they see, as a chunk gets);
 * **sift-pnp**: the SIFT + PnP baseline on every mapping view.
@@ -74,9 +75,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     chunked_dir = work / "chunked"
+    chunks = {"num_chunks": args.chunks or num_rooms, "max_depth_ratio": args.chunk_depth_ratio,
+              "far_point_stride": args.chunk_far_stride}
     build_from_settings(scene, chunked_dir, {**settings, "chunks": {
-        "num_chunks": args.chunks or num_rooms, "max_depth_ratio": args.chunk_depth_ratio}},
-        progress=False)
+        k: v for k, v in chunks.items() if v is not None}}, progress=False)
     times["chunked_map_s"] = time.perf_counter() - t0
 
     train, queries = scene.split("train"), scene.split("test")
@@ -162,7 +164,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="a Gaussian-stage field for every map (steps=500)")
     p.add_argument("--chunks", type=int, default=None, help="chunks (default: one per room)")
     p.add_argument("--chunk-depth-ratio", type=float, default=None, metavar="R",
-                   help="the chunked map's ChunkConfig.max_depth_ratio (default: none)")
+                   help="the chunked map's ChunkConfig.max_depth_ratio (default: ChunkConfig's; "
+                        "inf: no cap)")
+    p.add_argument("--chunk-far-stride", type=int, default=None, metavar="K",
+                   help="the chunked map's ChunkConfig.far_point_stride (default: ChunkConfig's)")
     p.add_argument("--photo-set", action="append", default=[], metavar="KEY=VALUE",
                    help="a PhotoConfig field for every localizer (distance_scale=extent); "
                         "rerun with the same --work to localize the maps already built again")

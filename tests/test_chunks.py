@@ -75,6 +75,22 @@ def test_the_plan_splits_by_room_with_the_doors_in_both(building: Path) -> None:
     assert len(plan_chunks(frames, ChunkConfig(), {}).chunks) == 1
 
 
+def test_a_plan_without_the_depth_cap_is_the_same_plan_once_written(building: Path,
+                                                                    tmp_path: Path) -> None:
+    """``max_depth_ratio = inf`` (TOML's off switch) is written as null: a resumed build
+    compares the plans as written."""
+    from stdloc.chunkmap import write_chunk_plan
+
+    frames = load_dataset(building).split("train")
+    settings = {"chunks": {"num_chunks": 2, "max_depth_ratio": float("inf")}}
+    plan = plan_chunks(frames, chunk_config_from_setting(settings["chunks"]), settings)
+    write_chunk_plan(tmp_path, plan)
+    written = read_chunk_plan(tmp_path, complete=False)
+    assert written.config["max_depth_ratio"] is None
+    assert written.same_plan(plan) and plan.same_plan(written)
+    assert not written.same_plan(plan_chunks(frames, ChunkConfig(num_chunks=2), settings))
+
+
 def test_a_chunk_takes_the_points_its_views_see_not_those_behind_walls(building: Path) -> None:
     from stdloc.data.synthetic import SyntheticRoom
     from stdloc.mapping.chunks import chunk_scene
@@ -175,9 +191,12 @@ def test_far_points_are_thinned_rather_than_dropped(building: Path) -> None:
     assert near.sum() < expected.sum() < anywhere.sum()
     thinned = _points_seen(scene.points, frames, ratio, stride)
     np.testing.assert_array_equal(thinned.xyz, xyz[expected])
-    # without a cap there is nothing beyond it: the stride changes nothing
-    np.testing.assert_array_equal(_points_seen(scene.points, frames, None, stride).xyz,
-                                  xyz[anywhere])
+    # without a cap (None, or inf: TOML's way to turn off the default) there is nothing
+    # beyond it: the stride changes nothing
+    for off in (None, float("inf")):
+        np.testing.assert_array_equal(_points_seen(scene.points, frames, off, stride).xyz,
+                                      xyz[anywhere])
+    assert (ChunkConfig().max_depth_ratio, ChunkConfig().far_point_stride) == (3.0, 4)
     with pytest.raises(ValueError, match="far_point_stride"):
         ChunkConfig(far_point_stride=0)
 
@@ -391,6 +410,14 @@ def test_an_interrupted_build_resumes_and_another_plan_is_refused(
     assert main(["map", str(building), str(out), "--preset", "cpu-quick", "--set", "steps=150",
                  "--chunks", "3", "--no-progress"]) == 2
     assert "holds another plan" in caplog.text and "--force" in caplog.text
+    # a plan written before the far points were thinned by default was built without it
+    plan = json.loads((out / "chunks.json").read_text())
+    for key in ("max_depth_ratio", "far_point_stride"):
+        del plan["config"][key]
+    (out / "chunks.json").write_text(json.dumps(plan))
+    caplog.clear()
+    assert main(["map", str(building), str(out), *MAP_ARGS]) == 2
+    assert "holds another plan" in caplog.text
     with pytest.raises(MapFormatError, match="chunked map"):
         from stdloc.mapdir import read_map_json
 

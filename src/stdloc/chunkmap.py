@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from stdloc.atomic import atomic_write, npz_json_object, read_npz
+from stdloc.jsonio import jsonable
 from stdloc.mapdir import MapFormatError, atomic_write_json
 from stdloc.retrieval import GlobalIndex
 
@@ -106,9 +107,11 @@ class ChunkPlan:
         return np.array([c.center for c in self.chunks], dtype=np.float64).reshape(-1, 3)
 
     def same_plan(self, other: ChunkPlan) -> bool:
-        """The same chunks, chunk config and mapping settings (what a resumed build needs)."""
-        return (self.chunks, self.config, self.settings) == (other.chunks, other.config,
-                                                              other.settings)
+        """The same chunks, chunk config and mapping settings (what a resumed build needs),
+        the two as written (``inf`` is written as null)."""
+        return (self.chunks == other.chunks
+                and jsonable([self.config, self.settings])
+                == jsonable([other.config, other.settings]))
 
     def to_dict(self) -> dict[str, Any]:
         from stdloc import __version__

@@ -79,18 +79,20 @@ class ChunkConfig(ConfigDict):
         overlap: a view also belongs to a chunk whose centroid is at most this many times
             the centroids' median nearest-neighbour spacing farther than its own.
         seed: the k-means seed (and the vocabulary's).
-        max_depth_ratio: a chunk keeps only the points that one of its views sees within this
-            many times that view's median depth (views with a depth map; None: every point
-            a view sees). Through a row of aligned doors a view sees rooms far beyond its
-            own, a few pixels each; this leaves them to their own chunks. On the
-            10,000-view building's three largest chunks it took 17-28 % off the peak
-            memory and lost one query of 22-29 on each: verification needs the far rooms a
-            view sees through a door (docs/tuning.md). Off by default.
+        max_depth_ratio: a chunk keeps the points that one of its views sees within this
+            many times that view's median depth (views with a depth map; None or ``inf``:
+            every point a view sees, the setting before the thinning became the default).
+            Through a row of aligned doors a view sees rooms far beyond its own, a few pixels
+            each; this leaves most of them to their own chunks. Alone (no
+            ``far_point_stride``) it lost a query a chunk on the 10,000-view building:
+            verification needs the far rooms a view sees through a door (docs/tuning.md).
         far_point_stride: with ``max_depth_ratio``, every ``far_point_stride``-th of the
             points its views see only beyond the cap is kept too (None: none), so the far
             rooms start thinned rather than missing (3DGS's initial scales grow with the
-            spacing). At 4 on those chunks: 16-21 % off the peak, one query lost of 79.
-            Off by default.
+            spacing). The default (3 and 4): on the whole 10,000-view building the chunks
+            peaked 5-19 % lower (at most 1,599 MiB, against 1,936 uncapped), the queries got
+            the same poses (34 of 40 identical) and one of 40 failed verification
+            (docs/tuning.md, "The whole building with far points thinned").
         retrieval_words: visual words of the routing index's vocabulary.
         retrieval_dims: the dimensions the routing's VLAD vectors are PCA-whitened to, with
             at least :data:`~stdloc.retrieval.WHITENING_PHOTOS_PER_DIM` routed photos a
@@ -105,13 +107,17 @@ class ChunkConfig(ConfigDict):
     views_per_chunk: int = 250
     overlap: float = 0.25
     seed: int = 0
-    max_depth_ratio: float | None = None
-    far_point_stride: int | None = None
+    max_depth_ratio: float | None = 3.0
+    far_point_stride: int | None = 4
     retrieval_words: int = 128
     retrieval_dims: int | None = 1024
 
     #: the fields the routing alone reads: a resumed build may change them
     ROUTING_FIELDS: ClassVar[tuple[str, ...]] = ("retrieval_words", "retrieval_dims")
+    #: what a plan written before a field existed was built with, where that is not the
+    #: field's default now
+    BEFORE_FIELD: ClassVar[dict[str, Any]] = {"max_depth_ratio": None,
+                                              "far_point_stride": None}
 
     def __post_init__(self) -> None:
         check_values(self, {
@@ -271,7 +277,7 @@ def _points_seen(points: PointCloud, frames: list[Frame],
         return points
     seen = np.zeros(len(xyz), dtype=bool)  # [N] within the cap
     grid = _PointGrid(xyz)
-    thin = far_stride is not None and max_depth_ratio is not None
+    thin = far_stride is not None and _capped(max_depth_ratio)
     far_xyz = xyz[::far_stride] if thin else xyz[:0]  # [N / far_stride, 3]
     far_seen = np.zeros(len(far_xyz), dtype=bool)  # at any depth
     far_grid = _PointGrid(far_xyz) if thin else None
@@ -299,10 +305,15 @@ def _depth_cap(limit: np.ndarray | None, ratio: float | None) -> float:
     """The farthest camera z a view keeps a point at: ``ratio`` times the median of its
     depth ``limit``'s finite values (``inf`` without a ratio, a depth map or a finite
     depth)."""
-    if ratio is None or limit is None:
+    if not _capped(ratio) or limit is None:
         return math.inf
     finite = limit[np.isfinite(limit)]
     return float(ratio * np.median(finite)) if len(finite) else math.inf
+
+
+def _capped(ratio: float | None) -> bool:
+    """Whether a ``max_depth_ratio`` caps anything (None and ``inf`` do not)."""
+    return ratio is not None and math.isfinite(ratio)
 
 
 def _reach(frame: Frame, limit: np.ndarray | None, cap: float = math.inf) -> float:
@@ -494,12 +505,14 @@ def build_chunked_map(scene: Scene, map_dir: str | os.PathLike[str], config: Map
 def _split_only(plan: ChunkPlan) -> ChunkPlan:
     """``plan`` without the routing's settings (:attr:`ChunkConfig.ROUTING_FIELDS`, in its
     config and in a ``chunks`` table of its mapping settings), an older plan's missing
-    fields filled with their defaults: what decides its chunks."""
+    fields filled with what it was built with (:attr:`ChunkConfig.BEFORE_FIELD`, else
+    their defaults): what decides its chunks."""
     settings = dict(plan.settings)
     if isinstance(settings.get("chunks"), Mapping):
         settings["chunks"] = {k: v for k, v in settings["chunks"].items()
                               if k not in ChunkConfig.ROUTING_FIELDS}
-    return dataclasses.replace(plan, config=ChunkConfig.from_dict(plan.config).split(),
+    config = {**ChunkConfig.BEFORE_FIELD, **plan.config}
+    return dataclasses.replace(plan, config=ChunkConfig.from_dict(config).split(),
                                settings=settings)
 
 
