@@ -162,25 +162,37 @@ def test_a_flood_of_large_uploads_is_refused_before_its_bodies_are_read(tight_se
     assert r.status_code == 200 and r.json()["success"], r.text
 
 
+def _cancelled(url: str) -> dict[str, float]:
+    """``stdloc_cancelled_total`` by stage, from the server's /metrics."""
+    out = {}
+    for line in httpx.get(url + "/metrics", headers=AUTH, timeout=10).text.splitlines():
+        if line.startswith("stdloc_cancelled_total{"):
+            stage = line.split('stage="', 1)[1].split('"', 1)[0]
+            out[stage] = float(line.split()[-1])
+    return out
+
+
 def test_a_timed_out_localization_frees_its_slot_at_the_next_stage(tight_server,
                                                                    queries) -> None:
     """With one slot, a request that times out (504) is cancelled at its next stage
-    boundary: the next request is answered one localization after the 504, not after the
-    rest of the cancelled one as well."""
+    boundary: its localization stops there (counted by the stage it did not start) rather
+    than running to its end, and the next request is served."""
     url, _ = tight_server
     full = [_timed_post(url, queries[1])[1] for _ in range(3)]
     timeouts_before = _metric(url, "stdloc_timeouts_total")
-    gaps = []
+    cancelled_before = sum(_cancelled(url).values())
     for _ in range(3):
         r, seconds = _timed_post(url, queries[0], {"X-Request-Timeout": "0.05"})
         assert r.status_code == 504 and r.json()["error"]["code"] == "timeout", r.text
         assert seconds < max(full)
-        after, gap = _timed_post(url, queries[1])
+        after, _ = _timed_post(url, queries[1])  # runs once the cancelled one has stopped
         assert after.status_code == 200 and after.json()["success"], after.text
-        gaps.append(gap)
-    # uncancelled, the gap would be the rest of the first localization plus a whole one
-    # (about 1.9x a localization); measured: 0.85-1.0x
-    assert max(gaps) < 1.5 * max(full), (gaps, full)
+    cancelled = _cancelled(url)
+    assert sum(cancelled.values()) == cancelled_before + 3, cancelled
+    # before the stage the deadline passed in: features, the sparse stage, the photo
+    # refinement, the dense stage or verification (which of them follows the machine's speed)
+    assert set(cancelled) <= {"the sparse stage", "the photo refinement", "the dense stage",
+                              "verification"}, cancelled
     assert _metric(url, "stdloc_timeouts_total") == timeouts_before + 3
     assert _metric(url, "stdloc_queue_depth") == 0
 

@@ -56,7 +56,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from stdloc.jsonio import jsonable
-from stdloc.localize import ChunkedLocalizer, LocalizationInputError, Localizer
+from stdloc.localize import (
+    ChunkedLocalizer,
+    LocalizationCancelledError,
+    LocalizationInputError,
+    Localizer,
+)
 from stdloc.localize.localizer import TIMING_KEYS
 from stdloc.service.admission import Admission, OverloadedError, Workers, discard_outcome
 from stdloc.service.engines import LocalEngine, MapEngine
@@ -191,6 +196,9 @@ class _Service:
             out = self.engines[name].localize(image, camera, prior, cancel.is_set)
         except LocalizationInputError as err:
             raise InputError(422, "invalid_request", str(err)) from err
+        except LocalizationCancelledError as err:
+            self.metrics.cancelled.labels(err.stage).inc()
+            raise
         timing = out["timing_ms"]
         for stage in TIMING_KEYS:
             if stage != "total" and timing.get(stage, 0.0) > 0:

@@ -31,5 +31,8 @@ class ServiceMetrics:
                                registry=self.registry)
         self.timeouts = Counter("stdloc_timeouts", "requests answered 504; their "
                                 "localizations were cancelled", registry=self.registry)
+        self.cancelled = Counter("stdloc_cancelled", "localizations stopped at a stage "
+                                 "boundary after their request timed out, by the stage they "
+                                 "did not start", ["stage"], registry=self.registry)
         self.warm_up = Gauge("stdloc_warm_up_seconds", "seconds of each map's warm-up",
                              ["map"], registry=self.registry)
