@@ -16,8 +16,8 @@ mistake, 503 when overloaded, 504 on a timeout; a 500 is a bug):
   until every map has run its warm-up localization (``create_app(..., warm_up=True)``),
   then 200 ``{"status": "ready"}``; ``"failed"`` names a map whose warm-up raised.
 * ``GET /metrics``: Prometheus text (requests by route template and status, latency per
-  stage, admitted and waiting requests, refusals, timeouts), from a registry owned by this
-  app (no global state).
+  stage, admitted and waiting requests, refusals, timeouts and the stages their
+  cancellations stopped at), from a registry owned by this app (no global state).
 
 Security: every endpoint but the probes needs the API key (``Authorization: Bearer KEY`` or
 ``X-API-Key: KEY``, compared in constant time) unless the app is built without one.
