@@ -30,7 +30,7 @@ before the query.
     python benchmarks/scale.py --views 2000 --rooms 4 5 --chunks auto   # a chunked building
     python benchmarks/scale.py --views 10000 --rooms 10 10 --chunks auto --resume  # continue
     python benchmarks/scale.py --views 10000 --rooms 10 10 --chunks auto \
-        --set chunks.max_depth_ratio=3 --set chunks.far_point_stride=4  # far points thinned
+        --set chunks.max_depth_ratio=inf  # every point a view sees (far points not thinned)
 
 The dataset is generated with every usable CPU (``generate(..., workers=...)``) and resumes
 where an interrupted generation stopped; ``--resume`` keeps the map an interrupted mapping
@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="views per chunk of --chunks auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="one more mapping setting for stdloc map, repeatable (e.g. "
-                        "chunks.max_depth_ratio=3)")
+                        "chunks.max_depth_ratio=inf)")
     p.add_argument("--real-queries", type=int, default=10,
                    help="real queries localized (spread over the test split)")
     p.add_argument("--queries-only", action="store_true",
