@@ -25,6 +25,9 @@ import pytest
 pytest.importorskip("fastapi", reason="the service needs the stdloc[serve] extra")
 httpx = pytest.importorskip("httpx", reason="the service tests need httpx")
 
+from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
+from prometheus_client.samples import Sample  # noqa: E402
+
 from conftest import running_server  # noqa: E402
 from stdloc.client import Client, ServiceError, parse_retry_after  # noqa: E402
 
@@ -40,12 +43,16 @@ def _rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for process {pid}")
 
 
-def _metric(url: str, name: str) -> float:
-    """One unlabelled (or fully written) sample of the server's /metrics."""
-    for line in httpx.get(url + "/metrics", headers=AUTH, timeout=10).text.splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[-1])
-    return 0.0
+def _samples(url: str, name: str) -> list[Sample]:
+    """The samples called ``name`` of the server's /metrics (prometheus_client's parser)."""
+    text = httpx.get(url + "/metrics", headers=AUTH, timeout=10).text
+    return [s for family in text_string_to_metric_families(text) for s in family.samples
+            if s.name == name]
+
+
+def _metric(url: str, name: str, **labels: str) -> float:
+    """The sample ``name`` with exactly ``labels`` of the server's /metrics (0 when absent)."""
+    return next((s.value for s in _samples(url, name) if s.labels == labels), 0.0)
 
 
 @pytest.fixture(scope="module")
@@ -164,12 +171,7 @@ def test_a_flood_of_large_uploads_is_refused_before_its_bodies_are_read(tight_se
 
 def _cancelled(url: str) -> dict[str, float]:
     """``stdloc_cancelled_total`` by stage, from the server's /metrics."""
-    out = {}
-    for line in httpx.get(url + "/metrics", headers=AUTH, timeout=10).text.splitlines():
-        if line.startswith("stdloc_cancelled_total{"):
-            stage = line.split('stage="', 1)[1].split('"', 1)[0]
-            out[stage] = float(line.split()[-1])
-    return out
+    return {s.labels["stage"]: s.value for s in _samples(url, "stdloc_cancelled_total")}
 
 
 def test_a_timed_out_localization_frees_its_slot_at_the_next_stage(tight_server,
@@ -272,16 +274,16 @@ def test_retry_after_in_both_forms() -> None:
 
 def test_client_quotes_map_names_and_caches_the_map_list(tight_server, queries) -> None:
     url, _ = tight_server
-    listed = 'stdloc_requests_total{endpoint="/v1/maps",status="200"}'
-    before = _metric(url, listed)
+    listed = {"endpoint": "/v1/maps", "status": "200"}  # stdloc_requests_total's labels
+    before = _metric(url, "stdloc_requests_total", **listed)
     frame = queries[0]
     with Client(url, api_key=API_KEY) as client:
         assert [m["name"] for m in client.maps()] == ["room"]
         assert client.localize(frame.image_path, frame.camera).success  # uses the cache
         assert client.maps()[0]["tracking"] is True
-        assert _metric(url, listed) == before + 1
+        assert _metric(url, "stdloc_requests_total", **listed) == before + 1
         client.maps(refresh=True)
-        assert _metric(url, listed) == before + 2
+        assert _metric(url, "stdloc_requests_total", **listed) == before + 2
         for name in ("no such map", "a?b", "ü/x"):
             with pytest.raises(ServiceError) as err:
                 client.localize(frame.image_path, frame.camera, map_name=name)

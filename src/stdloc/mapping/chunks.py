@@ -90,7 +90,7 @@ class ChunkConfig(ConfigDict):
             points its views see only beyond the cap is kept too (None: none), so the far
             rooms start thinned rather than missing (3DGS's initial scales grow with the
             spacing). The default (3 and 4): on the whole 10,000-view building the chunks
-            peaked 5-19 % lower (at most 1,599 MiB, against 1,936 uncapped), the queries got
+            peaked 5-21 % lower (at most 1,598 MiB, against 1,936 uncapped), the queries got
             the same poses (34 of 40 identical) and one of 40 failed verification
             (docs/tuning.md, "The whole building with far points thinned").
         retrieval_words: visual words of the routing index's vocabulary.
@@ -278,14 +278,14 @@ def _points_seen(points: PointCloud, frames: list[Frame],
     seen = np.zeros(len(xyz), dtype=bool)  # [N] within the cap
     grid = _PointGrid(xyz)
     thin = far_stride is not None and _capped(max_depth_ratio)
-    far_xyz = xyz[::far_stride] if thin else xyz[:0]  # [N / far_stride, 3]
-    far_seen = np.zeros(len(far_xyz), dtype=bool)  # at any depth
-    far_grid = _PointGrid(far_xyz) if thin else None
+    if thin:
+        far_xyz = xyz[::far_stride]  # [N / far_stride, 3]
+        far_seen = np.zeros(len(far_xyz), dtype=bool)  # at any depth
+        far_grid = _PointGrid(far_xyz)
     for f in frames:
         limit = _depth_limit(f)  # [H, W] or None, read once a frame
-        cap = _depth_cap(limit, max_depth_ratio)
-        _mark_seen(seen, grid, xyz, f, limit, cap)
-        if far_grid is not None:
+        _mark_seen(seen, grid, xyz, f, limit, _depth_cap(limit, max_depth_ratio))
+        if thin:
             _mark_seen(far_seen, far_grid, far_xyz, f, limit)
     if thin:
         seen[::far_stride] |= far_seen
